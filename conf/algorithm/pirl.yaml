@@ -1,0 +1,17 @@
+# PIRL (Algorithm 1): DQN + PDE residual loss + boundary loss.
+name: pirl
+lam: null           # null: the paper's value for tau_D (1e-2 at 2.0, 5e-3 at 1.5, 3e-3 at 1.0)
+mu: 1.0
+reward: sparse      # sparse | shaped
+shaping_c: 0.05
+lr: 1.0e-3
+eta: 1.0e-3         # target-network soft update
+replay_capacity: 10000
+batch_data: 64      # |S_D|
+batch_pde: 64       # |S_P|
+batch_boundary: 64  # |S_B| (half at h = 0, half on the lateral boundary)
+learning_starts: 64 # gradient steps start once a member's replay holds this many transitions
+eps_start: 1.0
+eps_decay: 2.0e-4   # epsilon <- max(eps_min, epsilon * (1 - eps_decay)) every step
+eps_min: 0.01
+boundary_eps: 0.0   # eps of l_eps; 0 = the indicator 1[x in C] (the paper's experiments)

@@ -1,0 +1,24 @@
+# pirl's primary config. Every key here can be overridden on the command line:
+#   pirl train system=beard tau_D=1.0 lam=5e-3 seed=3
+# Types are checked against the structured schema in pirl_cli/config.py.
+defaults:
+  - pirl_schema
+  - system: beard
+  - network: mlp
+  - algorithm: pirl
+  - hydra: default
+  - _self_
+
+tau: 2.0            # outlook horizon: the PDE is imposed on [0, tau], estimates are for tau
+tau_D: 2.0          # data horizon: episodes start with tau_D remaining (tau_D <= tau)
+lam: ${algorithm.lam}   # PDE-loss weight lambda; null = the paper's value for this tau_D
+mu: ${algorithm.mu}     # boundary-loss weight mu
+episodes: 5000      # episodes per member (seed)
+seed: 0             # member k uses seed + k
+num_seeds: 1        # K independent runs trained together in one process (an ensemble)
+device: cpu
+dtype: float32
+threads: 1          # torch intra-op threads (1 is fastest for these tiny networks)
+progress: true      # rich progress bar on stderr (off when stderr is not a terminal)
+checkpoint_every: 500   # episodes between checkpoints (and one at the end)
+resume: null        # path of a checkpoint.h5 to continue from

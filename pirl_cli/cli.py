@@ -1,0 +1,159 @@
+"""The ``pirl`` command line: a thin Typer layer that wires configs to the library.
+
+Commands that produce runs (``train``, ``montecarlo``, ``solve``) forward their arguments to a
+real ``@hydra.main`` task (see :mod:`pirl_cli.tasks`), so Hydra's multirun (``-m``), launchers
+(``hydra/launcher=joblib``), ``--cfg job``, ``hydra.run.dir=...`` and its output layout all work.
+Before launching, the overrides are composed once with Hydra's compose API and validated, so a
+typo fails at once with a one-line message and exit code 2, before any run directory exists.
+Read-only commands (``evaluate``, ``compare``) take a path and ``key=value`` settings.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import tempfile
+from pathlib import Path
+
+import typer
+
+from .errors import UserError, fail
+
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    help=(
+        "pirl: physics-informed RL estimates of the maximal safety probability of stochastic "
+        "control systems (Hoshino & Nakahira, ACC 2024).\n\n"
+        "Examples:\n\n"
+        "  pirl train system=beard tau_D=1.0 seed=3\n\n"
+        "  pirl train -m seed=0,1,2 hydra/launcher=joblib\n\n"
+        "  pirl evaluate outputs/DATE/TIME/checkpoint.h5 --json"
+    ),
+    pretty_exceptions_enable=False,
+)
+
+FORWARD = {"allow_extra_args": True, "ignore_unknown_options": True,
+           "help_option_names": ["--help"]}
+
+
+def _emit_json(doc: object) -> None:
+    sys.stdout.write(json.dumps(doc, indent=2, default=_json_default) + "\n")
+    sys.stdout.flush()
+
+
+def _json_default(o: object):
+    import numpy as np
+
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, np.generic):
+        return o.item()
+    return str(o)
+
+
+def _forward(task_name: str, args: list[str], as_json: bool) -> None:
+    """Validate ``args`` then run the Hydra task ``task_name`` with them as ``sys.argv``."""
+    from . import tasks
+
+    try:
+        tasks.prevalidate(task_name, args)
+    except UserError as exc:
+        fail(f"pirl {task_name}: {exc}")
+    fd, results_file = tempfile.mkstemp(prefix="pirl-results-", suffix=".jsonl")
+    os.close(fd)
+    old_argv, old_env = sys.argv, os.environ.get(tasks.RESULTS_ENV)
+    os.environ[tasks.RESULTS_ENV] = results_file
+    sys.argv = [f"pirl-{task_name}", *args, f"hydra.job.name={task_name}"]
+    try:
+        tasks.TASKS[task_name]()
+    except SystemExit as exc:
+        if exc.code not in (0, None):
+            raise
+    finally:
+        sys.argv = old_argv
+        if old_env is None:
+            os.environ.pop(tasks.RESULTS_ENV, None)
+        else:
+            os.environ[tasks.RESULTS_ENV] = old_env
+    try:
+        lines = Path(results_file).read_text().splitlines()
+    finally:
+        Path(results_file).unlink(missing_ok=True)
+    docs = [json.loads(line) for line in lines if line.strip()]
+    errors = [d for d in docs if "error" in d]
+    if as_json and docs:
+        multi = any(a in ("-m", "--multirun") for a in args)
+        _emit_json({"runs": docs} if multi or len(docs) > 1 else docs[0])
+    if errors:
+        if not as_json:
+            for d in errors:
+                print(f"pirl {task_name}: error: {d['error']}", file=sys.stderr)
+        raise typer.Exit(2)
+
+
+@app.command(context_settings=FORWARD)
+def train(
+    ctx: typer.Context,
+    as_json: bool = typer.Option(False, "--json", help="print one JSON document on stdout"),
+) -> None:
+    """Train PIRL / DQN critics: `pirl train [OVERRIDES] [-m] [--json]`.
+
+    OVERRIDES are Hydra overrides of conf/config.yaml, e.g. system=beard tau_D=1.0 lam=5e-3
+    seed=3 episodes=500 num_seeds=8 algorithm=dqn hydra.run.dir=DIR. Keys: system, network,
+    algorithm, tau, tau_D, lam, mu, episodes, seed, num_seeds, device, dtype, threads,
+    progress, checkpoint_every, resume. `-m` sweeps (seed=0,1,2), `--cfg job` prints the
+    config. Writes checkpoint.h5 and metrics.h5 in the run directory under outputs/.
+    """
+    _forward("train", list(ctx.args), as_json)
+
+
+@app.command(context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
+def evaluate(
+    ctx: typer.Context,
+    checkpoint: str = typer.Argument(..., help="path of a checkpoint.h5"),
+    as_json: bool = typer.Option(False, "--json", help="print one JSON document on stdout"),
+) -> None:
+    """Evaluate a checkpoint: `pirl evaluate CHECKPOINT [key=value ...] [--json]`.
+
+    Prints the critic's estimate max_a Q([tau, x], a) on the paper's 10x10 grid per member and
+    writes evaluation.h5 beside the checkpoint. Settings: tau (default: the checkpoint's).
+    """
+    from .evaluate import evaluate_checkpoint, parse_settings, print_evaluation
+
+    try:
+        settings = parse_settings(list(ctx.args))
+        result = evaluate_checkpoint(checkpoint, **settings)
+    except UserError as exc:
+        fail(f"pirl evaluate: {exc}")
+    if as_json:
+        _emit_json(result)
+    else:
+        print_evaluation(result)
+
+
+def _not_yet(name: str, issue: str) -> None:
+    fail(f"pirl {name}: not available yet ({issue} has not landed)")
+
+
+@app.command(context_settings=FORWARD)
+def montecarlo(ctx: typer.Context) -> None:
+    """Monte Carlo safety probability of a policy on a grid (not available yet)."""
+    _not_yet("montecarlo", "the ground-truth issue")
+
+
+@app.command(context_settings=FORWARD)
+def solve(ctx: typer.Context) -> None:
+    """Exact maximal safety probability by dynamic programming (not available yet)."""
+    _not_yet("solve", "the ground-truth issue")
+
+
+@app.command(context_settings=FORWARD)
+def compare(ctx: typer.Context) -> None:
+    """Compare runs and sweeps: mean +- std over seeds (not available yet)."""
+    _not_yet("compare", "the ground-truth issue")
+
+
+def main() -> None:  # pragma: no cover
+    app()

@@ -1,0 +1,181 @@
+"""The structured-config schema, validation with one-line messages, and composition helpers.
+
+The schema (registered in Hydra's ConfigStore as ``pirl_schema``) checks types when Hydra
+composes ``conf/config.yaml``; :func:`validate` checks values (ranges, horizons that are whole
+numbers of ``dt`` steps, a system that can be built) and raises :class:`ConfigError` whose
+message names the key, the bad value and what is allowed.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+from hydra.core.config_store import ConfigStore
+from omegaconf import DictConfig, OmegaConf
+
+
+class ConfigError(Exception):
+    """A bad setting; the message is one line saying what was wrong and how to fix it."""
+
+
+@dataclass
+class NetworkConfig:
+    hidden: list[int] = field(default_factory=lambda: [32, 32, 32])
+    activation: str = "tanh"
+
+
+@dataclass
+class AlgorithmConfig:
+    name: str = "pirl"
+    lam: float | None = None
+    mu: float = 1.0
+    reward: str = "sparse"
+    shaping_c: float = 0.05
+    lr: float = 1e-3
+    eta: float = 1e-3
+    replay_capacity: int = 10000
+    batch_data: int = 64
+    batch_pde: int = 64
+    batch_boundary: int = 64
+    learning_starts: int = 64
+    eps_start: float = 1.0
+    eps_decay: float = 2e-4
+    eps_min: float = 0.01
+    boundary_eps: float = 0.0
+
+
+@dataclass
+class PirlConfig:
+    system: Any = None
+    network: NetworkConfig = field(default_factory=NetworkConfig)
+    algorithm: AlgorithmConfig = field(default_factory=AlgorithmConfig)
+    tau: float = 2.0
+    tau_D: float = 2.0
+    lam: float | None = None
+    mu: float = 1.0
+    episodes: int = 5000
+    seed: int = 0
+    num_seeds: int = 1
+    device: str = "cpu"
+    dtype: str = "float32"
+    threads: int = 1
+    progress: bool = True
+    checkpoint_every: int = 500
+    resume: str | None = None
+
+
+def register_schema() -> None:
+    ConfigStore.instance().store(name="pirl_schema", node=PirlConfig)
+
+
+register_schema()
+
+# The paper's lambda for each data horizon (DESIGN 3); between the tabulated horizons we
+# interpolate linearly, outside them we clamp (documented in the README).
+PAPER_LAMBDA = ((1.0, 3e-3), (1.5, 5e-3), (2.0, 1e-2))
+
+
+def paper_lambda(tau_D: float) -> float:
+    xs = [t for t, _ in PAPER_LAMBDA]
+    ys = [v for _, v in PAPER_LAMBDA]
+    if tau_D <= xs[0]:
+        return ys[0]
+    if tau_D >= xs[-1]:
+        return ys[-1]
+    for (x0, y0), (x1, y1) in zip(PAPER_LAMBDA[:-1], PAPER_LAMBDA[1:], strict=True):
+        if x0 <= tau_D <= x1:
+            return y0 + (y1 - y0) * (tau_D - x0) / (x1 - x0)
+    raise AssertionError("unreachable")
+
+
+def _need(cond: bool, key: str, value: Any, allowed: str) -> None:
+    if not cond:
+        raise ConfigError(f"{key}={value!r} is invalid: {allowed}")
+
+
+def whole_steps(value: float, dt: float, key: str) -> int:
+    """``value / dt`` as an integer, or a ConfigError saying how to fix ``key``."""
+    n = round(value / dt)
+    if not math.isclose(n * dt, value, rel_tol=1e-9, abs_tol=1e-12):
+        raise ConfigError(
+            f"{key}={value!r} is not a whole number of steps of dt={dt}; "
+            f"use a multiple of dt such as {key}={max(n, 1) * dt:g}"
+        )
+    return int(n)
+
+
+def build_system(cfg_system: Any):
+    """Instantiate ``cfg.system`` (``_target_``) with a one-line error on failure."""
+    from hydra.utils import instantiate
+
+    from .systems.base import System
+
+    if cfg_system is None or "_target_" not in cfg_system:
+        raise ConfigError("system is not set: choose one with system=beard")
+    try:
+        sys_ = instantiate(cfg_system)
+    except Exception as exc:  # hydra wraps the constructor's error
+        msg = str(exc).strip().splitlines()
+        cause = exc.__cause__
+        detail = str(cause).strip().splitlines()[0] if cause else (msg[-1] if msg else "")
+        raise ConfigError(
+            f"system {cfg_system.get('name', '?')!r} cannot be built: {detail}") from None
+    if not isinstance(sys_, System):
+        raise ConfigError(
+            f"system._target_={cfg_system._target_} is not a pirl_cli.systems.System subclass"
+        )
+    return sys_
+
+
+def validate_train(cfg: DictConfig) -> dict:
+    """Check a training config; return derived values (system, step counts, lambda)."""
+    system = build_system(cfg.system)
+    _need(cfg.tau > 0, "tau", cfg.tau, "the outlook horizon must be > 0")
+    _need(cfg.tau_D > 0, "tau_D", cfg.tau_D, "the data horizon must be > 0")
+    _need(cfg.tau_D <= cfg.tau + 1e-12, "tau_D", cfg.tau_D,
+          f"the data horizon must be <= tau={cfg.tau}")
+    n_tau = whole_steps(cfg.tau, system.dt, "tau")
+    n_tau_D = whole_steps(cfg.tau_D, system.dt, "tau_D")
+    lam = paper_lambda(cfg.tau_D) if cfg.lam is None else float(cfg.lam)
+    _need(lam >= 0 and math.isfinite(lam), "lam", cfg.lam, "the PDE-loss weight must be >= 0")
+    _need(cfg.mu >= 0 and math.isfinite(cfg.mu), "mu", cfg.mu,
+          "the boundary-loss weight must be >= 0")
+    _need(cfg.episodes >= 1, "episodes", cfg.episodes, "need a positive integer")
+    _need(cfg.num_seeds >= 1, "num_seeds", cfg.num_seeds, "need a positive integer")
+    _need(cfg.threads >= 1, "threads", cfg.threads, "need a positive integer")
+    _need(cfg.checkpoint_every >= 1, "checkpoint_every", cfg.checkpoint_every,
+          "need a positive integer")
+    _need(cfg.device == "cpu" or cfg.device.startswith("cuda"), "device", cfg.device,
+          "use cpu or cuda[:N]")
+    _need(cfg.dtype in ("float32", "float64"), "dtype", cfg.dtype, "use float32 or float64")
+    a = cfg.algorithm
+    _need(a.reward in ("sparse", "shaped"), "algorithm.reward", a.reward, "use sparse or shaped")
+    _need(a.lr > 0, "algorithm.lr", a.lr, "the learning rate must be > 0")
+    _need(0 < a.eta <= 1, "algorithm.eta", a.eta, "the soft-update factor must be in (0, 1]")
+    for key in ("replay_capacity", "batch_data", "batch_pde", "learning_starts"):
+        _need(a[key] >= 1, f"algorithm.{key}", a[key], "need a positive integer")
+    _need(a.batch_boundary >= 2, "algorithm.batch_boundary", a.batch_boundary,
+          "need an integer >= 2 (half terminal, half lateral)")
+    _need(a.learning_starts <= a.replay_capacity, "algorithm.learning_starts",
+          a.learning_starts, f"must be <= algorithm.replay_capacity={a.replay_capacity}")
+    _need(0 <= a.eps_min <= a.eps_start <= 1, "algorithm.eps_start", a.eps_start,
+          "need 0 <= eps_min <= eps_start <= 1")
+    _need(0 <= a.eps_decay < 1, "algorithm.eps_decay", a.eps_decay, "need 0 <= eps_decay < 1")
+    _need(a.boundary_eps >= 0, "algorithm.boundary_eps", a.boundary_eps, "need >= 0")
+    net = cfg.network
+    _need(len(net.hidden) >= 1 and all(h >= 1 for h in net.hidden), "network.hidden",
+          list(net.hidden), "need a non-empty list of positive widths")
+    from .model import ACTIVATIONS
+
+    _need(net.activation in ACTIVATIONS, "network.activation", net.activation,
+          f"choose from {sorted(ACTIVATIONS)}")
+    return {"system": system, "n_tau": n_tau, "n_tau_D": n_tau_D, "lam": lam}
+
+
+def resolved_yaml(cfg: DictConfig, **updates: Any) -> str:
+    """The fully resolved config as YAML (with derived values such as ``lam`` filled in)."""
+    c = OmegaConf.to_container(cfg, resolve=True)
+    c.update(updates)
+    return OmegaConf.to_yaml(OmegaConf.create(c))

@@ -1,0 +1,100 @@
+"""A trained critic loaded from a checkpoint: ``Q([h, x], a)`` per member, its value and policy.
+
+Depends on storage, config, systems and model only (not on the trainer), so evaluation,
+Monte Carlo and comparison can read checkpoints without pulling in training code.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from .config import ConfigError, build_system
+from .model import EnsembleMLP
+from .storage import CHECKPOINT_FORMAT, StorageError, open_pirl_file
+from .systems.base import System
+
+
+class Critic:
+    """The K members' Q-networks of one checkpoint."""
+
+    def __init__(self, cfg: DictConfig, system: System, model: EnsembleMLP, seeds: list[int],
+                 episodes: np.ndarray, path: Path):
+        self.cfg, self.system, self.model = cfg, system, model
+        self.seeds, self.episodes, self.path = seeds, episodes, path
+
+    @property
+    def K(self) -> int:
+        return self.model.K
+
+    @classmethod
+    def load(cls, path: str | Path) -> Critic:
+        path = Path(path)
+        with open_pirl_file(path, CHECKPOINT_FORMAT) as f:
+            try:
+                cfg = OmegaConf.create(str(f.attrs["config"]))
+                seeds = [int(s) for s in np.asarray(f.attrs["seeds"]).ravel()]
+                layers = []
+                i = 0
+                while f"weights/layer{i}/W" in f:
+                    layers.append((f[f"weights/layer{i}/W"][()], f[f"weights/layer{i}/b"][()]))
+                    i += 1
+                episodes = np.asarray(f["episodes"][()])
+            except (KeyError, ValueError, TypeError) as exc:
+                raise StorageError(f"{path}: checkpoint is incomplete ({exc})") from None
+        if not layers:
+            raise StorageError(f"{path}: checkpoint holds no weights")
+        try:
+            system = build_system(cfg.system)
+        except ConfigError as exc:
+            raise StorageError(f"{path}: {exc}") from None
+        gens = [torch.Generator().manual_seed(0) for _ in seeds]
+        sizes_in = [w.shape[1] for w, _ in layers]
+        model = EnsembleMLP(sizes_in[0], sizes_in[1:], layers[-1][0].shape[2],
+                            str(cfg.network.activation), gens, dtype=getattr(torch, cfg.dtype))
+        if model.sizes != [1 + system.state_dim, *list(cfg.network.hidden),
+                           system.num_actions]:
+            raise StorageError(f"{path}: weights do not match the saved network/system config")
+        parts = []
+        for w, b in layers:
+            parts += [torch.as_tensor(w).reshape(len(seeds), -1), torch.as_tensor(b)]
+        with torch.no_grad():
+            model.theta.copy_(torch.cat(parts, dim=1))
+        model.requires_grad_(False)
+        return cls(cfg, system, model, seeds, episodes, path)
+
+    def q(self, h: torch.Tensor | float, x: torch.Tensor, member: int | None = None
+          ) -> torch.Tensor:
+        """``Q([h, x], .)``: ``x [B, n]`` -> ``[K, B, A]`` (or ``[B, A]`` for one member)."""
+        x = x.to(self.model.theta.dtype)
+        h = torch.as_tensor(h, dtype=x.dtype).expand(x.shape[0])
+        s = torch.cat((h[:, None], x), dim=-1)
+        if member is None:
+            return self.model(s.unsqueeze(0).expand(self.K, -1, -1))
+        theta = self.model.theta[member:member + 1]
+        return self.model(s.unsqueeze(0), theta)[0]
+
+    def value(self, tau: float, x: torch.Tensor) -> torch.Tensor:
+        """The critic's safety-probability estimate ``max_a Q([tau, x], a)``: ``[K, B]``."""
+        return self.q(tau, x).max(dim=-1).values
+
+    def greedy(self, tau: float, x: torch.Tensor) -> torch.Tensor:
+        """Greedy action indices ``[K, B]``."""
+        return self.q(tau, x).argmax(dim=-1)
+
+    def policy(self, member: int):
+        """The greedy policy of one member as ``(n_remaining [B], x [B, n]) -> u [B, m]``."""
+        dt = self.system.dt
+        actions = self.system.actions
+
+        def pi(n_remaining: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+            x = x.to(self.model.theta.dtype)
+            s = torch.cat(((n_remaining.to(x.dtype) * dt)[:, None], x), dim=-1)
+            theta = self.model.theta[member:member + 1]
+            a = self.model(s.unsqueeze(0), theta)[0].argmax(dim=-1)
+            return actions.to(x.dtype)[a]
+
+        return pi

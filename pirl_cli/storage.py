@@ -1,0 +1,156 @@
+"""HDF5 files of pirl: atomic writes and the checkpoint / metrics formats.
+
+Every file is written to a temporary name in the target directory, flushed and fsynced, then
+renamed over the target (``os.replace`` is atomic on POSIX), so a crash at any moment leaves
+either the previous file or the new one, never a half-written one.
+
+Checkpoint (``checkpoint.h5``), format ``pirl-checkpoint`` version :data:`FORMAT_VERSION`:
+
+- attrs: ``format``, ``format_version``, ``pirl_version``, ``config`` (resolved config, YAML),
+  ``system`` (name), ``num_members``, ``global_step``;
+- ``weights/layer{i}/W [K, in, out]``, ``weights/layer{i}/b [K, out]`` -- member axis first;
+- ``target/theta [K, P]`` (target network, flat), ``optim/{m,v,t}`` (Adam moments, step counts);
+- ``replay/*``, ``rng/*``, ``env/*``, ``counters/*``: the rest of the training state, so that a
+  resumed run continues exactly (see :mod:`pirl_cli.trainer`);
+- ``episodes [K]``: episodes completed per member.
+
+Metrics (``metrics.h5``): group ``episodes`` with one dataset per column, each ``[K, E]``
+(member, episode): ``return``, ``safe``, ``length``, ``epsilon``, ``loss_data``, ``loss_pde``,
+``loss_boundary``, ``loss_total`` (weighted), ``updates``; attrs ``columns`` and ``config``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import tempfile
+from collections.abc import Iterator
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from . import __version__
+
+FORMAT_VERSION = 1
+CHECKPOINT_FORMAT = "pirl-checkpoint"
+METRICS_FORMAT = "pirl-metrics"
+
+
+class StorageError(Exception):
+    """A file that cannot be used: missing, not HDF5, another tool's, or another version."""
+
+
+def _temp_beside(path: Path) -> str:
+    """A new empty temporary file in ``path``'s directory, with umask-respecting permissions."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o666 & ~umask)
+    return tmp
+
+
+@contextlib.contextmanager
+def atomic_h5(path: str | os.PathLike) -> Iterator[h5py.File]:
+    """Open a temporary HDF5 file beside ``path``; on success fsync and rename it to ``path``.
+
+    On any exception the temporary file is removed and ``path`` is left untouched.
+    """
+    path = Path(path)
+    tmp = _temp_beside(path)
+    try:
+        with h5py.File(tmp, "w", track_order=True) as f:
+            yield f
+        with open(tmp, "rb+") as fh:
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+        with contextlib.suppress(OSError):  # make the rename durable
+            dfd = os.open(path.parent, os.O_RDONLY)
+            try:
+                os.fsync(dfd)
+            finally:
+                os.close(dfd)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
+    """Write ``data`` to ``path`` atomically (temporary file + fsync + rename)."""
+    path = Path(path)
+    tmp = _temp_beside(path)
+    try:
+        with open(tmp, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+
+
+def write_tree(group: h5py.Group, tree: dict) -> None:
+    """Write a nested dict of arrays / scalars / strings into ``group`` (strings as attrs)."""
+    for key, val in tree.items():
+        if isinstance(val, dict):
+            write_tree(group.create_group(key), val)
+        elif isinstance(val, str):
+            group.attrs[key] = val
+        else:
+            group.create_dataset(key, data=np.asarray(val), track_times=False)
+
+
+def read_tree(group: h5py.Group) -> dict:
+    """Inverse of :func:`write_tree`."""
+    out: dict = {k: str(v) for k, v in group.attrs.items()}
+    for key, item in group.items():
+        out[key] = read_tree(item) if isinstance(item, h5py.Group) else item[()]
+    return out
+
+
+def open_pirl_file(path: str | os.PathLike, expected_format: str) -> h5py.File:
+    """Open ``path`` read-only and check that it is a pirl file of the expected format/version.
+
+    Raises :class:`StorageError` with a one-line message otherwise.
+    """
+    p = Path(path)
+    if not p.exists():
+        raise StorageError(f"{p}: no such file; pass the path of a {expected_format} .h5 file")
+    if p.is_dir():
+        raise StorageError(f"{p} is a directory; pass the {expected_format} .h5 file inside it")
+    if not h5py.is_hdf5(p):
+        raise StorageError(f"{p} is not an HDF5 file (corrupt or not written by pirl)")
+    try:
+        f = h5py.File(p, "r")
+    except OSError as exc:
+        raise StorageError(f"{p}: cannot open as HDF5 ({exc.__class__.__name__})") from None
+    fmt = f.attrs.get("format")
+    if fmt is None or str(fmt) != expected_format:
+        f.close()
+        raise StorageError(
+            f"{p} is an HDF5 file but not a {expected_format} (format attribute: {fmt!r})"
+        )
+    try:
+        ver = int(f.attrs.get("format_version", -1))
+    except (TypeError, ValueError):
+        ver = -1
+    if ver != FORMAT_VERSION:
+        f.close()
+        raise StorageError(
+            f"{p} has {expected_format} format version {ver}; this pirl ({__version__}) reads "
+            f"version {FORMAT_VERSION}"
+        )
+    return f
+
+
+def stamp(f: h5py.File, fmt: str, config_yaml: str) -> None:
+    """Write the common header attributes."""
+    f.attrs["format"] = fmt
+    f.attrs["format_version"] = FORMAT_VERSION
+    f.attrs["pirl_version"] = __version__
+    f.attrs["config"] = config_yaml

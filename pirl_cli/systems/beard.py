@@ -1,0 +1,68 @@
+"""The paper's system (DESIGN section 2; Beard 1997).
+
+``f(x,u) = [-x1^3 - x2, x1 + x2 + u]``, ``sigma = diag(s, s)`` with ``s = 0.2``,
+safe set ``C = {|x2| < 1}``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+
+from .base import System
+
+
+class Beard(System):
+    """Two-state nonlinear system with an unstable equilibrium at the origin."""
+
+    state_dim = 2
+    noise_dim = 2
+    control_dim = 1
+
+    def __init__(
+        self,
+        name: str = "beard",
+        dt: float = 0.1,
+        sigma: float = 0.2,
+        actions: Sequence = (-1.0, -0.5, 0.0, 0.5, 1.0),
+        omega_D: Sequence = ((-1.5, 1.5), (-1.0, 1.0)),
+        omega_P: Sequence = ((-1.5, 1.5), (-0.9, 0.9)),
+        omega_B: Sequence = (((-1.5, 1.5), (1.0, 1.0)), ((-1.5, 1.5), (-1.0, -1.0))),
+        u_max: float = 1.0,
+    ):
+        super().__init__(name, dt, actions, omega_D, omega_P, omega_B)
+        if sigma < 0:
+            raise ValueError(f"system.sigma must be >= 0, got {sigma}")
+        self.sigma = float(sigma)
+        self.u_max = float(u_max)
+
+    def drift(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        x1, x2 = x[..., 0], x[..., 1]
+        uu = u[..., 0]
+        return torch.stack((-x1**3 - x2, x1 + x2 + uu), dim=-1)
+
+    def diffusion(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        eye = torch.eye(2, dtype=x.dtype, device=x.device) * self.sigma
+        return eye.expand(*x.shape[:-1], 2, 2)
+
+    def step_euler(self, x: torch.Tensor, u: torch.Tensor, xi: torch.Tensor) -> torch.Tensor:
+        # diagonal constant sigma: skip the batched matmul of the generic step (hot path)
+        return x + self.dt * self.drift(x, u) + (self.dt ** 0.5 * self.sigma) * xi
+
+    def signed_distance(self, x: torch.Tensor) -> torch.Tensor:
+        return 1.0 - x[..., 1].abs()
+
+    def nominal(self, x: torch.Tensor) -> torch.Tensor:
+        """Feedback linearisation + LQR (paper Fig. 1a), clipped to ``[-u_max, u_max]``."""
+        x1, x2 = x[..., 0], x[..., 1]
+        z1 = x1
+        z2 = -x1**3 + x2
+        v = 0.4142 * z1 - 1.3522 * z2
+        u = 3 * x1**5 + 3 * x1**2 * x2 - x2 + v
+        return torch.clamp(u, -self.u_max, self.u_max)[..., None]
+
+    def describe(self) -> dict:
+        d = super().describe()
+        d["sigma"] = self.sigma
+        return d

@@ -1,0 +1,216 @@
+"""Hydra tasks behind the run-producing commands, and validation before they launch.
+
+Each task is a module-level ``@hydra.main`` function (picklable for the submitit launcher). A
+task writes ``result.json`` into its run directory and appends the same document as one line to
+the file named by ``$PIRL_RESULTS_FILE`` (set by the CLI), which is how the CLI collects the
+results of every job of a sweep, whichever launcher ran them.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import hydra
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import DictConfig
+
+from .errors import UserError, one_line
+from .storage import atomic_write_bytes
+
+RESULTS_ENV = "PIRL_RESULTS_FILE"
+CONFIG_MODULE = "pirl_cli.conf"
+CONFIG_PATH = f"pkg://{CONFIG_MODULE}"
+# Hydra flags that take a value, and flags after which nothing is launched
+_VALUE_FLAGS = {"--cfg", "-c", "--package", "-p", "--info", "-i", "--config-path", "-cp",
+                "--config-name", "-cn", "--config-dir", "-cd", "--experimental-rerun"}
+_NO_RUN_FLAGS = {"--cfg", "-c", "--info", "-i", "--hydra-help", "--help", "-h",
+                 "--shell-completion", "-sc", "--config-path", "-cp", "--config-name", "-cn",
+                 "--config-dir", "-cd", "--experimental-rerun"}
+
+
+def _record(doc: dict, run_dir: str | None) -> None:
+    text = json.dumps(doc, default=str)
+    if run_dir is not None and "error" not in doc:
+        atomic_write_bytes(Path(run_dir) / "result.json", (text + "\n").encode())
+    target = os.environ.get(RESULTS_ENV)
+    if target:
+        with open(target, "a") as fh:  # one short O_APPEND write per job
+            fh.write(text + "\n")
+
+
+def _progress_callback(cfg: DictConfig) -> tuple[Callable | None, Callable[[], None]]:
+    """A rich progress bar on stderr, only when asked and stderr is a terminal."""
+    if not cfg.progress or not sys.stderr.isatty():
+        return None, lambda: None
+    from rich.console import Console
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeRemainingColumn,
+    )
+
+    progress = Progress(TextColumn("train"), BarColumn(), MofNCompleteColumn(),
+                        TimeRemainingColumn(), TextColumn("{task.fields[info]}"),
+                        console=Console(stderr=True), transient=False)
+    task = progress.add_task("train", total=int(cfg.episodes), info="")
+    progress.start()
+    last = [0.0]
+
+    def update(trainer) -> None:
+        now = time.monotonic()
+        done = int(trainer.episodes_done.min())
+        if now - last[0] < 0.2 and done < int(cfg.episodes):
+            return
+        last[0] = now
+        recs = [r[-500:] for r in trainer.records if r]
+        ret = sum(x[0] for r in recs for x in r) / max(1, sum(len(r) for r in recs))
+        loss = [r[-1] for r in trainer.records if r]
+        info = (f"return(500)={ret:.3f} eps={float(trainer.epsilon.mean()):.3f} "
+                f"L_D={sum(x[4] for x in loss) / len(loss):.2e} "
+                f"L_P={sum(x[5] for x in loss) / len(loss):.2e} "
+                f"L_B={sum(x[6] for x in loss) / len(loss):.2e}")
+        progress.update(task, completed=done, info=info)
+
+    return update, progress.stop
+
+
+@hydra.main(config_path=CONFIG_PATH, config_name="config", version_base="1.3")
+def train_task(cfg: DictConfig) -> None:
+    from .trainer import NonFiniteLoss, train
+
+    hc = HydraConfig.get()
+    run_dir = hc.runtime.output_dir
+    update, stop = _progress_callback(cfg)
+    try:
+        result = train(cfg, run_dir, list(hc.overrides.task), on_progress=update)
+    except (*UserError, NonFiniteLoss) as exc:
+        stop()
+        _record({"error": one_line(exc), "run_dir": run_dir}, None)
+        return
+    stop()
+    _record(result, run_dir)
+
+
+TASKS: dict[str, Callable[[], None]] = {"train": train_task}
+CONFIG_NAMES = {"train": "config"}
+
+
+# --- validation before launch -------------------------------------------------------------
+def _split_args(args: list[str]) -> tuple[list[str], bool]:
+    """``(overrides, launches)``: the override strings, and whether Hydra will run a job."""
+    overrides, launches, skip = [], True, False
+    for a in args:
+        if skip:
+            skip = False
+            continue
+        if a.startswith("-"):
+            if a in _NO_RUN_FLAGS:
+                launches = False
+            if a in _VALUE_FLAGS:
+                skip = True
+            continue
+        overrides.append(a)
+    return overrides, launches
+
+
+def _explain(exc: Exception) -> str:
+    """One line for a Hydra / OmegaConf composition error."""
+    from hydra.errors import MissingConfigException
+
+    text = str(exc)
+    if isinstance(exc, MissingConfigException):
+        m = re.search(r"Could not find '([^']+)'", text)
+        opts = re.findall(r"^\t([\w.-]+)\s*$", text, flags=re.M)
+        if m and "/" in m.group(1):
+            group, name = m.group(1).rsplit("/", 1)
+            avail = f" (available: {', '.join(opts)})" if opts else ""
+            return f"unknown {group} {name!r}{avail}"
+    m = re.search(r"Could not override '([^']+)'", text)
+    if m and exc.__cause__ is not None and "not in" in str(exc.__cause__):
+        return (f"unknown key {m.group(1)!r}; see `pirl train --cfg job` for the keys "
+                f"(add a new key with +{m.group(1)}=...)")
+    msg = one_line(exc)
+    cause = exc.__cause__
+    if cause is not None:
+        msg = f"{msg}: {one_line(cause)}"
+        m = re.search(r"full_key: (\S+)", str(cause))
+        if m and m.group(1) not in msg:
+            msg += f" (key {m.group(1)})"
+    return msg
+
+
+def _variants(overrides: list[str]) -> list[list[str]]:
+    """Override lists covering every value of every sweep (others at their first value)."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    try:
+        parsed = OverridesParser.create().parse_overrides(overrides)
+    except Exception as exc:  # OverrideParseException and friends
+        raise ValueError(f"cannot parse overrides: {one_line(exc)}") from None
+    choices = []
+    for o, text in zip(parsed, overrides, strict=True):
+        if o.is_sweep_override():
+            key = o.get_key_element()
+            try:
+                vals = [f"{key}={v}" for v in o.sweep_string_iterator()]
+            except Exception:
+                vals = []
+            choices.append(vals[:64] if vals else None)
+        else:
+            choices.append([text])
+    base = [c[0] for c in choices if c]
+    out = [base]
+    for i, c in enumerate(choices):
+        if not c or len(c) < 2:
+            continue
+        pos = sum(1 for cc in choices[:i] if cc)
+        for v in c[1:]:
+            var = list(base)
+            var[pos] = v
+            out.append(var)
+    return out[:128]
+
+
+def compose(config_name: str, overrides: list[str]) -> DictConfig:
+    """Compose one config with Hydra's compose API; errors become ``ValueError`` one-liners."""
+    from hydra import compose as hydra_compose
+    from hydra import initialize_config_module
+
+    try:
+        with initialize_config_module(CONFIG_MODULE, version_base="1.3"):
+            return hydra_compose(config_name, overrides=overrides)
+    except Exception as exc:
+        raise ValueError(_explain(exc)) from None
+
+
+def prevalidate(task_name: str, args: list[str]) -> None:
+    """Compose and validate every variant of ``args``; raise a UserError with one line."""
+    overrides, launches = _split_args(args)
+    if not launches:
+        return
+    plain = [o for o in overrides if not o.lstrip("+~").startswith("hydra")]
+    for variant in _variants(plain):
+        cfg = compose(CONFIG_NAMES[task_name], variant)
+        VALIDATORS[task_name](cfg)
+
+
+def _validate_train(cfg: DictConfig) -> None:
+    from .config import validate_train
+
+    if cfg.resume:
+        from .trainer import load_checkpoint
+
+        load_checkpoint(cfg.resume)  # StorageError on a bad file; config checks in train()
+        return
+    validate_train(cfg)
+
+
+VALIDATORS: dict[str, Callable[[DictConfig], None]] = {"train": _validate_train}
