@@ -10,7 +10,7 @@ defaults:
   - _self_
 
 tau: 2.0            # outlook horizon: the PDE is imposed on [0, tau], estimates are for tau
-tau_D: 2.0          # data horizon: episodes start with tau_D remaining (tau_D <= tau)
+tau_D: ${tau}       # data horizon: episodes start with tau_D remaining (tau_D <= tau)
 lam: ${algorithm.lam}   # PDE-loss weight lambda; null = the paper's value for this tau_D
 mu: ${algorithm.mu}     # boundary-loss weight mu
 episodes: 5000      # episodes per member (seed)

@@ -1,0 +1,59 @@
+"""Shared test helpers: composing configs with Hydra's compose API, small test systems."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_module
+
+from pirl_cli.systems.base import System
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def make_cfg(*overrides: str):
+    """The composed training config (conf/config.yaml) with ``overrides``."""
+    with initialize_config_module("pirl_cli.conf", version_base="1.3"):
+        return compose("config", overrides=list(overrides))
+
+
+class ConstantDrift(System):
+    """``dx = [0, c] dt`` (no noise), safe set ``|x2| < 1``; episodes start at ``(0, x2_0)``."""
+
+    state_dim = 2
+    noise_dim = 2
+    control_dim = 1
+
+    def __init__(self, c: float, x2_0: float, dt: float = 0.1):
+        super().__init__("constant_drift", dt, [-1.0, 0.0, 1.0],
+                         [[0.0, 0.0], [x2_0, x2_0]], [[-1.5, 1.5], [-0.9, 0.9]],
+                         [[[-1.5, 1.5], [1.0, 1.0]], [[-1.5, 1.5], [-1.0, -1.0]]])
+        self.c = c
+
+    def drift(self, x, u):
+        return torch.stack((torch.zeros_like(x[..., 0]), torch.full_like(x[..., 1], self.c)),
+                           dim=-1)
+
+    def diffusion(self, x, u):
+        return torch.zeros(*x.shape[:-1], 2, 2, dtype=x.dtype)
+
+    def signed_distance(self, x):
+        return 1.0 - x[..., 1].abs()
+
+
+def run_cli(*args: str, cwd: Path | None = None, timeout: float = 300
+            ) -> subprocess.CompletedProcess:
+    """Run ``python -m pirl_cli ARGS`` in a subprocess (no TTY: no progress bar)."""
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    return subprocess.run([sys.executable, "-m", "pirl_cli", *args], cwd=cwd or REPO,
+                          capture_output=True, text=True, timeout=timeout, env=env)
+
+
+@pytest.fixture
+def cfg_factory():
+    return make_cfg

@@ -1,0 +1,133 @@
+"""End-to-end smoke tests of the CLI in subprocesses (tiny budgets)."""
+
+from __future__ import annotations
+
+import json
+
+import h5py
+import numpy as np
+import pytest
+import torch
+from conftest import run_cli
+
+from pirl_cli.critic import Critic
+from pirl_cli.trainer import METRIC_COLUMNS
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    run = tmp_path_factory.mktemp("run") / "r"
+    p = run_cli("train", "episodes=30", "tau_D=1.0", "seed=0", f"hydra.run.dir={run}",
+                "--json")
+    assert p.returncode == 0, p.stderr
+    return run, json.loads(p.stdout)
+
+
+def test_train_writes_documented_files(trained):
+    run, doc = trained
+    for key in ("run_dir", "checkpoint", "episodes", "updates", "wall_s", "final"):
+        assert key in doc
+    assert doc["episodes"] == 30 and doc["updates"] > 0
+    assert (run / ".hydra" / "config.yaml").exists()
+    with h5py.File(run / "checkpoint.h5", "r") as f:
+        assert f.attrs["format"] == "pirl-checkpoint"
+        assert int(f.attrs["format_version"]) == 1
+        assert "tau_D: 1.0" in f.attrs["config"]
+        assert "lam: 0.003" in f.attrs["config"]  # the paper's lambda for tau_D = 1.0
+        assert f["weights/layer0/W"].shape == (1, 3, 32)
+        assert f["weights/layer3/W"].shape == (1, 32, 5)
+        for grp in ("target", "optim", "replay", "rng", "env", "counters"):
+            assert grp in f
+        assert int(f["episodes"][0]) == 30
+    with h5py.File(run / "metrics.h5", "r") as f:
+        assert f.attrs["format"] == "pirl-metrics"
+        for col in METRIC_COLUMNS:
+            assert f[f"episodes/{col}"].shape == (1, 30)
+        safe = f["episodes/safe"][()]
+        ret = f["episodes/return"][()]
+        assert np.array_equal(safe, ret)  # sparse reward: return 1 iff safe
+        assert f["episodes/length"][()].max() <= 11
+
+
+def test_evaluate_json_grid_convention(trained):
+    run, _ = trained
+    p = run_cli("evaluate", str(run / "checkpoint.h5"), "--json")
+    assert p.returncode == 0, p.stderr
+    doc = json.loads(p.stdout)
+    assert doc["tau"] == 2.0
+    assert len(doc["x1"]) == 10 and len(doc["x2"]) == 10
+    grid = np.asarray(doc["critic_grid"])
+    assert grid.shape == (10, 10)
+    critic = Critic.load(run / "checkpoint.h5")
+    i, j = 2, 7
+    x = torch.tensor([[doc["x1"][j], doc["x2"][i]]])
+    assert abs(float(critic.value(2.0, x)[0, 0]) - grid[i][j]) < 1e-6
+    assert (run / "evaluation.h5").exists()
+
+
+def test_evaluate_prints_table(trained):
+    run, _ = trained
+    p = run_cli("evaluate", str(run / "checkpoint.h5"))
+    assert p.returncode == 0, p.stderr
+    assert "critic mean" in p.stdout
+
+
+def test_multirun_gives_two_run_dirs(tmp_path):
+    sweep = tmp_path / "sweep"
+    p = run_cli("train", "-m", "seed=0,1", "episodes=3", "tau_D=0.5",
+                f"hydra.sweep.dir={sweep}", "--json")
+    assert p.returncode == 0, p.stderr
+    doc = json.loads(p.stdout)
+    assert len(doc["runs"]) == 2
+    for n in ("0", "1"):
+        assert (sweep / n / "checkpoint.h5").exists()
+        assert (sweep / n / ".hydra" / "overrides.yaml").exists()
+
+
+def test_cfg_job_prints_config():
+    p = run_cli("train", "--cfg", "job", "tau_D=1.5")
+    assert p.returncode == 0, p.stderr
+    assert "tau_D: 1.5" in p.stdout
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["system=nope"], "unknown system 'nope'"),
+    (["tau=-1"], "tau=-1.0 is invalid"),
+    (["tau_D=3.0"], "tau_D=3.0 is invalid"),
+    (["episodes=0"], "episodes=0 is invalid"),
+    (["episodes=abc"], "episodes=abc"),
+    (["lam=-1"], "lam=-1.0 is invalid"),
+    (["tau=2.05"], "not a whole number of steps"),
+    (["tau_D=1.05"], "not a whole number of steps"),
+    (["-m", "seed=0,1", "algorithm=dqn,bogus"], "unknown algorithm 'bogus'"),
+])
+def test_bad_input_is_one_line_exit_2(tmp_path, args, needle):
+    p = run_cli("train", *args, f"hydra.run.dir={tmp_path / 'r'}",
+                f"hydra.sweep.dir={tmp_path / 's'}")
+    assert p.returncode == 2
+    err = p.stderr.strip()
+    assert needle in err
+    assert len(err.splitlines()) == 1 and "Traceback" not in err
+    assert not (tmp_path / "r").exists() and not (tmp_path / "s").exists()
+
+
+def test_evaluate_bad_files(tmp_path):
+    junk = tmp_path / "junk.h5"
+    junk.write_bytes(b"not hdf5 at all")
+    other = tmp_path / "other.h5"
+    with h5py.File(other, "w") as f:
+        f["x"] = 1
+    for path, needle in [(tmp_path / "missing.h5", "no such file"),
+                         (junk, "not an HDF5 file"), (other, "not a pirl-checkpoint")]:
+        p = run_cli("evaluate", str(path))
+        assert p.returncode == 2
+        assert needle in p.stderr and len(p.stderr.strip().splitlines()) == 1
+
+
+def test_help_describes_every_command():
+    p = run_cli("--help")
+    assert p.returncode == 0
+    for cmd in ("train", "evaluate", "montecarlo", "solve", "compare"):
+        assert cmd in p.stdout
+    p = run_cli("train", "--help")
+    assert p.returncode == 0 and "OVERRIDES" in p.stdout

@@ -1,0 +1,57 @@
+"""Config composition (Hydra compose API) and validation."""
+
+from __future__ import annotations
+
+import pytest
+from conftest import make_cfg
+
+from pirl_cli.config import ConfigError, paper_lambda, validate_train
+
+
+def test_defaults_are_the_papers():
+    cfg = make_cfg()
+    assert cfg.system.name == "beard" and cfg.system.dt == 0.1 and cfg.system.sigma == 0.2
+    assert list(cfg.network.hidden) == [32, 32, 32] and cfg.network.activation == "tanh"
+    assert cfg.tau == 2.0 and cfg.tau_D == 2.0 and cfg.mu == 1.0
+    assert cfg.episodes == 5000
+    a = cfg.algorithm
+    assert (a.batch_data, a.batch_pde, a.batch_boundary) == (64, 64, 64)
+    assert a.replay_capacity == 10000 and a.eta == 1e-3
+    assert validate_train(cfg)["lam"] == 1e-2
+
+
+@pytest.mark.parametrize("tau_D, lam", [(2.0, 1e-2), (1.5, 5e-3), (1.0, 3e-3)])
+def test_paper_lambda_per_data_horizon(tau_D, lam):
+    assert validate_train(make_cfg(f"tau_D={tau_D}"))["lam"] == pytest.approx(lam)
+    assert paper_lambda(tau_D) == pytest.approx(lam)
+
+
+def test_explicit_lam_wins():
+    assert validate_train(make_cfg("tau_D=1.0", "lam=0.02"))["lam"] == 0.02
+
+
+@pytest.mark.parametrize("algo, lam, mu, reward", [
+    ("dqn", 0.0, 0.0, "sparse"), ("reward_shaping", 0.0, 0.0, "shaped"),
+    ("pirl", 1e-2, 1.0, "sparse"),
+])
+def test_algorithm_variants(algo, lam, mu, reward):
+    cfg = make_cfg(f"algorithm={algo}")
+    d = validate_train(cfg)
+    assert d["lam"] == lam and cfg.mu == mu and cfg.algorithm.reward == reward
+
+
+def test_boundary_only_variant():
+    cfg = make_cfg("lam=0")
+    assert validate_train(cfg)["lam"] == 0.0 and cfg.mu == 1.0
+
+
+@pytest.mark.parametrize("override, key", [
+    ("tau=0", "tau"), ("tau_D=-1", "tau_D"), ("mu=-0.5", "mu"), ("num_seeds=0", "num_seeds"),
+    ("algorithm.lr=0", "algorithm.lr"), ("network.activation=relu", "network.activation"),
+    ("algorithm.batch_boundary=1", "algorithm.batch_boundary"), ("dtype=float16", "dtype"),
+    ("system.dt=-0.1", "system"),
+])
+def test_invalid_values_name_their_key(override, key):
+    with pytest.raises(ConfigError) as err:
+        validate_train(make_cfg(override))
+    assert str(err.value).startswith(key)
