@@ -149,10 +149,41 @@ def solve(ctx: typer.Context) -> None:
     _not_yet("solve", "the ground-truth issue")
 
 
-@app.command(context_settings=FORWARD)
-def compare(ctx: typer.Context) -> None:
-    """Compare runs and sweeps: mean +- std over seeds (not available yet)."""
-    _not_yet("compare", "the ground-truth issue")
+@app.command(context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
+def compare(
+    ctx: typer.Context,
+    as_json: bool = typer.Option(False, "--json", help="print one JSON document on stdout"),
+) -> None:
+    """Compare runs: `pirl compare RUN_OR_SWEEP_DIR... [out=DIR] [window=500] [--json]`.
+
+    Groups the runs by the config keys that differ between them and reports mean +- std over
+    seeds (ensemble members count as seeds) of every metric: unsafe training episodes, final
+    return, and the evaluation metrics of `pirl evaluate`. Writes comparison.h5,
+    comparison.md and learning_curves.png into out (default outputs/compare/DATE/TIME).
+    """
+    from .compare import compare as run_compare
+    from .compare import print_comparison
+
+    paths = [a for a in ctx.args if "=" not in a]
+    settings = dict(a.split("=", 1) for a in ctx.args if "=" in a)
+    try:
+        unknown = set(settings) - {"out", "window"}
+        if unknown:
+            raise ValueError(f"unknown setting {sorted(unknown)[0]!r}; allowed: out, window")
+        if not paths:
+            raise ValueError("give at least one run or sweep directory")
+        try:
+            window = int(settings.get("window", 500))
+        except ValueError:
+            raise ValueError(f"window={settings['window']!r} is invalid: need an integer")\
+                from None
+        result = run_compare(paths, out=settings.get("out"), window=window)
+    except UserError as exc:
+        fail(f"pirl compare: {exc}")
+    if as_json:
+        _emit_json(result)
+    else:
+        print_comparison(result)
 
 
 def main() -> None:  # pragma: no cover

@@ -1,0 +1,20 @@
+# `pirl montecarlo`: Monte Carlo safety probability Psi^u(tau, x) of a policy on a grid.
+defaults:
+  - system: beard
+  - hydra: default
+  - _self_
+
+policy: nominal     # nominal | checkpoint | optimal | constant | random
+checkpoint: null    # policy=checkpoint: path of a checkpoint.h5 (every member is simulated)
+u: 0.0              # policy=constant: the control value
+grid: paper100      # paper100 (100x100) | eval10 (10x10) | custom (box + resolution)
+box: null           # grid=custom: [[x1_lo, x1_hi], [x2_lo, x2_hi]]
+resolution: null    # grid=custom: points per axis, an int or [n1, n2]
+paths: 100          # Monte Carlo paths per start state
+tau: 2.0            # outlook horizon (a whole number of dt steps)
+seed: 0
+integrator: euler   # euler (one Euler-Maruyama step per dt) | rk4 (RK4 flow + noise)
+substeps: 10        # rk4 substeps per dt
+threads: null       # torch threads; null = torch's default (all cores)
+plot: true          # heatmap PNG with the drift's vector field
+progress: true
