@@ -32,7 +32,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from . import problem
 from .config import ConfigError, resolved_yaml, validate_train
-from .losses import loss_terms, td_target
+from .losses import fused_terms_and_grad, td_target
 from .model import EnsembleMLP
 from .optim import MaskedAdam
 from .replay import EnsembleReplay
@@ -116,33 +116,42 @@ class Trainer:
         self._rows = torch.arange(K)
 
     # ------------------------------------------------------------------------------------
+    def _hot(self) -> _HotState:
+        """Buffers of the hot path, built on first use (and rebuilt if replaced)."""
+        hs = getattr(self, "_hot_state", None)
+        if hs is None or hs.theta_src is not self.theta:
+            hs = _HotState(self)
+            self._hot_state = hs
+        if hs.chunk_src is not self.streams.buf:  # a new chunk of uniforms (or a resume)
+            hs.prepare_chunk(self)
+        return hs
+
     def step(self, episodes: int) -> None:
         """One global step of every member (the numbered steps of the module docstring)."""
-        sys_, K, sl = self.system, self.K, self.slices
+        sys_ = self.system
         active = self.episodes_done < episodes
-        row = self.streams.next()  # 1.
+        self.streams.next()  # 1. (this step's row: column j of the chunk prepared by _hot)
+        hs = self._hot()
+        j = self.streams.pos - 1
+        ws = hs.ws
         # 2. reset
         if bool(self.need_reset.any()):
-            x0 = sys_.omega_D.from_unit(row[:, sl["reset"]])
-            self.x = torch.where(self.need_reset.unsqueeze(-1), x0, self.x)
+            self.x = torch.where(self.need_reset.unsqueeze(-1), hs.x0[:, j], self.x)
             self.n = torch.where(self.need_reset, self.N_D, self.n)
             self.need_reset = torch.zeros_like(self.need_reset)
-        s_cur = problem.to_input(self.n, self.x, sys_.dt)
-        s_P = problem.pde_points(sys_, self.tau, row[:, sl["pde"]].view(K, self.nP, -1))
-        s_B, target_B = problem.boundary_points(
-            sys_, self.tau, row[:, sl["boundary"]].view(K, self.nB, -1), self.boundary_eps)
-        # 3. greedy actions (no gradient through the argmax)
-        with torch.no_grad():
-            greedy = self.model(torch.cat((s_cur.unsqueeze(1), s_B, s_P), dim=1)).argmax(-1)
-        a_env_greedy, a_B, a_P = greedy[:, 0], greedy[:, 1:1 + self.nB], greedy[:, 1 + self.nB:]
+        s_cur = ws.s_env  # problem.to_input(n, x, dt), written into the network's input rows
+        s_cur[:, 0] = self.n.to(self.dtype) * sys_.dt
+        s_cur[:, 1:] = self.x
+        ws.s_BP.copy_(hs.s_BP[:, j])
+        # 3. greedy actions at [S_B; S_P; s] (no gradient through the argmax)
+        q_greedy = ws.greedy(hs.theta)
+        greedy = q_greedy.argmax(-1)
+        a_env_greedy = greedy[:, -1]
         # 4. epsilon-greedy, environment step
-        explore = row[:, sl["explore"]].squeeze(-1).double() < self.epsilon
-        a_rand = torch.clamp((row[:, sl["action"]].squeeze(-1) * self.A).long(), max=self.A - 1)
-        a = torch.where(explore, a_rand, a_env_greedy)
-        nz = row[:, sl["noise"]].view(K, 2, -1)
-        xi = normals(nz[:, 0], nz[:, 1])
+        explore = hs.explore_u[:, j] < self.epsilon
+        a = torch.where(explore, hs.a_rand[:, j], a_env_greedy)
         reward, n_next, x_next, done = problem.transition(sys_, self.n, self.x,
-                                                          self.actions[a], xi)
+                                                          self.actions[a], hs.xi[:, j])
         if self.shaped:
             reward = problem.shaped_reward(reward, self.x, done, self.shaping_c)
         s_next = problem.to_input(n_next, x_next, sys_.dt)
@@ -150,7 +159,7 @@ class Trainer:
         self.replay.add(s_cur, a, reward, s_next, done)
         upd = active & (self.replay.size >= self.learning_starts)
         if bool(upd.any()):
-            self._update(row, upd, s_P, a_P, s_B, a_B, target_B)
+            self._update(hs, j, upd, greedy, q_greedy)
         # bookkeeping
         self.epsilon = torch.where(
             active, torch.clamp(self.epsilon * (1.0 - self.eps_decay), min=self.eps_min),
@@ -164,26 +173,29 @@ class Trainer:
             self.need_reset = done
         self.n, self.x = n_next, x_next
 
-    def _update(self, row, upd, s_P, a_P, s_B, a_B, target_B) -> None:
-        s_D, a_D, r_D, s2_D, done_D = self.replay.sample(row[:, self.slices["replay"]])
-        with torch.no_grad():  # 6. TD target from the target network
-            y_D = td_target(self.model(s2_D, self.theta_hat), r_D, done_D)
-        terms = loss_terms(self.model, self.system, s_D=s_D, a_D=a_D, y_D=y_D, s_P=s_P,
-                           a_P=a_P, s_B=s_B, a_B=a_B, target_B=target_B,
-                           with_pde=self.with_pde)
-        total = terms["data"] + self.lam * terms["pde"] + self.mu * terms["boundary"]
-        # 7. members are independent, so the gradient of the sum is each member's own gradient
-        (grad,) = torch.autograd.grad(total.sum(), self.theta)
+    def _update(self, hs: _HotState, j: int, upd: torch.Tensor, greedy: torch.Tensor,
+                q_greedy: torch.Tensor) -> None:
+        ws, nB = hs.ws, self.nB
+        s_D, a_D, r_D, s2_D, done_D = self.replay.sample(hs.replay_u[:, j])
+        # 6. TD target from the target network
+        y_D = td_target(_forward(self.model, hs.target_layers(self), s2_D), r_D, done_D)
+        a_B = greedy[:, :nB]
+        a_P = greedy[:, nB:nB + ws.nc] if ws.nc else None
+        s_P = ws.acts[0][:, ws.p0:ws.p1] if ws.nc else None
+        terms, grad = fused_terms_and_grad(
+            ws, self.system, hs.theta, q_greedy[:, :nB], s_D=s_D, a_D=a_D, y_D=y_D, s_P=s_P,
+            a_P=a_P, a_B=a_B, target_B=hs.target_B[:, j], lam=self.lam, mu=self.mu)
+        # 7. members are independent: the gradient of the sum is each member's own gradient
         self.opt.step(grad, upd)
-        with torch.no_grad():
+        if hs.all_true(upd):
+            self.theta_hat.lerp_(hs.theta, self.eta)
+            self.ep_loss += terms.double()
+        else:
             w = (self.eta * upd.to(self.theta.dtype)).unsqueeze(-1)
-            self.theta_hat.lerp_(self.theta.detach(), w)
-            m = upd.to(torch.float64)
-            self.ep_loss += torch.stack(
-                [terms[t].detach().double() for t in LOSS_TERMS] + [total.detach().double()],
-                dim=-1) * m.unsqueeze(-1)
-        self.ep_updates += upd.long()
-        self.updates += upd.long()
+            self.theta_hat.lerp_(hs.theta, w)
+            self.ep_loss += terms.double() * upd.to(torch.float64).unsqueeze(-1)
+        self.ep_updates += upd
+        self.updates += upd
 
     def _end_episodes(self, ended: torch.Tensor, safe_end: torch.Tensor) -> None:
         for k in torch.nonzero(ended).flatten().tolist():
@@ -261,6 +273,72 @@ class Trainer:
                          for e in range(E)] for k in range(K)]
 
 
+# --- hot-path helpers (Trainer.step / Trainer._update) ---------------------------------------
+def _forward(model: EnsembleMLP, layers: list, s: torch.Tensor) -> torch.Tensor:
+    """``model(s, theta)`` without grad, from precomputed layer views of ``theta``."""
+    a = s
+    last = len(layers) - 1
+    with torch.no_grad():
+        for i, (w, b) in enumerate(layers):
+            a = torch.baddbmm(b, a, w)
+            if i < last:
+                a = model.act.phi(a)
+    return a
+
+
+class _HotState:
+    """What the hot path keeps between steps: the network workspace, layer views of the
+    (in-place updated) parameters, and this chunk of uniforms turned into per-step inputs.
+
+    The stream rows come in chunks (:class:`pirl_cli.rng.MemberStreams`); everything in a row that
+    does not depend on the state (reset states, exploration uniforms, random actions, the noise
+    increment, the collocation and boundary points) is computed once per chunk, per member
+    (so a member's numbers do not depend on K), with exactly the per-row formulas.
+    """
+
+    def __init__(self, tr: Trainer):
+        self.theta_src = tr.theta
+        self.theta = tr.theta.detach()  # shares storage: sees the optimiser's in-place steps
+        self.ws = tr.model.workspace(tr.nB, tr.nP, tr.nD, tr.system.noise_dim, tr.with_pde)
+        self.chunk_src = None
+        self._hat_src, self._hat_layers = None, None
+        self._ones = torch.ones(tr.K, dtype=torch.bool)
+
+    def all_true(self, mask: torch.Tensor) -> bool:
+        return bool(torch.equal(mask, self._ones))
+
+    def target_layers(self, tr: Trainer) -> list:
+        if self._hat_src is not tr.theta_hat:  # load() replaces theta_hat
+            self._hat_src = tr.theta_hat
+            self._hat_layers = tr.model.layers(tr.theta_hat)
+        return self._hat_layers
+
+    def prepare_chunk(self, tr: Trainer) -> None:
+        buf = tr.streams.buf  # [K, C, row]
+        sys_, sl, K, C = tr.system, tr.slices, buf.shape[0], buf.shape[1]
+        x0, exp_u, a_rand, xi, s_BP, t_B = [], [], [], [], [], []
+        for k in range(K):
+            b = buf[k]
+            x0.append(sys_.omega_D.from_unit(b[:, sl["reset"]]))
+            exp_u.append(b[:, sl["explore"]].squeeze(-1).double())
+            a_rand.append(torch.clamp((b[:, sl["action"]].squeeze(-1) * tr.A).long(),
+                                      max=tr.A - 1))
+            nz = b[:, sl["noise"]].reshape(C, 2, -1)
+            xi.append(normals(nz[:, 0], nz[:, 1]))
+            s_B, target_B = problem.boundary_points(
+                sys_, tr.tau, b[:, sl["boundary"]].reshape(C, tr.nB, -1), tr.boundary_eps)
+            if tr.with_pde:
+                s_P = problem.pde_points(sys_, tr.tau, b[:, sl["pde"]].reshape(C, tr.nP, -1))
+                s_B = torch.cat((s_B, s_P), dim=1)
+            s_BP.append(s_B)
+            t_B.append(target_B)
+        self.x0, self.explore_u, self.a_rand = torch.stack(x0), torch.stack(exp_u), \
+            torch.stack(a_rand)
+        self.xi, self.s_BP, self.target_B = torch.stack(xi), torch.stack(s_BP), torch.stack(t_B)
+        self.replay_u = buf[:, :, sl["replay"]]
+        self.chunk_src = buf
+
+
 def theta_from_weights(tree: dict, model: EnsembleMLP) -> torch.Tensor:
     """Flatten ``weights/layer{i}/{W,b}`` back into ``theta [K, P]`` (checking shapes)."""
     parts = []
@@ -329,6 +407,12 @@ def _merge_resume(cfg: DictConfig, ckpt_cfg: DictConfig, overrides: list[str]) -
                 f"run keeps its config (only {sorted(RESUMABLE_KEYS - {'resume'})} may change)")
     merged["resume"] = cur["resume"]
     return OmegaConf.create(merged)
+
+
+def _mean(a: np.ndarray) -> float:
+    """Mean of the finite entries (NaN marks episodes without updates); NaN if none."""
+    a = a[np.isfinite(a)]
+    return float(a.mean()) if a.size else math.nan
 
 
 def train(cfg: DictConfig, run_dir: str | Path, overrides: list[str] | None = None,
@@ -409,13 +493,10 @@ def train(cfg: DictConfig, run_dir: str | Path, overrides: list[str] | None = No
         "lam": trainer.lam,
         "mu": trainer.mu,
         "final": {
-            "mean_return_last100": float(np.mean(m["return"][:, last])) if m["return"].size
-            else math.nan,
-            "safe_rate_last100": float(np.mean(m["safe"][:, last])) if m["safe"].size
-            else math.nan,
+            "mean_return_last100": _mean(m["return"][:, last]),
+            "safe_rate_last100": _mean(m["safe"][:, last]),
             "unsafe_episodes": int(np.sum(1 - m["safe"])),
-            **{f"loss_{t}": float(np.nanmean(m[f"loss_{t}"][:, last])) if m["return"].size
-               else math.nan for t in (*LOSS_TERMS, "total")},
+            **{f"loss_{t}": _mean(m[f"loss_{t}"][:, last]) for t in (*LOSS_TERMS, "total")},
         },
         "interrupted": stop["signal"] is not None,
     }

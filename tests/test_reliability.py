@@ -1,0 +1,152 @@
+"""Crash safety, exact resume, non-finite losses, signals and fuzzed input (issue: reliability)."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import h5py
+import numpy as np
+import pytest
+from conftest import REPO, make_cfg
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from typer.testing import CliRunner
+
+from pirl_cli.cli import app
+from pirl_cli.critic import Critic
+from pirl_cli.trainer import NonFiniteLoss, train
+
+
+def _table(path):
+    with h5py.File(path, "r") as f:
+        return {k: f["episodes"][k][()] for k in f["episodes"]}
+
+
+def test_resume_gives_the_same_numbers(tmp_path):
+    base = ("progress=false", "tau_D=0.5", "seed=7", "checkpoint_every=1000")
+    train(make_cfg(*base, "episodes=40"), tmp_path / "straight")
+    train(make_cfg(*base, "episodes=20"), tmp_path / "first")
+    ckpt = tmp_path / "first" / "checkpoint.h5"
+    overrides = [f"resume={ckpt}", "episodes=40"]
+    train(make_cfg(*overrides), tmp_path / "resumed", overrides=overrides)
+    a, b = _table(tmp_path / "straight" / "metrics.h5"), _table(tmp_path / "resumed" / "metrics.h5")
+    assert a["return"].shape == (1, 40)
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    with h5py.File(tmp_path / "straight" / "checkpoint.h5") as f1, \
+            h5py.File(tmp_path / "resumed" / "checkpoint.h5") as f2:
+        np.testing.assert_array_equal(f1["weights/layer1/W"][()], f2["weights/layer1/W"][()])
+        np.testing.assert_array_equal(f1["target/theta"][()], f2["target/theta"][()])
+
+
+def test_resume_rejects_a_changed_setting(tmp_path):
+    from pirl_cli.config import ConfigError
+
+    train(make_cfg("progress=false", "tau_D=0.5", "episodes=3"), tmp_path / "a")
+    ov = [f"resume={tmp_path / 'a' / 'checkpoint.h5'}", "tau_D=1.0", "episodes=6"]
+    with pytest.raises(ConfigError, match="tau_D"):
+        train(make_cfg(*ov), tmp_path / "b", overrides=ov)
+
+
+def test_non_finite_loss_stops_with_a_message(tmp_path):
+    # mu = 1e39 overflows float32: the weighted loss becomes inf, then the weights NaN
+    cfg = make_cfg("progress=false", "episodes=200", "mu=1e39", "tau_D=0.5")
+    with pytest.raises(NonFiniteLoss, match=r"loss term '\w+' became non-finite in episode \d+"):
+        train(cfg, tmp_path / "nan")
+    Critic.load(tmp_path / "nan" / "checkpoint.h5")  # a readable checkpoint is left
+
+
+def _start(tmp_path, *extra):
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    return subprocess.Popen(
+        [sys.executable, "-m", "pirl_cli", "train", "episodes=100000", "tau_D=0.5",
+         "checkpoint_every=5", f"hydra.run.dir={tmp_path / 'run'}", *extra],
+        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+
+
+def _wait_for(path, proc, timeout=120):
+    t0 = time.monotonic()
+    while not path.exists():
+        assert proc.poll() is None, proc.communicate()
+        assert time.monotonic() - t0 < timeout
+        time.sleep(0.2)
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_signal_saves_a_final_checkpoint(tmp_path, sig):
+    proc = _start(tmp_path)
+    ckpt = tmp_path / "run" / "checkpoint.h5"
+    _wait_for(ckpt, proc)
+    proc.send_signal(sig)
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 0, err
+    assert "checkpoint saved to" in err and str(ckpt) in err
+    c = Critic.load(ckpt)
+    assert 5 <= int(c.episodes[0]) < 100000
+
+
+@pytest.mark.slow
+def test_kill_9_leaves_the_previous_checkpoint_readable(tmp_path):
+    ckpt = tmp_path / "run" / "checkpoint.h5"
+    for delay in (0.3, 0.9, 1.7, 2.6):
+        proc = _start(tmp_path, "checkpoint_every=1")
+        _wait_for(ckpt, proc)
+        time.sleep(delay)
+        proc.kill()
+        proc.wait()
+        Critic.load(ckpt)
+        leftovers = [p.name for p in (tmp_path / "run").iterdir() if p.name.endswith(".tmp")]
+        # a temporary file may be left by the kill, never a half-written checkpoint.h5
+        assert all(n.startswith(".checkpoint.h5.") or n.startswith(".metrics.h5.")
+                   for n in leftovers)
+        ckpt.unlink()
+
+
+# --- fuzzing -------------------------------------------------------------------------------
+runner = CliRunner()
+KEYS = ["system", "network", "algorithm", "lam", "mu", "seed", "device", "dtype", "threads",
+        "progress", "algorithm.lr", "algorithm.eta", "network.hidden", "algorithm.reward",
+        "system.dt", "system.sigma", "checkpoint_every", "resume", "nonsense", "+extra"]
+value = st.one_of(st.text(alphabet=st.characters(codec="ascii", exclude_characters="\x00"),
+                          max_size=8),
+                  st.integers(-5, 5).map(str), st.floats(-1e3, 1e3).map(repr),
+                  st.sampled_from(["null", "[1,2]", "beard", "dqn", "-1", "1e400", "nan"]))
+override = st.one_of(st.builds(lambda k, v: f"{k}={v}", st.sampled_from(KEYS), value),
+                     st.text(max_size=10))
+
+
+def _check(result, tmp_path, hydra_dirs):
+    assert result.exit_code in (0, 2), (result.output, result.exception)
+    assert result.exception is None or isinstance(result.exception, SystemExit)
+    assert "Traceback" not in result.output
+    if result.exit_code == 2:
+        assert len(result.stderr.strip().splitlines()) == 1
+    stray = [p for p in tmp_path.rglob("*") if p.is_file()
+             and not any(str(p).startswith(str(d)) for d in hydra_dirs)]
+    assert not stray, stray
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(ovs=st.lists(override, max_size=3))
+def test_fuzz_train_overrides(tmp_path, ovs):
+    run = tmp_path / "run"
+    result = runner.invoke(app, ["train", "episodes=1", "tau=0.2", "tau_D=0.1",
+                                 f"hydra.run.dir={run}", *ovs])
+    _check(result, tmp_path, [run])
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(blob=st.binary(max_size=2048), hdf5_magic=st.booleans())
+def test_fuzz_checkpoint_bytes(tmp_path, blob, hdf5_magic):
+    path = tmp_path / "fake.h5"
+    path.write_bytes((b"\x89HDF\r\n\x1a\n" if hdf5_magic else b"") + blob)
+    result = runner.invoke(app, ["evaluate", str(path)])
+    assert result.exit_code == 2
+    _check(result, tmp_path, [path])
+    result = runner.invoke(app, ["train", f"resume={path}", f"hydra.run.dir={tmp_path / 'r'}"])
+    assert result.exit_code == 2
+    _check(result, tmp_path, [path])
