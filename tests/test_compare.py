@@ -5,8 +5,8 @@ from __future__ import annotations
 import json
 
 import numpy as np
-
 from conftest import make_cfg, run_cli
+
 from pirl_cli.compare import moving_mean
 from pirl_cli.trainer import train
 

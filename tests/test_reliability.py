@@ -108,6 +108,7 @@ def test_kill_9_leaves_the_previous_checkpoint_readable(tmp_path):
 
 # --- fuzzing -------------------------------------------------------------------------------
 runner = CliRunner()
+FIXTURE_OK = [HealthCheck.function_scoped_fixture]  # tmp_path is reused across examples
 KEYS = ["system", "network", "algorithm", "lam", "mu", "seed", "device", "dtype", "threads",
         "progress", "algorithm.lr", "algorithm.eta", "network.hidden", "algorithm.reward",
         "system.dt", "system.sigma", "checkpoint_every", "resume", "nonsense", "+extra"]
@@ -130,7 +131,7 @@ def _check(result, tmp_path, hydra_dirs):
     assert not stray, stray
 
 
-@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=40, deadline=None, suppress_health_check=FIXTURE_OK)
 @given(ovs=st.lists(override, max_size=3))
 def test_fuzz_train_overrides(tmp_path, ovs):
     run = tmp_path / "run"
@@ -139,7 +140,7 @@ def test_fuzz_train_overrides(tmp_path, ovs):
     _check(result, tmp_path, [run])
 
 
-@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=25, deadline=None, suppress_health_check=FIXTURE_OK)
 @given(blob=st.binary(max_size=2048), hdf5_magic=st.booleans())
 def test_fuzz_checkpoint_bytes(tmp_path, blob, hdf5_magic):
     path = tmp_path / "fake.h5"
