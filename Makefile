@@ -17,7 +17,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 run: install
-	$(BIN)/pirl train episodes=300 hydra.run.dir=outputs/make-run
+	$(BIN)/pirl train episodes=1000 hydra.run.dir=outputs/make-run
 	$(BIN)/pirl evaluate outputs/make-run/checkpoint.h5
 
 test: install

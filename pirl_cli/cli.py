@@ -133,20 +133,34 @@ def evaluate(
         print_evaluation(result)
 
 
-def _not_yet(name: str, issue: str) -> None:
-    fail(f"pirl {name}: not available yet ({issue} has not landed)")
+@app.command(context_settings=FORWARD)
+def montecarlo(
+    ctx: typer.Context,
+    as_json: bool = typer.Option(False, "--json", help="print one JSON document on stdout"),
+) -> None:
+    """Monte Carlo safety probability of a policy: `pirl montecarlo [OVERRIDES] [--json]`.
+
+    Overrides of conf/montecarlo.yaml: policy=nominal|checkpoint|optimal|constant|random,
+    checkpoint=PATH, u=VALUE, grid=paper100|eval10|custom (box=[[..],[..]] resolution=N),
+    paths=100, tau=2.0, seed=0, integrator=euler|rk4, substeps=10. Writes montecarlo.h5 and a
+    heatmap PNG in the run directory; --json gives mean, se_mean, x1, x2 and grid.
+    """
+    _forward("montecarlo", list(ctx.args), as_json)
 
 
 @app.command(context_settings=FORWARD)
-def montecarlo(ctx: typer.Context) -> None:
-    """Monte Carlo safety probability of a policy on a grid (not available yet)."""
-    _not_yet("montecarlo", "the ground-truth issue")
+def solve(
+    ctx: typer.Context,
+    as_json: bool = typer.Option(False, "--json", help="print one JSON document on stdout"),
+) -> None:
+    """Exact maximal safety probability by dynamic programming: `pirl solve [OVERRIDES]`.
 
-
-@app.command(context_settings=FORWARD)
-def solve(ctx: typer.Context) -> None:
-    """Exact maximal safety probability by dynamic programming (not available yet)."""
-    _not_yet("solve", "the ground-truth issue")
+    Overrides of conf/solve.yaml: system=beard tau=2.0 integrator=euler|rk4 resolution=N
+    convergence=true (grid refinement + Monte Carlo cross-check) cache=true. Writes
+    solution.h5 (V_n for n = 0..N, greedy tables) and a heatmap; --json gives the grid means
+    mean_paper100 and mean_eval10.
+    """
+    _forward("solve", list(ctx.args), as_json)
 
 
 @app.command(context_settings={"allow_extra_args": True, "ignore_unknown_options": True})

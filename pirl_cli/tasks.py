@@ -99,8 +99,35 @@ def train_task(cfg: DictConfig) -> None:
     _record(result, run_dir)
 
 
-TASKS: dict[str, Callable[[], None]] = {"train": train_task}
-CONFIG_NAMES = {"train": "config"}
+def _run_job(job: Callable[[str, list[str]], dict]) -> None:
+    """Run a ground-truth job in the Hydra run dir, recording its result or its error."""
+    hc = HydraConfig.get()
+    run_dir = hc.runtime.output_dir
+    try:
+        result = job(run_dir, list(hc.overrides.task))
+    except UserError as exc:
+        _record({"error": one_line(exc), "run_dir": run_dir}, None)
+        return
+    _record(result, run_dir)
+
+
+@hydra.main(config_path=CONFIG_PATH, config_name="montecarlo", version_base="1.3")
+def montecarlo_task(cfg: DictConfig) -> None:
+    from .reference import run_montecarlo
+
+    _run_job(lambda run_dir, ov: run_montecarlo(cfg, run_dir, ov))
+
+
+@hydra.main(config_path=CONFIG_PATH, config_name="solve", version_base="1.3")
+def solve_task(cfg: DictConfig) -> None:
+    from .reference import run_solve
+
+    _run_job(lambda run_dir, ov: run_solve(cfg, run_dir))
+
+
+TASKS: dict[str, Callable[[], None]] = {"train": train_task, "montecarlo": montecarlo_task,
+                                        "solve": solve_task}
+CONFIG_NAMES = {"train": "config", "montecarlo": "montecarlo", "solve": "solve"}
 
 
 # --- validation before launch -------------------------------------------------------------
@@ -213,4 +240,46 @@ def _validate_train(cfg: DictConfig) -> None:
     validate_train(cfg)
 
 
-VALIDATORS: dict[str, Callable[[DictConfig], None]] = {"train": _validate_train}
+def _validate_horizon(cfg: DictConfig, system) -> None:
+    from .config import ConfigError, whole_steps
+
+    if not float(cfg.tau) > 0:
+        raise ConfigError(f"tau={cfg.tau!r} is invalid: the outlook horizon must be > 0")
+    whole_steps(float(cfg.tau), system.dt, "tau")
+
+
+def _validate_montecarlo(cfg: DictConfig) -> None:
+    from .config import ConfigError, build_system
+    from .montecarlo import INTEGRATORS
+    from .reference import POLICIES, grid_from_cfg
+
+    if cfg.policy not in POLICIES:
+        raise ConfigError(f"policy={cfg.policy!r} is invalid: use one of {', '.join(POLICIES)}")
+    if int(cfg.paths) < 1:
+        raise ConfigError(f"paths={cfg.paths!r} is invalid: need at least 1 path per start")
+    if cfg.integrator not in INTEGRATORS:
+        raise ConfigError(f"integrator={cfg.integrator!r} is invalid: use one of "
+                          f"{', '.join(INTEGRATORS)}")
+    grid_from_cfg(cfg)
+    system = build_system(cfg.system)
+    if cfg.policy == "checkpoint":
+        from .critic import Critic
+
+        if not cfg.checkpoint:
+            raise ConfigError("policy=checkpoint needs checkpoint=PATH (a checkpoint.h5)")
+        system = Critic.load(cfg.checkpoint).system
+    _validate_horizon(cfg, system)
+
+
+def _validate_solve(cfg: DictConfig) -> None:
+    from .config import ConfigError, build_system
+    from .dp import INTEGRATORS
+
+    if cfg.integrator not in INTEGRATORS:
+        raise ConfigError(f"integrator={cfg.integrator!r} is invalid: use one of "
+                          f"{', '.join(INTEGRATORS)}")
+    _validate_horizon(cfg, build_system(cfg.system))
+
+
+VALIDATORS: dict[str, Callable[[DictConfig], None]] = {
+    "train": _validate_train, "montecarlo": _validate_montecarlo, "solve": _validate_solve}
