@@ -21,4 +21,5 @@ dtype: float32
 threads: 1          # torch intra-op threads (1 is fastest for these tiny networks)
 progress: true      # rich progress bar on stderr (off when stderr is not a terminal)
 checkpoint_every: 500   # episodes between checkpoints (and one at the end)
+snapshots: []       # episode counts at which to keep a copy: checkpoint_ep{E}.h5
 resume: null        # path of a checkpoint.h5 to continue from

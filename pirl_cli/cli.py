@@ -65,7 +65,7 @@ def _forward(task_name: str, args: list[str], as_json: bool) -> None:
     os.close(fd)
     old_argv, old_env = sys.argv, os.environ.get(tasks.RESULTS_ENV)
     os.environ[tasks.RESULTS_ENV] = results_file
-    sys.argv = [f"pirl-{task_name}", *args, f"hydra.job.name={task_name}"]
+    sys.argv = [f"pirl-{task_name}", *tasks.hydra_argv(args, [f"hydra.job.name={task_name}"])]
     try:
         tasks.TASKS[task_name]()
     except SystemExit as exc:

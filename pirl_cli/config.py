@@ -63,6 +63,7 @@ class PirlConfig:
     threads: int = 1
     progress: bool = True
     checkpoint_every: int = 500
+    snapshots: list[int] = field(default_factory=list)
     resume: str | None = None
 
 
@@ -147,6 +148,8 @@ def validate_train(cfg: DictConfig) -> dict:
     _need(cfg.threads >= 1, "threads", cfg.threads, "need a positive integer")
     _need(cfg.checkpoint_every >= 1, "checkpoint_every", cfg.checkpoint_every,
           "need a positive integer")
+    _need(all(e >= 1 for e in cfg.snapshots), "snapshots", list(cfg.snapshots),
+          "need a list of positive episode counts")
     _need(cfg.device == "cpu" or cfg.device.startswith("cuda"), "device", cfg.device,
           "use cpu or cuda[:N]")
     _need(cfg.dtype in ("float32", "float64"), "dtype", cfg.dtype, "use float32 or float64")

@@ -29,6 +29,7 @@ CONFIG_PATH = f"pkg://{CONFIG_MODULE}"
 # Hydra flags that take a value, and flags after which nothing is launched
 _VALUE_FLAGS = {"--cfg", "-c", "--package", "-p", "--info", "-i", "--config-path", "-cp",
                 "--config-name", "-cn", "--config-dir", "-cd", "--experimental-rerun"}
+_INFO_CHOICES = {"all", "config", "defaults", "defaults-tree", "plugins", "searchpath"}
 _NO_RUN_FLAGS = {"--cfg", "-c", "--info", "-i", "--hydra-help", "--help", "-h",
                  "--shell-completion", "-sc", "--config-path", "-cp", "--config-name", "-cn",
                  "--config-dir", "-cd", "--experimental-rerun"}
@@ -131,6 +132,24 @@ CONFIG_NAMES = {"train": "config", "montecarlo": "montecarlo", "solve": "solve"}
 
 
 # --- validation before launch -------------------------------------------------------------
+def hydra_argv(args: list[str], extra: list[str]) -> list[str]:
+    """``args`` + ``extra`` overrides, with Hydra's flags (and their values) first: Hydra's
+    parser rejects a flag after an override (``seed=1 -m x=1,2``); users should not have to
+    know that. A bare ``--info`` (optional value) goes last so it swallows no override."""
+    flags, overrides, trailing = [], [], []
+    for i, a in enumerate(args):
+        prev = args[i - 1] if i else ""
+        if prev in _VALUE_FLAGS and prev not in ("--info", "-i"):
+            flags.append(a)
+        elif prev in ("--info", "-i") and a in _INFO_CHOICES:
+            flags.append(a)
+        elif a in ("--info", "-i") and (i + 1 == len(args) or args[i + 1] not in _INFO_CHOICES):
+            trailing.append(a)
+        else:
+            (flags if a.startswith("-") else overrides).append(a)
+    return flags + overrides + extra + trailing
+
+
 def _split_args(args: list[str]) -> tuple[list[str], bool]:
     """``(overrides, launches)``: the override strings, and whether Hydra will run a job."""
     overrides, launches, skip = [], True, False

@@ -84,10 +84,20 @@ def test_multirun_gives_two_run_dirs(tmp_path):
         assert (sweep / n / ".hydra" / "overrides.yaml").exists()
 
 
-def test_cfg_job_prints_config():
-    p = run_cli("train", "--cfg", "job", "tau_D=1.5")
+@pytest.mark.parametrize("args", [["--cfg", "job", "tau_D=1.5"], ["tau_D=1.5", "--cfg", "job"]])
+def test_cfg_job_prints_config(args):
+    p = run_cli("train", *args)  # flags before or after overrides
     assert p.returncode == 0, p.stderr
     assert "tau_D: 1.5" in p.stdout
+
+
+def test_hydra_argv_puts_flags_first():
+    from pirl_cli.tasks import hydra_argv
+
+    assert hydra_argv(["a=1", "--cfg", "job", "-m", "b=2"], ["x=1"]) == [
+        "--cfg", "job", "-m", "a=1", "b=2", "x=1"]
+    assert hydra_argv(["a=1", "--info", "c=3"], ["x=1"]) == ["a=1", "c=3", "x=1", "--info"]
+    assert hydra_argv(["--info", "defaults", "a=1"], []) == ["--info", "defaults", "a=1"]
 
 
 @pytest.mark.parametrize("args, needle", [
