@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install run test test-all lint bench clean
+.PHONY: install run test test-all lint bench reproduce reproduce-quick clean
 
 install: $(STAMP)
 
@@ -31,6 +31,12 @@ lint: install
 
 bench: install
 	$(BIN)/python benchmarks/bench_update.py --quick
+
+reproduce: install
+	$(BIN)/pirl reproduce
+
+reproduce-quick: install
+	$(BIN)/pirl reproduce quick=true
 
 clean:
 	rm -rf $(VENV) build *.egg-info

@@ -200,5 +200,50 @@ def compare(
         print_comparison(result)
 
 
+@app.command(context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
+def reproduce(
+    ctx: typer.Context,
+    as_json: bool = typer.Option(False, "--json", help="print one JSON document on stdout"),
+) -> None:
+    """Reproduce the paper's Figures 1-4: `pirl reproduce [quick=true] [out=DIR] [KEY=VALUE]`.
+
+    Trains every setting (8 seeds each), evaluates against Monte Carlo and the exact DP,
+    and writes figures, reproduction.h5 and REPORT.md into out (default
+    outputs/reproduction). quick=true: 2 seeds and short budgets (a smoke test, minutes).
+    Keys: quick, out, seeds, episodes, paths, paths_paper100, paths_maps, n_jobs, window.
+    """
+    from .reproduce import Settings
+    from .reproduce import reproduce as run_reproduce
+
+    settings = dict(a.split("=", 1) for a in ctx.args if "=" in a)
+    try:
+        stray = [a for a in ctx.args if "=" not in a]
+        if stray:
+            raise ValueError(f"unexpected argument {stray[0]!r}; settings are key=value")
+        quick = settings.pop("quick", "false").lower() in ("1", "true", "yes")
+        out = Path(settings.pop("out", "outputs/reproduction-quick" if quick
+                                else "outputs/reproduction"))
+        s = Settings.quick(out) if quick else Settings(out=out)
+        for key, val in settings.items():
+            if key not in ("seeds", "episodes", "paths", "paths_paper100", "paths_maps",
+                           "n_jobs", "window"):
+                raise ValueError(f"unknown setting {key!r}")
+            try:
+                setattr(s, key, int(val))
+            except ValueError:
+                raise ValueError(f"{key}={val!r} is invalid: need an integer") from None
+            if getattr(s, key) < 1:
+                raise ValueError(f"{key}={val!r} is invalid: need a positive integer")
+        result = run_reproduce(s)
+    except UserError as exc:
+        fail(f"pirl reproduce: {exc}")
+    except RuntimeError as exc:
+        fail(f"pirl reproduce: {exc}", code=1)
+    if as_json:
+        _emit_json(result)
+    else:
+        print(Path(result["report"]).read_text())
+
+
 def main() -> None:  # pragma: no cover
     app()
