@@ -584,21 +584,23 @@ def _nice_floor(v: float) -> float:
 
 
 def default_resolution(box: list[list[float]], faces: list[bool],
-                       noise_std: list[float] | None) -> list[int]:
+                       noise_std: list[float] | None, divisor: float = 12.0) -> list[int]:
     """Default node counts: spacing ``s_i / 12`` on axes with faces of ``C``, ``s_i / 6`` else.
 
     ``s_i`` is the per-step noise std along the axis (the smallest positive one if the axis is
-    noiseless or the scheme is Gauss--Hermite), rounded down to a 1-2-2.5-5 number. The value
-    varies fastest across the faces of ``C`` (on the scale of ``s``), hence the finer spacing
-    there. On ``beard`` (``s = 0.0632``): spacing 0.01 in ``x1 in [-3, 3]`` and 0.005 in
-    ``x2 in [-1, 1]``, i.e. ``[601, 401]`` nodes; :func:`convergence_report` gives the error.
+    noiseless), the spacing rounded down to a 1-2-2.5-5 number. The value varies fastest
+    across the faces of ``C`` (on the scale of ``s``), hence the finer spacing there. On
+    ``beard`` (``s = 0.0632``): spacing 0.01 in ``x1 in [-3, 3]`` and 0.005 in ``x2 in [-1, 1]``,
+    i.e. ``[601, 401]`` nodes; :func:`convergence_report` gives the error. The Gauss--Hermite
+    scheme uses ``divisor = 4`` (``s / 4`` and ``s / 2``): its error near ``dC`` is set by the
+    quadrature, and it costs ``gh_order^w`` evaluations per node.
     """
     pos = [s for s in (noise_std or []) if s > 0]
     fallback = min(pos) if pos else min(hi - lo for lo, hi in box) / 20.0
     res = []
     for i, (lo, hi) in enumerate(box):
         s = noise_std[i] if noise_std and noise_std[i] > 0 else fallback
-        h = _nice_floor(s / (12.0 if faces[i] else 6.0))
+        h = _nice_floor(s / (divisor if faces[i] else divisor / 2))
         res.append(max(int(round((hi - lo) / h)) + 1, 3))
     return res
 
@@ -648,7 +650,14 @@ def _resolve(system: System, n_steps: int, integrator: str, resolution, box, sch
         raise ValueError("scheme 'exact' needs a constant diagonal sigma; use 'gauss-hermite'")
     if resolution is None:
         faces = [math.isfinite(a) or math.isfinite(b) for a, b in sbox]
-        res = default_resolution(gbox, faces, std)
+        if scheme == "exact":
+            res = default_resolution(gbox, faces, std)
+        else:  # noise scale per axis: the smallest row norm of sqrt(dt) sigma seen
+            A = system.num_actions
+            sig = system.diffusion(probe.repeat_interleave(A, 0),
+                                   system.actions.repeat(probe.shape[0], 1)).to(torch.float64)
+            scale = (sig.norm(dim=-1).min(0).values * math.sqrt(system.dt)).tolist()
+            res = default_resolution(gbox, faces, scale, divisor=4.0)
     else:
         res = [resolution] * d if np.ndim(resolution) == 0 else list(resolution)
         if len(res) != d or any(int(r) != r or r < 2 for r in res):

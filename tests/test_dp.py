@@ -93,6 +93,38 @@ def _v1_closed_form(system, x, means):
     return best * (np.abs(x[:, 1]) < 1)
 
 
+@pytest.mark.parametrize("lo_face,hi_face", [(True, True), (False, False), (True, False)])
+def test_hat_expectations_match_quadrature(lo_face, hi_face):
+    # E[I(Y)], I the piecewise-linear interpolant of random node values (0 beyond a face,
+    # constant beyond an open end), against adaptive quadrature of the same integrand
+    from scipy.integrate import quad
+
+    rng = np.random.default_rng(0)
+    nodes = np.sort(np.concatenate([[-1.0, 1.0], rng.uniform(-1, 1, 9)]))
+    vals = rng.uniform(0, 1, nodes.size)
+
+    def interp(y):
+        if (lo_face and y <= nodes[0]) or (hi_face and y >= nodes[-1]):
+            return 0.0
+        return float(np.interp(y, nodes, vals))
+
+    s = 0.13
+    means = np.array([-1.3, -1.0, -0.97, -0.2, 0.0, 0.55, 0.99, 1.2])
+    W = dp.hat_expectations(torch.from_numpy(nodes), torch.from_numpy(means), s, lo_face, hi_face)
+    got = W.numpy() @ vals
+    for m, g in zip(means, got, strict=True):
+        pts = sorted(set(nodes.tolist()))
+
+        def dens(y, m=m):
+            return interp(y) * math.exp(-0.5 * ((y - m) / s) ** 2) / (s * math.sqrt(2 * math.pi))
+
+        inner = quad(dens, nodes[0], nodes[-1], points=pts, limit=200, epsabs=1e-13)[0]
+        left = 0.0 if lo_face else vals[0] * ndtr((nodes[0] - m) / s)
+        right = 0.0 if hi_face else vals[-1] * ndtr((m - nodes[-1]) / s)
+        assert g == pytest.approx(inner + left + right, abs=1e-12)
+    assert np.all(W.numpy() >= -1e-15)
+
+
 def test_safe_box(beard):
     assert dp.safe_box(beard) == [[-math.inf, math.inf], [-1.0, 1.0]]
     with pytest.raises(ValueError, match="not an axis-aligned box"):

@@ -216,3 +216,15 @@ def test_grid_validation():
         mc.make_grid("paper")
     with pytest.raises(ValueError, match="do not fill"):
         mc.to_grid(np.zeros(7), [0, 1], [0, 1, 2])
+
+
+def test_plot_safety_map(tmp_path):
+    from pirl_cli import plots
+
+    x1, x2, starts = mc.make_grid(box=[[-1.5, 1.5], [-1.2, 1.2]], resolution=[12, 9])
+    grid = mc.to_grid((starts[:, 1].abs() < 1).double(), x1, x2)
+    out = plots.plot_safety_map(tmp_path / "map.png", x1, x2, grid, system=Beard(), title="t")
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["map.png"]  # no temporary left
+    with pytest.raises(ValueError, match="shape"):
+        plots.plot_safety_map(tmp_path / "bad.png", x1, x2, grid.T)
