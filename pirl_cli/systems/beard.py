@@ -65,4 +65,5 @@ class Beard(System):
     def describe(self) -> dict:
         d = super().describe()
         d["sigma"] = self.sigma
+        d["u_max"] = self.u_max  # the nominal controller's clip: part of any cache key
         return d
