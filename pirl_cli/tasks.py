@@ -18,7 +18,7 @@ from pathlib import Path
 
 import hydra
 from hydra.core.hydra_config import HydraConfig
-from omegaconf import DictConfig
+from omegaconf import DictConfig, open_dict
 
 from .errors import UserError, one_line
 from .storage import atomic_write_bytes
@@ -232,7 +232,11 @@ def compose(config_name: str, overrides: list[str]) -> DictConfig:
 
     try:
         with initialize_config_module(CONFIG_MODULE, version_base="1.3"):
-            return hydra_compose(config_name, overrides=overrides)
+            # with Hydra's own config, so hydra/launcher=... and hydra.* keys are checked too
+            cfg = hydra_compose(config_name, overrides=overrides, return_hydra_config=True)
+            with open_dict(cfg):
+                del cfg["hydra"]
+            return cfg
     except Exception as exc:
         raise ValueError(_explain(exc)) from None
 
@@ -242,8 +246,7 @@ def prevalidate(task_name: str, args: list[str]) -> None:
     overrides, launches = _split_args(args)
     if not launches:
         return
-    plain = [o for o in overrides if not o.lstrip("+~").startswith("hydra")]
-    for variant in _variants(plain):
+    for variant in _variants(overrides):
         cfg = compose(CONFIG_NAMES[task_name], variant)
         VALIDATORS[task_name](cfg)
 

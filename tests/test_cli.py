@@ -110,6 +110,7 @@ def test_hydra_argv_puts_flags_first():
     (["tau=2.05"], "not a whole number of steps"),
     (["tau_D=1.05"], "not a whole number of steps"),
     (["-m", "seed=0,1", "algorithm=dqn,bogus"], "unknown algorithm 'bogus'"),
+    (["hydra/launcher=nope"], "unknown hydra/launcher 'nope'"),
 ])
 def test_bad_input_is_one_line_exit_2(tmp_path, args, needle):
     p = run_cli("train", *args, f"hydra.run.dir={tmp_path / 'r'}",
