@@ -881,13 +881,12 @@ def settings_key(settings: dict) -> str:
 
 
 def save_solution(path: str | os.PathLike, sol: DPSolution) -> Path:
-    """Write ``sol`` to HDF5 atomically (``path.tmp``, fsync, ``os.replace``)."""
-    import h5py
+    """Write ``sol`` to HDF5 atomically (a unique temporary file, fsync, ``os.replace``), so
+    that processes solving the same settings at once cannot corrupt a shared cache file."""
+    from .storage import atomic_h5
 
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    with h5py.File(tmp, "w", track_order=True) as f:
+    with atomic_h5(path) as f:
         f.attrs["settings"] = json.dumps(sol.settings, sort_keys=True)
         f.attrs["format"] = "pirl-dp-solution"
         f.attrs["doc"] = ("V[n]: node values of the interpolant of V_n, n = 0..N (limit from "
@@ -897,20 +896,6 @@ def save_solution(path: str | os.PathLike, sol: DPSolution) -> Path:
         f.create_dataset("greedy", data=sol.greedy, compression="gzip", track_times=False)
         for i, a in enumerate(sol.axes):
             f.create_dataset(f"axis_{i}", data=np.asarray(a), track_times=False)
-    fd = os.open(tmp, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-    os.replace(tmp, path)
-    try:
-        dfd = os.open(path.parent, os.O_RDONLY)
-        try:
-            os.fsync(dfd)
-        finally:
-            os.close(dfd)
-    except OSError:
-        pass
     return path
 
 
