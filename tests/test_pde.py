@@ -64,7 +64,7 @@ def test_half_and_time_sign_are_pinned():
     net = _one_unit_net(w, 0.4, c, d)
     s = torch.tensor([[[0.5, 0.3, 0.6]]], dtype=torch.float64)
     a = torch.tensor([[2]])
-    got = pde_residual(net, system, s, a)[0][0, 0]
+    got = pde_residual(net, system, s, a)[0][0, 0].detach()
     t = torch.tanh(s[0, 0] @ w + 0.4)
     x = s[0, 0, 1:]
     f = system.drift(x, system.actions[2])
