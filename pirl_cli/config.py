@@ -150,8 +150,8 @@ def validate_train(cfg: DictConfig) -> dict:
           "need a positive integer")
     _need(all(e >= 1 for e in cfg.snapshots), "snapshots", list(cfg.snapshots),
           "need a list of positive episode counts")
-    _need(cfg.device == "cpu" or cfg.device.startswith("cuda"), "device", cfg.device,
-          "use cpu or cuda[:N]")
+    _need(cfg.device == "cpu", "device", cfg.device,
+          "only cpu is supported (the tiny networks of the paper run fastest there)")
     _need(cfg.dtype in ("float32", "float64"), "dtype", cfg.dtype, "use float32 or float64")
     a = cfg.algorithm
     _need(a.reward in ("sparse", "shaped"), "algorithm.reward", a.reward, "use sparse or shaped")

@@ -13,6 +13,12 @@
 
 Every function returns per-member values ``[K]`` so that the logged terms are raw and the caller
 weights them (DeepReach style).
+
+Two implementations of the same mathematics: :func:`loss_terms` (plain torch ops on
+:meth:`EnsembleMLP.jet`, differentiated by autograd: the reference) and
+:func:`fused_terms_and_grad` (the training hot path: :class:`pirl_cli.model.JetWorkspace` with its
+hand-written reverse pass; returns the terms and ``d L / d theta`` without autograd). The tests
+pin them to each other and to a naive double-backward implementation.
 """
 
 from __future__ import annotations
@@ -59,7 +65,8 @@ def td_target(
     q_next: torch.Tensor, reward: torch.Tensor, done: torch.Tensor
 ) -> torch.Tensor:
     """``y = r + (1 - done) * max_a Qhat(s', a)``; ``q_next [K, B, A]`` from the target net."""
-    return reward + (~done).to(reward.dtype) * q_next.max(dim=-1).values
+    return torch.where(done, reward, reward + q_next.amax(dim=-1))
+
 
 
 def loss_terms(
@@ -94,3 +101,95 @@ def loss_terms(
     data = ((q_D - y_D) ** 2).mean(dim=-1)
     boundary = ((q_B - target_B) ** 2).mean(dim=-1)
     return {"data": data, "pde": pde, "boundary": boundary}
+
+
+def residual_inputs(ws, system: System, s_P: torch.Tensor, a_P: torch.Tensor) -> None:
+    """Write ``f~(s, a*) = [-1; f]`` and the columns of ``sigma~(s, a*) = [0; sigma]`` into the
+    workspace's tangent rows (their ``h`` components are the constants -1 and 0)."""
+    lb = _loss_buffers(ws, system, s_P.dtype)
+    x = s_P[..., 1:]
+    u = lb.actions[a_P]  # the action *value* goes into the drift, not its index
+    ws.v[..., 1:] = system.drift(x, u)
+    ws.dirs[..., 1:] = system.diffusion(x, u).transpose(-1, -2)
+
+
+class _LossBuffers:
+    def __init__(self, ws, system: System, dtype: torch.dtype):
+        K, nD, nB, nP = ws.K, ws.n_D, ws.n_B, ws.nc
+        self.system = system
+        self.actions = system.actions.to(dtype)
+        ws.v[..., 0] = -1.0
+        ws.dirs[..., 0] = 0.0
+        # residuals of the three terms side by side: [data (nD) | pde (nP) | boundary (nB)]
+        self.r = torch.zeros(K, nD + nP + nB, dtype=dtype)
+        self.r2 = torch.zeros_like(self.r)
+        self.g = torch.zeros_like(self.r)
+        self.parts = (self.r[:, :nD], self.r[:, nD:nD + nP], self.r[:, nD + nP:])
+        self.parts_u = tuple(p.unsqueeze(-1) for p in self.parts)
+        self.terms = torch.zeros(K, 4, dtype=dtype)
+        self.term_cols = [self.terms[:, i] for i in range(4)]
+        self.terms3 = self.terms[:, :3]
+        self.sq = (self.r2[:, :nD], self.r2[:, nD:nD + nP], self.r2[:, nD + nP:])
+        self.gparts = tuple(p.unsqueeze(-1) for p in
+                            (self.g[:, :nD], self.g[:, nD:nD + nP], self.g[:, nD + nP:]))
+        self.key = None
+
+
+def _loss_buffers(ws, system: System, dtype: torch.dtype) -> _LossBuffers:
+    lb = getattr(ws, "_loss_buffers", None)
+    if lb is None or lb.system is not system:
+        lb = ws._loss_buffers = _LossBuffers(ws, system, dtype)
+    return lb
+
+
+def fused_terms_and_grad(
+    ws, system: System, theta: torch.Tensor, q_B: torch.Tensor, *,
+    s_D: torch.Tensor, a_D: torch.Tensor, y_D: torch.Tensor,
+    s_P: torch.Tensor | None, a_P: torch.Tensor | None,
+    a_B: torch.Tensor, target_B: torch.Tensor,
+    lam: float, mu: float,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The hand-differentiated hot path of :func:`loss_terms` (same mathematics).
+
+    ``ws`` is a :class:`pirl_cli.model.JetWorkspace` on which :meth:`~JetWorkspace.greedy` has
+    just run at ``theta`` with ``S_B`` (and ``S_P``) as its inputs; ``q_B`` is its ``Q`` at
+    ``S_B``. Returns ``(terms [K, 4], grad [K, P])``: the raw ``data``, ``pde``, ``boundary``
+    terms and ``total = data + lam pde + mu boundary`` per member, and
+    ``d total_k / d theta_k`` (both buffers of the workspace, overwritten by the next call).
+    """
+    dtype = s_D.dtype
+    lb = _loss_buffers(ws, system, dtype)
+    nD, nB, nP = ws.n_D, ws.n_B, ws.nc
+    key = (float(lam), float(mu))
+    if lb.key != key:  # d/dr of mean(r^2) = 2 r / n, times the term's weight
+        lb.key = key
+        lb.coef = torch.cat([torch.full((n,), c, dtype=dtype) for n, c in
+                             ((nD, 2.0 / nD), (nP, 2.0 * lam / max(nP, 1)), (nB, 2.0 * mu / nB))])
+        lb.weights = torch.tensor([1.0, lam, mu], dtype=dtype)
+    ws.s_D.copy_(s_D)
+    if nP:
+        residual_inputs(ws, system, s_P, a_P)
+    q_D_all, wp_all = ws.jet(theta)
+    rD, rP, rB = lb.parts
+    rD_u, rP_u, rB_u = lb.parts_u
+    a_D_u, a_B_u = a_D.unsqueeze(-1), ws.unsq(a_B)
+    torch.gather(q_D_all, -1, a_D_u, out=rD_u)
+    rD.sub_(y_D)
+    torch.gather(q_B, -1, a_B_u, out=rB_u)
+    rB.sub_(target_B)
+    a_P_u = ws.unsq(a_P) if nP else None
+    if nP:
+        torch.gather(wp_all, -1, a_P_u, out=rP_u)
+    torch.mul(lb.r, lb.r, out=lb.r2)
+    terms, cols = lb.terms, lb.term_cols
+    for i, sq in enumerate(lb.sq):
+        if sq.shape[1]:
+            torch.mean(sq, dim=-1, out=cols[i])
+        else:
+            cols[i].zero_()
+    torch.mv(lb.terms3, lb.weights, out=cols[3])
+    torch.mul(lb.r, lb.coef, out=lb.g)
+    gD, gP, gB = lb.gparts
+    grad = ws.backward(theta, a_B_u, gB, a_D_u, gD, a_P_u, gP)
+    return terms, grad
+

@@ -1,18 +1,31 @@
 """The Q-network: an ensemble of K independent MLPs ``s = [h, x] -> Q(s, .)`` and its derivatives.
 
 Parameters are stacked along a leading member axis (``W_l: [K, in, out]``, ``b_l: [K, 1, out]``)
-so one ``torch.baddbmm`` evaluates all K members at once; member ``k`` is initialised from its
-own generator exactly as a standalone (K = 1) network of the same seed would be.
+so one ``torch.bmm`` evaluates all K members at once; member ``k`` is initialised from its own
+generator exactly as a standalone (K = 1) network of the same seed would be.
 
-:meth:`EnsembleMLP.jet` computes, in one forward pass, ``Q``, the first directional derivative
-``dQ/ds . v`` and the sum of second directional derivatives ``sum_j sigma_j^T (d2Q/ds2) sigma_j``
-by forward-mode (Taylor) propagation through the layers: for ``z = a W + b`` and ``y = phi(z)``,
+Derivatives by forward-mode (Taylor) propagation through the layers. For ``z = a W + b`` and
+``y = phi(z)``, a first-order tangent ``t`` and the *sum* ``S`` of the second-order tangents of
+the directions ``sigma_1..sigma_w``:
 
-    dy  = phi'(z) dz,                      dz  = da W,
-    d2y = phi'(z) d2z + phi''(z) dz^2,     d2z = d2a W.
+    t_z = t_a W,              t_y = phi'(z) t_z,
+    S_z = S_a W,              S_y = phi'(z) S_z + phi''(z) sum_j (t_{j,z})^2.
 
-All tangent rows share the layer's matmul with the primal rows. The result is exact (no finite
-differences) and differentiable w.r.t. the weights, so the trace term gets its gradient (DESIGN 6).
+``S`` is linear in itself, so the trace ``sum_j sigma_j^T (d2Q/ds2) sigma_j`` needs one
+second-order row per point, not ``w`` (the "forward Laplacian"). All tangent rows share the
+layer's matmul with the primal rows. The result is exact (no finite differences).
+
+Two implementations:
+
+- :meth:`EnsembleMLP.jet` -- plain torch ops, differentiable by autograd (the reference path,
+  also used by :func:`pirl_cli.losses.loss_terms`).
+- :class:`JetWorkspace` -- the training hot path: preallocated row buffers, the greedy forward
+  and the PDE jet sharing one buffer, the PDE residual carried as one combined row
+  ``c = t_v + S / 2`` per point (``c_y = phi' c_z + phi''/2 sum_j t_j^2``, so the output row is
+  ``W_P`` for every action), and a hand-written reverse pass (the adjoints of the recurrences
+  above; ``phi'''`` enters through ``d phi''/dz``). It is checked against autograd in
+  ``tests/test_derivatives.py``.
+
 No output squashing: a sigmoid would flatten gradients near 0 and 1 (DESIGN 6).
 """
 
@@ -20,34 +33,39 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from types import SimpleNamespace
 
 import torch
 from torch import nn
 
-Activation = tuple[
-    Callable[[torch.Tensor], torch.Tensor],  # phi(z)
-    Callable[[torch.Tensor, torch.Tensor], tuple[torch.Tensor, torch.Tensor]],  # (z, y) -> d1, d2
-]
+Tensor = torch.Tensor
 
 
-def _tanh_derivs(z: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    d1 = 1.0 - y * y
-    return d1, -2.0 * y * d1
+@dataclass(frozen=True)
+class Activation:
+    """``phi`` and its first three derivatives, written in terms of ``z`` and ``y = phi(z)``."""
 
+    phi: Callable[[Tensor], Tensor]
+    d1: Callable[[Tensor, Tensor], Tensor]  # (z, y) -> phi'(z)
+    d2: Callable[[Tensor, Tensor, Tensor], Tensor]  # (z, y, phi') -> phi''(z)
+    d3: Callable[[Tensor, Tensor, Tensor, Tensor], Tensor]  # (z, y, phi', phi'') -> phi'''
 
-def _sin_derivs(z: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    return torch.cos(z), -y
-
-
-def _softplus_derivs(z: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    s = torch.sigmoid(z)
-    return s, s * (1.0 - s)
+    def derivs(self, z: Tensor, y: Tensor) -> tuple[Tensor, Tensor]:
+        d1 = self.d1(z, y)
+        return d1, self.d2(z, y, d1)
 
 
 ACTIVATIONS: dict[str, Activation] = {
-    "tanh": (torch.tanh, _tanh_derivs),
-    "sin": (torch.sin, _sin_derivs),
-    "softplus": (nn.functional.softplus, _softplus_derivs),
+    # tanh' = 1 - y^2, tanh'' = -2 y tanh', tanh''' = tanh' (4 - 6 tanh')
+    "tanh": Activation(torch.tanh, lambda z, y: 1.0 - y * y, lambda z, y, d1: -2.0 * y * d1,
+                       lambda z, y, d1, d2: d1 * (4.0 - 6.0 * d1)),
+    "sin": Activation(torch.sin, lambda z, y: torch.cos(z), lambda z, y, d1: -y,
+                      lambda z, y, d1, d2: -d1),
+    # softplus' = sigmoid, softplus'' = s (1 - s), softplus''' = s (1 - s) (1 - 2 s)
+    "softplus": Activation(nn.functional.softplus, lambda z, y: torch.sigmoid(z),
+                           lambda z, y, d1: d1 * (1.0 - d1),
+                           lambda z, y, d1, d2: d2 * (1.0 - 2.0 * d1)),
 }
 
 
@@ -82,7 +100,8 @@ class EnsembleMLP(nn.Module):
                 f"network.activation={activation!r} is unknown; choose from {sorted(ACTIVATIONS)}"
             )
         self.activation = activation
-        self._phi, self._derivs = ACTIVATIONS[activation]
+        self.act = ACTIVATIONS[activation]
+        self._phi = self.act.phi
         self.sizes = [int(in_dim), *[int(h) for h in hidden], int(out_dim)]
         self.K = len(generators)
         self._shapes: list[tuple[int, int, int]] = []  # (offset, fan_in, fan_out)
@@ -108,7 +127,7 @@ class EnsembleMLP(nn.Module):
     def num_layers(self) -> int:
         return len(self._shapes)
 
-    def layers(self, theta: torch.Tensor | None = None) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    def layers(self, theta: Tensor | None = None) -> list[tuple[Tensor, Tensor]]:
         """``[(W [K, in, out], b [K, 1, out]), ...]`` as views of ``theta`` (default: own)."""
         th = self.theta if theta is None else theta
         K = th.shape[0]
@@ -119,7 +138,7 @@ class EnsembleMLP(nn.Module):
             out.append((w, b))
         return out
 
-    def forward(self, s: torch.Tensor, theta: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(self, s: Tensor, theta: Tensor | None = None) -> Tensor:
         """``Q(s, .)`` for ``s [K, B, in_dim]`` -> ``[K, B, out_dim]`` (``theta`` default: own)."""
         a = s
         layers = self.layers(theta)
@@ -132,12 +151,12 @@ class EnsembleMLP(nn.Module):
 
     def jet(
         self,
-        s_extra: torch.Tensor,
-        s: torch.Tensor,
-        v: torch.Tensor,
-        dirs: torch.Tensor,
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-        """One pass for the PINN residual.
+        s_extra: Tensor,
+        s: Tensor,
+        v: Tensor,
+        dirs: Tensor,
+    ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """One pass for the PINN residual (autograd-differentiable reference implementation).
 
         Args:
             s_extra: ``[K, E, d]`` points where only ``Q`` is wanted (data and boundary batches).
@@ -151,38 +170,316 @@ class EnsembleMLP(nn.Module):
         K, E, d = s_extra.shape
         B = s.shape[1]
         w = dirs.shape[2]
-        # first-order tangents: v then the w directions; second-order: the w directions.
-        t1 = torch.cat((v.unsqueeze(2), dirs), dim=2).reshape(K, B * (1 + w), d)
-        n_1, n_2 = B * (1 + w), B * w
-        # The input's second-order tangent is 0, so the first layer has no second-order rows.
-        # torch.split (not slicing) keeps the backward pass one cat instead of zero-fills.
-        rows = torch.cat((s_extra, s, t1), dim=1)
+        P = E + B
+        # rows: primal (E + B) | t_v (B) | t_j (B w) | S (B, from layer 1 on: its input is 0)
+        rows = torch.cat((s_extra, s, v, dirs.reshape(K, B * w, d)), dim=1)
         layers = self.layers()
         last = len(layers) - 1
         for i, (wt, b) in enumerate(layers):
             z = torch.bmm(rows, wt)
             h = z.shape[-1]
             if i == 0:
-                zp, z1 = z.split((E + B, n_1), dim=1)
+                zp, zv, zt = z.split((P, B, B * w), dim=1)
+                zs = None
             else:
-                zp, z1, z2 = z.split((E + B, n_1, n_2), dim=1)
+                zp, zv, zt, zs = z.split((P, B, B * w, B), dim=1)
             zp = zp + b
             if i == last:
-                out_p, out_1 = zp, z1
-                out_2 = z2
                 break
             y = self._phi(zp)
-            d1, d2 = self._derivs(zp, y)
-            d1c = d1.split((E, B), dim=1)[1].unsqueeze(2)  # [K, B, 1, H] at collocation points
-            d2c = d2.split((E, B), dim=1)[1].unsqueeze(2)
-            z1 = z1.view(K, B, 1 + w, h)
-            a1 = d1c * z1
-            a2 = d2c * z1.split((1, w), dim=2)[1].square()
+            d1, d2 = self.act.derivs(zp, y)
+            d1c, d2c = d1[:, E:], d2[:, E:]
+            zt4 = zt.view(K, B, w, h)
+            ys = d2c * zt4.square().sum(dim=2)
+            if zs is not None:
+                ys = ys + d1c * zs
+            rows = torch.cat((y, d1c * zv, (d1c.unsqueeze(2) * zt4).view(K, B * w, h), ys), dim=1)
+        q_extra, q = zp.split((E, B), dim=1)
+        if zs is None:  # a network without hidden layers is linear: no second derivative
+            zs = torch.zeros_like(zv)
+        return q_extra, q, zv, zs
+
+    def workspace(self, n_B: int, n_P: int, n_D: int, noise_dim: int,
+                  with_pde: bool = True) -> JetWorkspace:
+        """The buffers of the hand-written training pass for batches of these sizes."""
+        return JetWorkspace(self, n_B, n_P, n_D, noise_dim, with_pde)
+
+
+class JetWorkspace:
+    """Preallocated buffers and a hand-written forward/reverse pass for one training update.
+
+    Rows of every layer's input buffer ``acts[i] [K, R, width]``::
+
+        [ S_B (n_B) | S_P (n_P) | s_env (1) | S_D (n_D) | t_j (w * n_P) | c (n_P) ]
+          '---------- greedy rows -------'               '--- PDE tangent rows ---'
+          '-------------------- primal rows ---------'
+
+    :meth:`greedy` runs the primal rows of ``S_B``, ``S_P`` and the environment state (no
+    gradient; their activations are kept), :meth:`jet` then runs only the remaining rows
+    (``S_D`` and the tangents, which need the greedy ``a*`` through ``f~`` and ``sigma~``), and
+    :meth:`backward` returns ``d loss / d theta`` for output gradients given on the ``S_B``,
+    ``S_D`` and ``c`` rows. ``t_j`` are the first-order tangents along the columns of
+    ``sigma~(s, a*)`` (direction-major: row ``j n_P + l``) and ``c = t_v + S/2`` the combined row
+    whose output is ``W_P = dQ/ds . f~ + 1/2 sum_j sigma~_j^T d2Q/ds2 sigma~_j`` for every
+    action. Without the PDE term (``with_pde=False``) there are no tangent rows and ``S_P`` is
+    not evaluated.
+
+    Inputs are written into the views :attr:`s_BP`, :attr:`s_env`, :attr:`s_D`, :attr:`dirs`
+    (``[K, n_P, w, d]``, rows of ``sigma~^T``) and :attr:`v` (``[K, n_P, d]``, ``f~``).
+
+    Why it looks like this (CPU, small tensors, so the cost is per operation): every buffer and
+    every view into it is made once; pre-activations of the greedy rows (``zg``) and of the others
+    (``zj``) live in separate contiguous buffers because ``torch.bmm`` into a non-contiguous
+    ``out`` falls back to one matmul per member; elementwise ops write rows that are contiguous
+    (a row stride makes them 2-4x slower); large temporaries are reused (a fresh one is a fresh
+    ``mmap``).
+    """
+
+    def __init__(self, model: EnsembleMLP, n_B: int, n_P: int, n_D: int, noise_dim: int,
+                 with_pde: bool = True):
+        self.model = model
+        self.act = model.act
+        self._tanh = model.activation == "tanh"
+        # phi'' is stored as d2_scale * e (tanh: e = y phi', phi'' = -2 e)
+        self._sc = -2.0 if self._tanh else 1.0
+        K, d = model.K, model.sizes[0]
+        dtype = model.theta.dtype
+        w = int(noise_dim)
+        self.K, self.d, self.w = K, d, w
+        nc = int(n_P) if with_pde else 0
+        self.n_B, self.n_D, self.nc = int(n_B), int(n_D), nc
+        self.with_pde = with_pde
+        p0, p1 = self.n_B, self.n_B + nc  # collocation primal rows
+        G = p1 + 1  # greedy rows (the last is the environment state)
+        D0, D1 = G, G + self.n_D  # data rows; primal rows end at D1
+        T0, T1 = D1, D1 + nc * w
+        C0 = T1
+        R = C0 + nc
+        self.p0, self.p1, self.G, self.D0, self.D1 = p0, p1, G, D0, D1
+        self.T0, self.T1, self.C0, self.R = T0, T1, C0, R
+        widths = model.sizes
+        L = len(widths) - 1
+        z = lambda *s: torch.zeros(*s, dtype=dtype)  # noqa: E731
+        pool: dict[tuple, Tensor] = {}
+
+        def shared(*key):  # one buffer per key: temporaries that layers can share
+            if key not in pool:
+                pool[key] = z(*key[1:])
+            return pool[key]
+
+        self.acts = [z(K, R, h) for h in widths[:-1]]
+        # greedy pre-activations: only tanh's derivatives need no z, so its layers share one
+        self.zg = [shared("zg", K, G, h) if self._tanh and i < L - 1 else z(K, G, h)
+                   for i, h in enumerate(widths[1:])]
+        self.zj = [z(K, R - G, h) for h in widths[1:]]
+        # d loss / d acts[i] (i >= 1); preallocated: a fresh tensor this size is a fresh mmap.
+        # d loss / d z of layer i is computed in place in the buffer of d loss / d acts[i + 1];
+        # two buffers (per width) in turn suffice.
+        self.gin = [None] + [shared(f"gin{i % 2}", K, R, h) for i, h in enumerate(widths[1:-1],
+                                                                                  start=1)]
+        self.gz = [*self.gin[1:], z(K, R, widths[-1])]
+        self.grad = z(K, model.num_params)
+        gparts = []
+        for _off, fi, fo in model._shapes:
+            gparts += [z(K, fi, fo), z(K, fo)]
+        self._gparts = gparts
+        self._gflat = [p.view(K, -1) for p in gparts]
+        self._gW_last_t = z(K, widths[-1], widths[-2])
+
+        self.layer_views = []
+        for i in range(L):
+            h = widths[i + 1]
+            Z, zg, gz = self.zj[i], self.zg[i], self.gz[i]
+            lv = SimpleNamespace(
+                h=h, ag=self.acts[i][:, :G], aj=self.acts[i][:, G:], zg=zg, zj=Z,
+                zd=Z[:, :self.n_D], wp=Z[:, C0 - G:], at=self.acts[i].transpose(1, 2),
+                gz=gz, gz_prim=gz[:, :D1], gW=gparts[2 * i], gb=gparts[2 * i + 1])
+            if i < L - 1:
+                nxt, gin = self.acts[i + 1], self.gin[i + 1]
+                d1 = z(K, D1, h)
+                lv.ag_out, lv.yd_out, lv.y, lv.d1 = nxt[:, :G], nxt[:, G:D1], nxt[:, :D1], d1
+                lv.g_y = gin[:, :D1]
+                if nc:
+                    lv.yc, lv.zc_p, lv.d1c = nxt[:, p0:p1], zg[:, p0:p1], d1[:, p0:p1]
+                    lv.d1c_b = lv.d1c.unsqueeze(1)
+                    lv.e, lv.h3 = z(K, nc, h), z(K, nc, h)
+                    lv.ssq = shared("ssq", K, nc, h)
+                    # the t_j and c rows together: [K, w + 1, n_P, h]
+                    lv.ztc = Z[:, T0 - G:].view(K, w + 1, nc, h)
+                    lv.zt = lv.ztc[:, :w]
+                    lv.zt_j = [lv.zt[:, j] for j in range(w)]
+                    lv.zc = Z[:, C0 - G:]
+                    lv.ytc_out = nxt[:, T0:].view(K, w + 1, nc, h)
+                    lv.cy = nxt[:, C0:]
+                    lv.g_ytc = gin[:, T0:].view(K, w + 1, nc, h)
+                    lv.g_yc = gin[:, C0:]
+                    lv.gzc, lv.gz_c = gz[:, p0:p1], gz[:, C0:]
+                    lv.gztc = gz[:, T0:].view(K, w + 1, nc, h)
+                    lv.gzt = lv.gztc[:, :w]
+                    lv.eg, lv.g_d1 = shared("eg", K, nc, h), shared("g_d1", K, nc, h)
+                    lv.eg_b = lv.eg.unsqueeze(1)
+                    lv.prod = shared("prod", K, w + 1, nc, h)
+
+            self.layer_views.append(lv)
+        gl = self.gz[-1]
+        self._g_out = (gl[:, :self.n_B], gl[:, D0:D1], gl[:, C0:])
+        a0 = self.acts[0]
+        self.s_BP = a0[:, :G - 1]
+        self.s_env = a0[:, G - 1]
+        self.s_D = a0[:, D0:D1]
+        self.dirs = a0[:, T0:T1].view(K, w, nc, d).transpose(1, 2)
+        self.v = a0[:, C0:R]
+        self._one = torch.ones((), dtype=dtype)
+        self._two = torch.full((), 2.0, dtype=dtype)
+        self._zero = torch.zeros((), dtype=dtype)
+        self._layers_src, self._layers = None, None
+        self.a_greedy = torch.zeros(K, G, dtype=torch.long)
+        self.a_B, self.a_P, self.a_env = (self.a_greedy[:, :p0], self.a_greedy[:, p0:p1],
+                                          self.a_greedy[:, G - 1])
+        self._unsq = {id(t): (t, t.unsqueeze(-1)) for t in (self.a_B, self.a_P)}
+
+
+    def unsq(self, t: Tensor) -> Tensor:
+        """``t.unsqueeze(-1)``, from a cache for the workspace's own action buffers."""
+        if t.dim() == 3:
+            return t
+        u = self._unsq.get(id(t))
+        if u is not None and u[0] is t:
+            return u[1]
+        return t.unsqueeze(-1)
+
+    def greedy_actions(self, q: Tensor) -> Tensor:
+        """``argmax_a q`` into the workspace's buffer ``[K, G]`` (views: ``a_B``, ``a_P``,
+        ``a_env``)."""
+        return torch.argmax(q, dim=-1, out=self.a_greedy)
+
+    def _layer_views(self, theta: Tensor) -> list[tuple[Tensor, Tensor, Tensor]]:
+        """``[(W [K, in, out], b [K, 1, out], W^T), ...]`` as views of ``theta`` (cached; of
+        ``theta.detach()``: the pass is hand-written, autograd is never involved, so no
+        ``no_grad`` context is needed)."""
+        if theta is not self._layers_src:
+            views = self.model.layers(theta.detach())
+            self._layers = [(W, b, W.transpose(1, 2)) for W, b in views]
+            self._layers_src = theta
+
+        return self._layers
+
+    # -- forward ----------------------------------------------------------------------------
+    def greedy(self, theta: Tensor) -> Tensor:
+        """``Q`` at the greedy rows ``[S_B | S_P | s_env]``: ``[K, G, A]``."""
+        layers = self._layer_views(theta)
+        last = len(layers) - 1
+        for i, (W, b, _) in enumerate(layers):
+            lv = self.layer_views[i]
+            torch.baddbmm(b, lv.ag, W, out=lv.zg)
+            if i < last:
+                if self._tanh:
+                    torch.tanh(lv.zg, out=lv.ag_out)
+                else:
+                    lv.ag_out.copy_(self.act.phi(lv.zg))
+        return self.zg[-1]
+
+    def jet(self, theta: Tensor) -> tuple[Tensor, Tensor]:
+        """After :meth:`greedy` at the same ``theta``: ``(Q(S_D) [K, n_D, A], W_P [K, n_P, A])``.
+
+        ``W_P`` is the PDE residual for every action (select ``a*`` afterwards).
+        """
+        G, nc, w = self.G, self.nc, self.w
+        act, sc = self.act, self._sc
+        layers = self._layer_views(theta)
+        last = len(layers) - 1
+        for i, (W, b, _) in enumerate(layers):
+            lv = self.layer_views[i]
+            torch.bmm(lv.aj, W, out=lv.zj)
+            lv.zd += b
+            if i == last:
+                return lv.zd, lv.wp
+            if self._tanh:
+                torch.tanh(lv.zd, out=lv.yd_out)
+                torch.addcmul(self._one, lv.y, lv.y, value=-1.0, out=lv.d1)
+            else:
+                lv.yd_out.copy_(act.phi(lv.zd))
+                lv.d1[:, :G] = act.d1(lv.zg, lv.y[:, :G])
+                lv.d1[:, G:] = act.d1(lv.zd, lv.y[:, G:])
+            if not nc:
+                continue
+            d1c, e, ssq, h3 = lv.d1c, lv.e, lv.ssq, lv.h3
+            if self._tanh:
+                torch.mul(lv.yc, d1c, out=e)
+            else:
+                e.copy_(act.d2(lv.zc_p, lv.yc, d1c))
+            # t_y = phi' t_z;  c_y = phi' c_z + phi''/2 sum_j t_{j,z}^2  (the output layer
+            # needs no t_y: its W_P row is linear in c)
+            if i == last - 1:
+                torch.mul(d1c, lv.zc, out=lv.cy)
+            else:
+                torch.mul(lv.d1c_b, lv.ztc, out=lv.ytc_out)
+            torch.mul(lv.zt_j[0], lv.zt_j[0], out=ssq)
+            for j in range(1, w):
+                ssq.addcmul_(lv.zt_j[j], lv.zt_j[j])
+            lv.cy.addcmul_(e, ssq, value=0.5 * sc)
+            # for the reverse pass: (phi''' / 2) * sum_j t_j^2
+            if self._tanh:  # phi'''/2 = phi' (2 - 3 phi')
+                torch.add(self._two, d1c, alpha=-3.0, out=h3)
+                h3.mul_(d1c).mul_(ssq)
+            else:
+                torch.mul(act.d3(lv.zc_p, lv.yc, d1c, e), ssq, out=h3)
+                h3.mul_(0.5)
+        raise AssertionError("unreachable")
+
+    # -- reverse ----------------------------------------------------------------------------
+    def backward(self, theta: Tensor, a_B: Tensor, g_B: Tensor, a_D: Tensor, g_D: Tensor,
+                 a_P: Tensor | None = None, g_P: Tensor | None = None) -> Tensor:
+        """``d loss / d theta [K, P]`` (a buffer, overwritten on the next call).
+
+        ``g_B [K, n_B]``, ``g_D [K, n_D]``, ``g_P [K, n_P]``: the loss gradient w.r.t.
+        ``Q(S_B)[a_B]``, ``Q(S_D)[a_D]`` and ``W_P[a_P]`` (each may also be given as
+        ``[K, n, 1]``).
+        """
+        nc, sc = self.nc, self._sc
+        layers = self._layer_views(theta)
+        last = len(layers) - 1
+        self.gz[last].zero_()
+        oB, oD, oP = self._g_out
+        oB.scatter_(2, self.unsq(a_B), self.unsq(g_B))
+        oD.scatter_(2, self.unsq(a_D), self.unsq(g_D))
+        if nc:
+            oP.scatter_(2, self.unsq(a_P), self.unsq(g_P))
+        for i in range(last, -1, -1):
+            _, _, WT = layers[i]
+            lv = self.layer_views[i]
+            if i < last:
+                # in place: gz is the buffer of g_in (each g_* is read before it is overwritten)
+                if nc:
+                    # adjoints of t_y = phi' t_z and c_y = phi' c_z + phi''/2 sum_j t_j^2:
+                    # g_tz = phi' g_ty + phi'' t_z g_cy,  g_cz = phi' g_cy,
+                    # g_z += phi'' (sum_j t_z g_ty + c_z g_cy) + phi'''/2 sum_j t_j^2 g_cy
+                    e, g_yc, g_d1 = lv.e, lv.g_yc, lv.g_d1
+                    torch.mul(e, g_yc, out=lv.eg)
+                    top = i == last - 1  # there g_ty = 0: the output does not depend on t
+                    if top:
+                        torch.mul(lv.zc, g_yc, out=g_d1)
+                    else:
+                        torch.mul(lv.ztc, lv.g_ytc, out=lv.prod)
+                        torch.sum(lv.prod, dim=1, out=g_d1)
+                lv.gz_prim.mul_(lv.d1)
+                if nc:
+                    lv.gzc.addcmul_(e, g_d1, value=sc)
+                    lv.gzc.addcmul_(lv.h3, g_yc)
+                    if top:
+                        lv.gz_c.mul_(lv.d1c)
+                        torch.addcmul(self._zero, lv.eg_b, lv.zt, value=sc, out=lv.gzt)
+                    else:
+                        lv.gztc.mul_(lv.d1c_b)
+                        lv.gzt.addcmul_(lv.eg_b, lv.zt, value=sc)
+
+            if i == last:  # a narrow output: (G^T A)^T is 3x faster than A^T G here
+                torch.bmm(lv.gz.transpose(1, 2), self.acts[i], out=self._gW_last_t)
+                lv.gW.copy_(self._gW_last_t.transpose(1, 2))
+            else:
+                torch.bmm(lv.at, lv.gz, out=lv.gW)
+            torch.sum(lv.gz_prim, dim=1, out=lv.gb)
             if i > 0:
-                a2 = a2 + d1c * z2.view(K, B, w, h)
-            rows = torch.cat((y, a1.view(K, n_1, h), a2.view(K, n_2, h)), dim=1)
-        A = out_p.shape[-1]
-        q_extra, q = out_p.split((E, B), dim=1)
-        o1 = out_1.view(K, B, 1 + w, A)
-        o2 = out_2.view(K, B, w, A)
-        return q_extra, q, o1[:, :, 0], o2.sum(dim=2)
+                torch.bmm(lv.gz, WT, out=self.gin[i])
+        return torch.cat(self._gflat, dim=1, out=self.grad)
+

@@ -4,12 +4,18 @@
 even for a zero gradient), so a member that has finished its episodes, or has not yet filled
 its replay memory, would drift. Here each member has its own step count and is updated only
 while its mask is set, so member ``k`` follows exactly the trajectory of a standalone run.
-The update is Kingma & Ba's Adam, as ``torch.optim.Adam`` computes it.
+
+The update is Kingma & Ba's Adam computed by torch's fused CPU kernel (``torch._fused_adam_``,
+what ``torch.optim.Adam(fused=True)`` runs), each member row passed as its own parameter with
+its own step count: one call per step for all members, and member ``k``'s arithmetic does not
+depend on the others. Without that kernel the same formula runs as tensor ops.
 """
 
 from __future__ import annotations
 
 import torch
+
+_FUSED = hasattr(torch, "_fused_adam_")
 
 
 class MaskedAdam:
@@ -25,21 +31,52 @@ class MaskedAdam:
         self.m = torch.zeros_like(theta)
         self.v = torch.zeros_like(theta)
         self.t = torch.zeros(K, dtype=torch.float64)
+        self._rows_key: tuple | None = None
+        self._grad_key: torch.Tensor | None = None
+
+    def _rows(self, grad: torch.Tensor):
+        key = (self.theta, self.m, self.v, self.t)
+        if self._rows_key is None or any(a is not b for a, b in zip(key, self._rows_key,
+                                                                       strict=True)):
+            self._rows_key = key
+            self._lists = [list(x.detach().unbind(0)) for x in key]
+        if grad is not self._grad_key:
+            self._grad_key, self._grad_rows = grad, list(grad.unbind(0))
+        return (*self._lists, self._grad_rows)
+
+    def step(self, grad: torch.Tensor, mask: torch.Tensor, everyone: bool | None = None
+             ) -> None:
+        """Update members where ``mask [K]`` is true with gradient ``grad [K, P]``
+        (``everyone``: the caller already knows whether ``mask`` is all true)."""
+        if not _FUSED:
+            return self._step_ops(grad, mask)
+        th, m, v, t, g = self._rows(grad)
+        if everyone is None:
+            everyone = bool(mask.all())
+        if not everyone:
+            idx = torch.nonzero(mask).flatten().tolist()
+            th, m, v, t, g = ([x[k] for k in idx] for x in (th, m, v, t, g))
+            if not idx:
+                return
+        torch._foreach_add_(t, 1.0)
+        torch._fused_adam_(th, g, m, v, [], t, lr=self.lr, beta1=self.b1, beta2=self.b2,
+                           weight_decay=0.0, eps=self.eps, amsgrad=False, maximize=False)
 
     @torch.no_grad()
-    def step(self, grad: torch.Tensor, mask: torch.Tensor) -> None:
-        """Update members where ``mask [K]`` is true with gradient ``grad [K, P]``."""
+    def _step_ops(self, grad: torch.Tensor, mask: torch.Tensor) -> None:
+
         mk = mask.unsqueeze(-1)
         self.t += mask.to(torch.float64)
-        m_new = torch.lerp(self.m, grad, 1.0 - self.b1)
-        v_new = torch.lerp(self.v, grad * grad, 1.0 - self.b2)
-        self.m = torch.where(mk, m_new, self.m)
-        self.v = torch.where(mk, v_new, self.v)
         t = self.t.clamp(min=1.0)
-        bc1 = (1.0 - self.b1**t).to(self.theta.dtype).unsqueeze(-1)
-        bc2 = (1.0 - self.b2**t).to(self.theta.dtype).unsqueeze(-1)
-        step = (self.lr / bc1) * self.m / ((self.v / bc2).sqrt() + self.eps)
-        self.theta.sub_(torch.where(mk, step, torch.zeros_like(step)))
+        dt = self.theta.dtype
+        step_size = (self.lr / (1.0 - self.b1**t)).to(dt).unsqueeze(-1)
+        bc2_sqrt = (1.0 - self.b2**t).sqrt().to(dt).unsqueeze(-1)
+        m = torch.lerp(self.m, grad, 1.0 - self.b1)
+        v = (self.v * self.b2).addcmul_(grad, grad, value=1.0 - self.b2)
+        upd = torch.div(m, v.sqrt().div_(bc2_sqrt).add_(self.eps)).mul_(step_size)
+        self.m.copy_(torch.where(mk, m, self.m))
+        self.v.copy_(torch.where(mk, v, self.v))
+        self.theta.sub_(torch.where(mk, upd, torch.zeros_like(upd)))
 
     def state_dict(self) -> dict[str, torch.Tensor]:
         return {"m": self.m.clone(), "v": self.v.clone(), "t": self.t.clone()}

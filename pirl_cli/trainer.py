@@ -135,67 +135,76 @@ class Trainer:
         j = self.streams.pos - 1
         ws = hs.ws
         # 2. reset
-        if bool(self.need_reset.any()):
+        if hs.any_true(self.need_reset):
             self.x = torch.where(self.need_reset.unsqueeze(-1), hs.x0[:, j], self.x)
             self.n = torch.where(self.need_reset, self.N_D, self.n)
             self.need_reset = torch.zeros_like(self.need_reset)
-        s_cur = ws.s_env  # problem.to_input(n, x, dt), written into the network's input rows
-        s_cur[:, 0] = self.n.to(self.dtype) * sys_.dt
-        s_cur[:, 1:] = self.x
+        # s = problem.to_input(n, x, dt), written into the network's input rows
+        torch.mul(self.n.to(self.dtype), sys_.dt, out=hs.s_env_h)
+        hs.s_env_x.copy_(self.x)
         ws.s_BP.copy_(hs.s_BP[:, j])
         # 3. greedy actions at [S_B; S_P; s] (no gradient through the argmax)
         q_greedy = ws.greedy(hs.theta)
-        greedy = q_greedy.argmax(-1)
-        a_env_greedy = greedy[:, -1]
+        ws.greedy_actions(q_greedy)
         # 4. epsilon-greedy, environment step
         explore = hs.explore_u[:, j] < self.epsilon
-        a = torch.where(explore, hs.a_rand[:, j], a_env_greedy)
+        a = torch.where(explore, hs.a_rand[:, j], ws.a_env)
         reward, n_next, x_next, done = problem.transition(sys_, self.n, self.x,
                                                           self.actions[a], hs.xi[:, j])
         if self.shaped:
             reward = problem.shaped_reward(reward, self.x, done, self.shaping_c)
         s_next = problem.to_input(n_next, x_next, sys_.dt)
         # 5. store, sample
-        self.replay.add(s_cur, a, reward, s_next, done)
-        upd = active & (self.replay.size >= self.learning_starts)
-        if bool(upd.any()):
-            self._update(hs, j, upd, greedy, q_greedy)
+        self.replay.add(ws.s_env, a, reward, s_next, done)
+        everyone = bool(active.all())
+        if hs.replay_ready(self):
+            upd = active
+        else:
+            upd = active & (self.replay.size >= self.learning_starts)
+            everyone = everyone and bool(upd.all())
+        if everyone or bool(upd.any()):
+            self._update(hs, j, upd, q_greedy, everyone)
         # bookkeeping
-        self.epsilon = torch.where(
-            active, torch.clamp(self.epsilon * (1.0 - self.eps_decay), min=self.eps_min),
-            self.epsilon)
-        self.ep_return += reward.double()
+        if everyone:
+            self.epsilon.mul_(1.0 - self.eps_decay).clamp_(min=self.eps_min)
+        else:
+            self.epsilon = torch.where(
+                active, torch.clamp(self.epsilon * (1.0 - self.eps_decay), min=self.eps_min),
+                self.epsilon)
+        self.ep_return += reward
         self.ep_length += 1
         self.global_step += 1
-        if bool(done.any()):
+        any_done = bool(done.any())
+        if any_done:
             # a safe episode ends with the reward transition out of n = 0
             self._end_episodes(done & active, safe_end=n_next < 0)
             self.need_reset = done
+        hs.known_any = (self.need_reset, any_done)
         self.n, self.x = n_next, x_next
 
-    def _update(self, hs: _HotState, j: int, upd: torch.Tensor, greedy: torch.Tensor,
-                q_greedy: torch.Tensor) -> None:
-        ws, nB = hs.ws, self.nB
+    def _update(self, hs: _HotState, j: int, upd: torch.Tensor, q_greedy: torch.Tensor,
+                everyone: bool) -> None:
+        ws = hs.ws
         s_D, a_D, r_D, s2_D, done_D = self.replay.sample(hs.replay_u[:, j])
         # 6. TD target from the target network
         y_D = td_target(_forward(self.model, hs.target_layers(self), s2_D), r_D, done_D)
-        a_B = greedy[:, :nB]
-        a_P = greedy[:, nB:nB + ws.nc] if ws.nc else None
-        s_P = ws.acts[0][:, ws.p0:ws.p1] if ws.nc else None
         terms, grad = fused_terms_and_grad(
-            ws, self.system, hs.theta, q_greedy[:, :nB], s_D=s_D, a_D=a_D, y_D=y_D, s_P=s_P,
-            a_P=a_P, a_B=a_B, target_B=hs.target_B[:, j], lam=self.lam, mu=self.mu)
+            ws, self.system, hs.theta, hs.q_B, s_D=s_D, a_D=a_D, y_D=y_D, s_P=hs.s_P,
+            a_P=ws.a_P if ws.nc else None, a_B=ws.a_B, target_B=hs.target_B[:, j],
+            lam=self.lam, mu=self.mu)
         # 7. members are independent: the gradient of the sum is each member's own gradient
-        self.opt.step(grad, upd)
-        if hs.all_true(upd):
+        self.opt.step(grad, upd, everyone=everyone)
+        if everyone:
             self.theta_hat.lerp_(hs.theta, self.eta)
-            self.ep_loss += terms.double()
+            self.ep_loss += terms
+            self.ep_updates += 1
+            self.updates += 1
         else:
             w = (self.eta * upd.to(self.theta.dtype)).unsqueeze(-1)
             self.theta_hat.lerp_(hs.theta, w)
             self.ep_loss += terms.double() * upd.to(torch.float64).unsqueeze(-1)
-        self.ep_updates += upd
-        self.updates += upd
+            self.ep_updates += upd
+            self.updates += upd
 
     def _end_episodes(self, ended: torch.Tensor, safe_end: torch.Tensor) -> None:
         for k in torch.nonzero(ended).flatten().tolist():
@@ -275,14 +284,13 @@ class Trainer:
 
 # --- hot-path helpers (Trainer.step / Trainer._update) ---------------------------------------
 def _forward(model: EnsembleMLP, layers: list, s: torch.Tensor) -> torch.Tensor:
-    """``model(s, theta)`` without grad, from precomputed layer views of ``theta``."""
+    """``model(s, theta)`` from precomputed layer views of a ``theta`` that needs no grad."""
     a = s
     last = len(layers) - 1
-    with torch.no_grad():
-        for i, (w, b) in enumerate(layers):
-            a = torch.baddbmm(b, a, w)
-            if i < last:
-                a = model.act.phi(a)
+    for i, (w, b) in enumerate(layers):
+        a = torch.baddbmm(b, a, w)
+        if i < last:
+            a = model.act.phi(a)
     return a
 
 
@@ -299,18 +307,36 @@ class _HotState:
     def __init__(self, tr: Trainer):
         self.theta_src = tr.theta
         self.theta = tr.theta.detach()  # shares storage: sees the optimiser's in-place steps
-        self.ws = tr.model.workspace(tr.nB, tr.nP, tr.nD, tr.system.noise_dim, tr.with_pde)
+        self.ws = ws = tr.model.workspace(tr.nB, tr.nP, tr.nD, tr.system.noise_dim, tr.with_pde)
+        self.s_env_h, self.s_env_x = ws.s_env[:, 0], ws.s_env[:, 1:]
+        self.q_B = ws.zg[-1][:, :tr.nB]
+        self.s_P = ws.acts[0][:, ws.p0:ws.p1] if ws.nc else None
         self.chunk_src = None
         self._hat_src, self._hat_layers = None, None
-        self._ones = torch.ones(tr.K, dtype=torch.bool)
+        self._ready_src = None
+        self.known_any = (None, False)
 
-    def all_true(self, mask: torch.Tensor) -> bool:
-        return bool(torch.equal(mask, self._ones))
+    def any_true(self, mask: torch.Tensor) -> bool:
+        """``bool(mask.any())``, known without an op when ``mask`` was set by the last step."""
+        if mask is self.known_any[0]:
+            return self.known_any[1]
+        return bool(mask.any())
+
+    def replay_ready(self, tr: Trainer) -> bool:
+        """Whether every member has ``learning_starts`` transitions (then for good: the
+        replay sizes never shrink, unless a resume replaces them)."""
+        size = tr.replay.size
+        if size is self._ready_src:
+            return True
+        if bool((size >= tr.learning_starts).all()):
+            self._ready_src = size
+            return True
+        return False
 
     def target_layers(self, tr: Trainer) -> list:
         if self._hat_src is not tr.theta_hat:  # load() replaces theta_hat
             self._hat_src = tr.theta_hat
-            self._hat_layers = tr.model.layers(tr.theta_hat)
+            self._hat_layers = tr.model.layers(tr.theta_hat.detach())
         return self._hat_layers
 
     def prepare_chunk(self, tr: Trainer) -> None:
@@ -438,6 +464,7 @@ def train(cfg: DictConfig, run_dir: str | Path, overrides: list[str] | None = No
                               f"({exc})") from None
     ckpt_path, metrics_path = run_dir / "checkpoint.h5", run_dir / "metrics.h5"
     every = int(cfg.checkpoint_every)
+    snapshots = sorted({int(e) for e in cfg.snapshots})
     next_ckpt = (int(trainer.episodes_done.min()) // every + 1) * every
 
     def save() -> None:
@@ -471,6 +498,9 @@ def train(cfg: DictConfig, run_dir: str | Path, overrides: list[str] | None = No
                 if done_min >= next_ckpt and done_min < episodes:
                     save()
                     next_ckpt = (done_min // every + 1) * every
+                for e in [e for e in snapshots if before < e <= done_min]:
+                    # a kept copy of the state after e episodes (Fig. 3: policy after 500/1000..)
+                    save_checkpoint(run_dir / f"checkpoint_ep{e}.h5", trainer, config_yaml)
             if stop["signal"] is not None:
                 break
         save()
