@@ -20,11 +20,11 @@ _FUSED = hasattr(torch, "_fused_adam_")
 
 class MaskedAdam:
     def __init__(
-        self, theta: torch.Tensor, lr: float, betas: tuple[float, float] = (0.9, 0.999),
+        self, theta: torch.Tensor, lr: float | torch.Tensor, betas: tuple[float, float] = (0.9, 0.999),
         eps: float = 1e-8,
     ):
         self.theta = theta
-        self.lr = float(lr)
+        self.lr = lr if isinstance(lr, torch.Tensor) else float(lr)
         self.b1, self.b2 = float(betas[0]), float(betas[1])
         self.eps = float(eps)
         K = theta.shape[0]
@@ -48,7 +48,7 @@ class MaskedAdam:
              ) -> None:
         """Update members where ``mask [K]`` is true with gradient ``grad [K, P]``
         (``everyone``: the caller already knows whether ``mask`` is all true)."""
-        if not _FUSED:
+        if not _FUSED or isinstance(self.lr, torch.Tensor):
             return self._step_ops(grad, mask)
         th, m, v, t, g = self._rows(grad)
         if everyone is None:
@@ -69,6 +69,7 @@ class MaskedAdam:
         self.t += mask.to(torch.float64)
         t = self.t.clamp(min=1.0)
         dt = self.theta.dtype
+        # ``lr`` is a float, or a per-member ``[K]`` tensor (a learning-rate schedule)
         step_size = (self.lr / (1.0 - self.b1**t)).to(dt).unsqueeze(-1)
         bc2_sqrt = (1.0 - self.b2**t).sqrt().to(dt).unsqueeze(-1)
         m = torch.lerp(self.m, grad, 1.0 - self.b1)

@@ -80,6 +80,8 @@ class Trainer:
         self.theta = self.model.theta
         self.theta_hat = self.theta.detach().clone()
         self.opt = MaskedAdam(self.theta, lr=a.lr)
+        self.lr, self.lr_final = float(a.lr), (None if a.lr_final is None else float(a.lr_final))
+        self.episodes_total = int(cfg.episodes)
         self.eta = float(a.eta)
         self.replay = EnsembleReplay(K, int(a.replay_capacity), self.in_dim, dtype)
         self.nD, self.nP, self.nB = int(a.batch_data), int(a.batch_pde), int(a.batch_boundary)
@@ -113,8 +115,8 @@ class Trainer:
         self.ep_loss = torch.zeros(K, len(LOSS_TERMS) + 1, dtype=torch.float64)
         self.ep_updates = torch.zeros(K, dtype=torch.long)
         self.records: list[list[tuple]] = [[] for _ in range(K)]
-        self._rows = torch.arange(K)
-
+        self._set_lr()
+    
     # ------------------------------------------------------------------------------------
     def _hot(self) -> _HotState:
         """Buffers of the hot path, built on first use (and rebuilt if replaced)."""
@@ -224,6 +226,16 @@ class Trainer:
         self.ep_length[ended] = 0
         self.ep_loss[ended] = 0.0
         self.ep_updates[ended] = 0
+        self._set_lr()
+
+    def _set_lr(self) -> None:
+        """Cosine learning-rate schedule from ``lr`` to ``lr_final`` over each member's own
+        episodes (``lr_final: null`` keeps ``lr`` constant)."""
+        if self.lr_final is None:
+            return
+        frac = (self.episodes_done.double() / self.episodes_total).clamp(0.0, 1.0)
+        self.opt.lr = self.lr_final + (self.lr - self.lr_final) * 0.5 * (
+            1.0 + torch.cos(math.pi * frac))
 
     # --- state for checkpoints ----------------------------------------------------------
     def state(self) -> dict:
@@ -267,6 +279,7 @@ class Trainer:
         self.ep_length = torch.as_tensor(c["ep_length"], dtype=torch.long).clone()
         self.ep_loss = torch.as_tensor(c["ep_loss"], dtype=torch.float64).clone()
         self.ep_updates = torch.as_tensor(c["ep_updates"], dtype=torch.long).clone()
+        self._set_lr()
 
     def metrics_arrays(self) -> dict[str, np.ndarray]:
         E = min(len(r) for r in self.records)

@@ -43,6 +43,18 @@ def test_resume_gives_the_same_numbers(tmp_path):
         np.testing.assert_array_equal(f1["target/theta"][()], f2["target/theta"][()])
 
 
+def test_resume_from_a_snapshot_with_lr_schedule(tmp_path):
+    """The cosine schedule runs over `episodes`; resuming a 40-episode run from its snapshot
+    after 20 episodes continues it exactly."""
+    base = ("progress=false", "tau_D=0.5", "seed=3", "algorithm.lr_final=1e-5", "episodes=40")
+    train(make_cfg(*base, "snapshots=[20]"), tmp_path / "straight")
+    ov = [f"resume={tmp_path / 'straight' / 'checkpoint_ep20.h5'}", "episodes=40"]
+    train(make_cfg(*ov), tmp_path / "resumed", overrides=ov)
+    a, b = _table(tmp_path / "straight" / "metrics.h5"), _table(tmp_path / "resumed" / "metrics.h5")
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
 def test_resume_rejects_a_changed_setting(tmp_path):
     from pirl_cli.config import ConfigError
 

@@ -5,6 +5,7 @@ mu: 1.0
 reward: sparse      # sparse | shaped
 shaping_c: 0.05
 lr: 1.0e-3
+lr_final: null      # cosine decay of the learning rate to lr_final over the episodes; null = constant
 eta: 1.0e-3         # target-network soft update
 replay_capacity: 10000
 batch_data: 64      # |S_D|
