@@ -116,7 +116,7 @@ class Trainer:
         self.ep_updates = torch.zeros(K, dtype=torch.long)
         self.records: list[list[tuple]] = [[] for _ in range(K)]
         self._set_lr()
-    
+
     # ------------------------------------------------------------------------------------
     def _hot(self) -> _HotState:
         """Buffers of the hot path, built on first use (and rebuilt if replaced)."""
