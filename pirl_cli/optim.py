@@ -20,8 +20,8 @@ _FUSED = hasattr(torch, "_fused_adam_")
 
 class MaskedAdam:
     def __init__(
-        self, theta: torch.Tensor, lr: float | torch.Tensor, betas: tuple[float, float] = (0.9, 0.999),
-        eps: float = 1e-8,
+        self, theta: torch.Tensor, lr: float | torch.Tensor,
+        betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8,
     ):
         self.theta = theta
         self.lr = lr if isinstance(lr, torch.Tensor) else float(lr)
