@@ -356,6 +356,9 @@ def _report(s: Settings, tables, figs, wall, t_train, t_eval, sol) -> Path:
         lines.append(f"| {a} | " + " | ".join(_ms(row[e]) for e in s.snapshots) + " |")
     lines += ["", f"Exact optimum: {tables['exact_mean_paper100']:.4f}.", "", "## Figures", ""]
     lines += [f"![{Path(f).stem}]({Path(f).name})" for f in figs]
+    ablation = Path(__file__).resolve().parent.parent / "docs" / "ablation.md"
+    if ablation.exists():  # the tuning study behind the default settings (source checkout)
+        lines += ["", ablation.read_text().strip()]
     path = s.out / "REPORT.md"
     tmp = s.out / ".REPORT.md.tmp"
     tmp.write_text("\n".join(lines) + "\n")

@@ -1,11 +1,12 @@
-# PIRL (Algorithm 1): DQN + PDE residual loss + boundary loss.
+# PIRL (Algorithm 1): DQN + PDE residual loss + boundary loss; the tuned default (see README).
+# The paper's own settings are algorithm=pirl_paper.
 name: pirl
 lam: null           # null: the paper's value for tau_D (1e-2 at 2.0, 5e-3 at 1.5, 3e-3 at 1.0)
 mu: 1.0
 reward: sparse      # sparse | shaped
 shaping_c: 0.05
 lr: 1.0e-3
-lr_final: null      # cosine decay of the learning rate to lr_final over the episodes; null = constant
+lr_final: 1.0e-5     # cosine decay of the learning rate to lr_final over the episodes (null = constant): tuned, see README
 eta: 1.0e-3         # target-network soft update
 replay_capacity: 10000
 batch_data: 64      # |S_D|

@@ -1,0 +1,10 @@
+# PIRL with the paper's settings as DESIGN section 3 states them: Adam at a constant learning
+# rate (the toolbox default range; 1e-3, as 1e-2 learned worse here), eta = 1e-3, epsilon from
+# 1 decaying by (1 - 2e-4) per step to 0.01, 64/64/64 points. The tuned default `pirl` differs
+# only by the cosine learning-rate decay (lr_final).
+defaults:
+  - pirl
+  - _self_
+name: pirl_paper
+lr: 1.0e-3
+lr_final: null
