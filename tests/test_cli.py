@@ -142,3 +142,18 @@ def test_help_describes_every_command():
         assert cmd in p.stdout
     p = run_cli("train", "--help")
     assert p.returncode == 0 and "OVERRIDES" in p.stdout
+
+
+@pytest.mark.parametrize("version", [0, 2])
+def test_evaluate_rejects_other_format_versions(trained, tmp_path, version):
+    import shutil
+
+    run, _ = trained
+    ckpt = tmp_path / "checkpoint.h5"
+    shutil.copy(run / "checkpoint.h5", ckpt)
+    with h5py.File(ckpt, "r+") as f:
+        f.attrs["format_version"] = version
+    p = run_cli("evaluate", str(ckpt))
+    assert p.returncode == 2
+    assert f"format version {version}" in p.stderr and "reads version 1" in p.stderr
+    assert not (tmp_path / "evaluation.h5").exists()
