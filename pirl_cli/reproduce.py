@@ -135,13 +135,13 @@ def reproduce(s: Settings) -> dict:
     system = Beard()
     sol = exact_solution(system, 20)
     keys = sorted(by_setting)
-    evals = Parallel(n_jobs=s.n_jobs)(
+    evals = Parallel(n_jobs=s.n_jobs, batch_size=1)(
         delayed(_evaluate)(by_setting[k]["checkpoint"], s.paths, s.paths_paper100)
         for k in keys)
     evals = dict(zip(keys, evals, strict=True))
     fig3_keys = [("dqn", 2.0), ("reward_shaping", 2.0), ("pirl", 2.0)]
     snap_jobs = [(k, e) for k in fig3_keys for e in s.snapshots]
-    snaps = Parallel(n_jobs=s.n_jobs)(
+    snaps = Parallel(n_jobs=s.n_jobs, batch_size=1)(
         delayed(_snapshot_safety)(str(Path(by_setting[k]["run_dir"]) / f"checkpoint_ep{e}.h5"),
                                   s.paths_paper100) for k, e in snap_jobs)
     snaps = dict(zip(snap_jobs, snaps, strict=True))
