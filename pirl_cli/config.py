@@ -35,6 +35,7 @@ class AlgorithmConfig:
     shaping_c: float = 0.05
     lr: float = 1e-3
     lr_final: float | None = None
+    lr_decay_episodes: int = 5000
     eta: float = 1e-3
     replay_capacity: int = 10000
     batch_data: int = 64
@@ -157,6 +158,8 @@ def validate_train(cfg: DictConfig) -> dict:
     a = cfg.algorithm
     _need(a.reward in ("sparse", "shaped"), "algorithm.reward", a.reward, "use sparse or shaped")
     _need(a.lr > 0, "algorithm.lr", a.lr, "the learning rate must be > 0")
+    _need(a.lr_decay_episodes >= 1, "algorithm.lr_decay_episodes", a.lr_decay_episodes,
+          "need a positive integer")
     _need(a.lr_final is None or 0 <= a.lr_final <= a.lr, "algorithm.lr_final", a.lr_final,
           f"need null (constant lr) or 0 <= lr_final <= algorithm.lr={a.lr}")
     _need(0 < a.eta <= 1, "algorithm.eta", a.eta, "the soft-update factor must be in (0, 1]")

@@ -81,7 +81,7 @@ class Trainer:
         self.theta_hat = self.theta.detach().clone()
         self.opt = MaskedAdam(self.theta, lr=a.lr)
         self.lr, self.lr_final = float(a.lr), (None if a.lr_final is None else float(a.lr_final))
-        self.episodes_total = int(cfg.episodes)
+        self.lr_decay_episodes = int(a.lr_decay_episodes)
         self.eta = float(a.eta)
         self.replay = EnsembleReplay(K, int(a.replay_capacity), self.in_dim, dtype)
         self.nD, self.nP, self.nB = int(a.batch_data), int(a.batch_pde), int(a.batch_boundary)
@@ -229,11 +229,13 @@ class Trainer:
         self._set_lr()
 
     def _set_lr(self) -> None:
-        """Cosine learning-rate schedule from ``lr`` to ``lr_final`` over each member's own
-        episodes (``lr_final: null`` keeps ``lr`` constant)."""
+        """Cosine learning-rate schedule from ``lr`` to ``lr_final`` over the first
+        ``lr_decay_episodes`` of each member's own episodes, then constant (``lr_final: null``
+        keeps ``lr`` constant). It does not depend on the run's planned length, so a run
+        extended by a resume follows the same schedule as one planned that long."""
         if self.lr_final is None:
             return
-        frac = (self.episodes_done.double() / self.episodes_total).clamp(0.0, 1.0)
+        frac = (self.episodes_done.double() / self.lr_decay_episodes).clamp(0.0, 1.0)
         self.opt.lr = self.lr_final + (self.lr - self.lr_final) * 0.5 * (
             1.0 + torch.cos(math.pi * frac))
 

@@ -44,9 +44,10 @@ def test_resume_gives_the_same_numbers(tmp_path):
 
 
 def test_resume_from_a_snapshot_with_lr_schedule(tmp_path):
-    """The cosine schedule runs over `episodes`; resuming a 40-episode run from its snapshot
-    after 20 episodes continues it exactly."""
-    base = ("progress=false", "tau_D=0.5", "seed=3", "algorithm.lr_final=1e-5", "episodes=40")
+    """With a fast cosine schedule, resuming a 40-episode run from its snapshot after 20
+    episodes continues it exactly."""
+    base = ("progress=false", "tau_D=0.5", "seed=3", "algorithm.lr_final=1e-5",
+            "algorithm.lr_decay_episodes=30", "episodes=40")
     train(make_cfg(*base, "snapshots=[20]"), tmp_path / "straight")
     ov = [f"resume={tmp_path / 'straight' / 'checkpoint_ep20.h5'}", "episodes=40"]
     train(make_cfg(*ov), tmp_path / "resumed", overrides=ov)

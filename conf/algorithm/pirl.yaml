@@ -6,7 +6,8 @@ mu: 1.0
 reward: sparse      # sparse | shaped
 shaping_c: 0.05
 lr: 1.0e-3
-lr_final: 1.0e-5     # cosine decay of the learning rate to lr_final over the episodes (null = constant): tuned, see README
+lr_final: 1.0e-5    # cosine decay of the learning rate to lr_final (null = constant): tuned
+lr_decay_episodes: 5000  # ... over a member's first lr_decay_episodes episodes, then constant
 eta: 1.0e-3         # target-network soft update
 replay_capacity: 10000
 batch_data: 64      # |S_D|
