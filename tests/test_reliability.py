@@ -120,6 +120,8 @@ def test_kill_9_leaves_the_previous_checkpoint_readable(tmp_path):
 
 
 # --- fuzzing -------------------------------------------------------------------------------
+# Derandomized by default so CI sees the same inputs every run; PIRL_FUZZ_RANDOM=1
+# PIRL_FUZZ_EXAMPLES=300 explores new ones (300 + 300 passed when this was written).
 runner = CliRunner()
 FIXTURE_OK = [HealthCheck.function_scoped_fixture]  # tmp_path is reused across examples
 KEYS = ["system", "network", "algorithm", "lam", "mu", "seed", "device", "dtype", "threads",
@@ -144,7 +146,8 @@ def _check(result, tmp_path, hydra_dirs):
     assert not stray, stray
 
 
-@settings(max_examples=40, deadline=None, suppress_health_check=FIXTURE_OK)
+@settings(max_examples=int(os.environ.get("PIRL_FUZZ_EXAMPLES", 40)), deadline=None,
+          suppress_health_check=FIXTURE_OK, derandomize=not os.environ.get("PIRL_FUZZ_RANDOM"))
 @given(ovs=st.lists(override, max_size=3))
 def test_fuzz_train_overrides(tmp_path, ovs):
     run = tmp_path / "run"
@@ -153,7 +156,8 @@ def test_fuzz_train_overrides(tmp_path, ovs):
     _check(result, tmp_path, [run])
 
 
-@settings(max_examples=25, deadline=None, suppress_health_check=FIXTURE_OK)
+@settings(max_examples=int(os.environ.get("PIRL_FUZZ_EXAMPLES", 25)), deadline=None,
+          suppress_health_check=FIXTURE_OK, derandomize=not os.environ.get("PIRL_FUZZ_RANDOM"))
 @given(blob=st.binary(max_size=2048), hdf5_magic=st.booleans())
 def test_fuzz_checkpoint_bytes(tmp_path, blob, hdf5_magic):
     path = tmp_path / "fake.h5"
