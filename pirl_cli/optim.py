@@ -48,19 +48,29 @@ class MaskedAdam:
              ) -> None:
         """Update members where ``mask [K]`` is true with gradient ``grad [K, P]``
         (``everyone``: the caller already knows whether ``mask`` is all true)."""
-        if not _FUSED or isinstance(self.lr, torch.Tensor):
+        if not _FUSED:
             return self._step_ops(grad, mask)
         th, m, v, t, g = self._rows(grad)
         if everyone is None:
             everyone = bool(mask.all())
-        if not everyone:
-            idx = torch.nonzero(mask).flatten().tolist()
-            th, m, v, t, g = ([x[k] for k in idx] for x in (th, m, v, t, g))
-            if not idx:
-                return
-        torch._foreach_add_(t, 1.0)
-        torch._fused_adam_(th, g, m, v, [], t, lr=self.lr, beta1=self.b1, beta2=self.b2,
-                           weight_decay=0.0, eps=self.eps, amsgrad=False, maximize=False)
+        idx = list(range(len(th))) if everyone else torch.nonzero(mask).flatten().tolist()
+        if not idx:
+            return
+        if isinstance(self.lr, torch.Tensor):
+            # a per-member schedule: one fused call per distinct learning rate
+            groups: dict[float, list[int]] = {}
+            lrs = self.lr.tolist()
+            for k in idx:
+                groups.setdefault(lrs[k], []).append(k)
+        else:
+            groups = {self.lr: idx}
+        for lr, ks in groups.items():
+            sel = [[x[k] for k in ks] for x in (th, m, v, t, g)] if len(ks) != len(th) \
+                else [th, m, v, t, g]
+            torch._foreach_add_(sel[3], 1.0)
+            torch._fused_adam_(sel[0], sel[4], sel[1], sel[2], [], sel[3], lr=lr,
+                               beta1=self.b1, beta2=self.b2, weight_decay=0.0, eps=self.eps,
+                               amsgrad=False, maximize=False)
 
     @torch.no_grad()
     def _step_ops(self, grad: torch.Tensor, mask: torch.Tensor) -> None:
