@@ -14,6 +14,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from .config import ConfigError, build_system
 from .model import EnsembleMLP
+from .montecarlo import greedy_policy
 from .storage import CHECKPOINT_FORMAT, StorageError, open_pirl_file
 from .systems.base import System
 
@@ -81,20 +82,14 @@ class Critic:
         """The critic's safety-probability estimate ``max_a Q([tau, x], a)``: ``[K, B]``."""
         return self.q(tau, x).max(dim=-1).values
 
-    def greedy(self, tau: float, x: torch.Tensor) -> torch.Tensor:
-        """Greedy action indices ``[K, B]``."""
-        return self.q(tau, x).argmax(dim=-1)
-
     def policy(self, member: int):
         """The greedy policy of one member as ``(n_remaining [B], x [B, n]) -> u [B, m]``."""
         dt = self.system.dt
-        actions = self.system.actions
+        theta = self.model.theta[member:member + 1]
 
-        def pi(n_remaining: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-            x = x.to(self.model.theta.dtype)
+        def q_fn(n_remaining: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+            x = x.to(theta.dtype)
             s = torch.cat(((n_remaining.to(x.dtype) * dt)[:, None], x), dim=-1)
-            theta = self.model.theta[member:member + 1]
-            a = self.model(s.unsqueeze(0), theta)[0].argmax(dim=-1)
-            return actions.to(x.dtype)[a]
+            return self.model(s.unsqueeze(0), theta)[0]
 
-        return pi
+        return greedy_policy(self.system, q_fn)

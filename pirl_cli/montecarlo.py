@@ -93,17 +93,6 @@ def greedy_policy(system: System, q_fn: Callable[[torch.Tensor, torch.Tensor], t
     return policy
 
 
-def index_policy(system: System, index_fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
-                 ) -> Policy:
-    """Policy from an action-index function ``index_fn(n_remaining, x) -> LongTensor [B]``."""
-    acts = system.actions
-
-    def policy(n_remaining: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-        return acts.to(x)[index_fn(n_remaining, x).to(torch.long)]
-
-    return policy
-
-
 # --------------------------------------------------------------------------------------------
 # simulation
 # --------------------------------------------------------------------------------------------
