@@ -46,6 +46,7 @@ class AlgorithmConfig:
     eps_decay: float = 2e-4
     eps_min: float = 0.01
     boundary_eps: float = 0.0
+    boundary_lateral: float = 0.5
 
 
 @dataclass
@@ -166,7 +167,9 @@ def validate_train(cfg: DictConfig) -> dict:
     for key in ("replay_capacity", "batch_data", "batch_pde", "learning_starts"):
         _need(a[key] >= 1, f"algorithm.{key}", a[key], "need a positive integer")
     _need(a.batch_boundary >= 2, "algorithm.batch_boundary", a.batch_boundary,
-          "need an integer >= 2 (half terminal, half lateral)")
+          "need an integer >= 2 (terminal and lateral points)")
+    _need(0 <= a.boundary_lateral <= 1, "algorithm.boundary_lateral", a.boundary_lateral,
+          "need a fraction in [0, 1] of S_B on the lateral boundary")
     _need(a.learning_starts <= a.replay_capacity, "algorithm.learning_starts",
           a.learning_starts, f"must be <= algorithm.replay_capacity={a.replay_capacity}")
     _need(0 <= a.eps_min <= a.eps_start <= 1, "algorithm.eps_start", a.eps_start,

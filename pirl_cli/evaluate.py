@@ -30,15 +30,18 @@ from .config import ConfigError, whole_steps
 from .critic import Critic
 from .montecarlo import grid_mean_se, make_grid, safety_probability, to_grid
 from .reference import DEFAULT_CACHE, exact_solution
+from .regret import regret_decomposition
 from .storage import atomic_h5, stamp
 
 EVAL_FORMAT = "pirl-evaluation"
 SETTINGS = {"tau": None, "paths": 1000, "paths_paper100": 100, "seed": 0,
-            "integrator": "euler", "mc": True, "exact": True, "cache_dir": DEFAULT_CACHE}
+            "integrator": "euler", "mc": True, "exact": True, "cache_dir": DEFAULT_CACHE,
+            "regret_paths": 0}
 SUMMARY_KEYS = ("critic_mean", "policy_mc_mean", "exact_mean", "mse_critic_vs_mc",
                 "mse_critic_vs_mc_se", "mse_critic_vs_exact", "mse_policy_mc_vs_exact",
                 "mse_policy_mc_vs_exact_se", "policy_mc_mean_paper100",
-                "policy_mc_mean_paper100_se", "exact_mean_paper100", "optimality_gap_paper100")
+                "policy_mc_mean_paper100_se", "exact_mean_paper100", "optimality_gap_paper100",
+                "regret_sum", "regret_sum_se")
 
 
 def parse_settings(args: list[str]) -> dict:
@@ -56,7 +59,8 @@ def parse_settings(args: list[str]) -> dict:
         except Exception:
             raise ConfigError(f"{key}={val!r} cannot be parsed") from None
     casts = {"tau": float, "paths": int, "paths_paper100": int, "seed": int,
-             "integrator": str, "mc": bool, "exact": bool, "cache_dir": str}
+             "integrator": str, "mc": bool, "exact": bool, "cache_dir": str,
+             "regret_paths": int}
     for key, cast in casts.items():
         if out[key] is None:
             continue
@@ -69,6 +73,9 @@ def parse_settings(args: list[str]) -> dict:
     for key in ("paths", "paths_paper100"):
         if out[key] < 1:
             raise ConfigError(f"{key}={out[key]} is invalid: need at least 1 path per start")
+    if out["regret_paths"] < 0:
+        raise ConfigError(f"regret_paths={out['regret_paths']} is invalid: need 0 (off) or "
+                          f"the number of paths per start of the regret decomposition")
     return out
 
 
@@ -83,8 +90,13 @@ def mse_with_se(est: np.ndarray, mc: np.ndarray, se: np.ndarray) -> tuple[float,
 def evaluate_checkpoint(checkpoint: str | Path, tau: float | None = None, paths: int = 1000,
                         paths_paper100: int = 100, seed: int = 0, integrator: str = "euler",
                         mc: bool = True, exact: bool = True,
-                        cache_dir: str = DEFAULT_CACHE) -> dict:
-    """Evaluate every member of ``checkpoint``; write ``evaluation.h5``; return the results."""
+                        cache_dir: str = DEFAULT_CACHE, regret_paths: int = 0) -> dict:
+    """Evaluate every member of ``checkpoint``; write ``evaluation.h5``; return the results.
+
+    ``regret_paths > 0`` adds the regret decomposition of each member's greedy policy on the
+    100x100 grid (:mod:`pirl_cli.regret`; Euler and an exact solution needed): where, in steps
+    to go, the policy's gap to ``Psi*`` arises.
+    """
     critic = Critic.load(checkpoint)
     system = critic.system
     tau = float(critic.cfg.tau) if tau is None else float(tau)
@@ -145,6 +157,12 @@ def evaluate_checkpoint(checkpoint: str | Path, tau: float | None = None, paths:
                 (m["mse_policy_mc_vs_exact"], m["mse_policy_mc_vs_exact_se"],
                  _) = mse_with_se(pg, exact_grid, seg)
                 m["optimality_gap_paper100"] = exact_mean100 - m["policy_mc_mean_paper100"]
+        if regret_paths > 0 and sol is not None and integrator == "euler":
+            per_step, _, rse = regret_decomposition(system, critic.policy(k), sol,
+                                                    p100_starts, regret_paths, generator=gen)
+            m["regret_by_step"] = per_step.tolist()  # index k: N - k steps to go
+            m["regret_sum"] = float(per_step.sum())
+            m["regret_sum_se"] = rse
         members.append(m)
     result = {
         "checkpoint": str(checkpoint),
@@ -171,7 +189,7 @@ def evaluate_checkpoint(checkpoint: str | Path, tau: float | None = None, paths:
         f.create_dataset("x2", data=x2, track_times=False)
         f.create_dataset("seeds", data=np.asarray(critic.seeds), track_times=False)
         for key in ("critic_grid", "greedy_action_grid", "policy_mc_grid", "policy_mc_se_grid",
-                    "exact_grid"):
+                    "exact_grid", "regret_by_step"):
             if key in members[0]:
                 f.create_dataset(key, data=np.stack([m[key] for m in members]),
                                  track_times=False)
@@ -202,7 +220,8 @@ def print_evaluation(result: dict) -> None:
             ("MSE MC-exact", "mse_policy_mc_vs_exact", "{:.2e}"),
             ("policy 100x100", "policy_mc_mean_paper100", "{:.4f}"),
             ("exact 100x100", "exact_mean_paper100", "{:.4f}"),
-            ("gap 100x100", "optimality_gap_paper100", "{:+.4f}")]
+            ("gap 100x100", "optimality_gap_paper100", "{:+.4f}"),
+            ("gap by regret", "regret_sum", "{:+.4f}")]
     # one row per metric, one column per member: fits a terminal for up to ~8 members
     table.add_column("metric")
     for m in members:

@@ -81,16 +81,18 @@ def pde_points(system: System, tau: float, u: torch.Tensor) -> torch.Tensor:
 
 
 def boundary_points(
-    system: System, tau: float, u: torch.Tensor, eps: float = 0.0
+    system: System, tau: float, u: torch.Tensor, eps: float = 0.0, lateral: float = 0.5
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """``S_B``: first half at ``h = 0`` with ``x ~ U(Omega_P)`` (target ``l_eps(x)``), second
-    half on the lateral boundary, ``h ~ U[0, tau]``, ``x ~ U(Omega_B)`` (target 0).
+    """``S_B``: the terminal points at ``h = 0`` with ``x ~ U(Omega_P)`` (target ``l_eps(x)``),
+    then the lateral-boundary points, ``h ~ U[0, tau]``, ``x ~ U(Omega_B)`` (target 0).
 
-    ``u [..., M, 2 + n]`` uniforms; returns states ``[..., M, 1 + n]`` and targets ``[..., M]``.
+    ``lateral`` is the lateral fraction (DESIGN 3: one half, the default); the lateral count
+    is ``round(lateral * M)``. ``u [..., M, 2 + n]`` uniforms; returns states
+    ``[..., M, 1 + n]`` and targets ``[..., M]``.
     """
     m = u.shape[-2]
-    half = m // 2
-    ut, ul = u[..., :half, :], u[..., half:, :]
+    n_term = m - round(lateral * m)
+    ut, ul = u[..., :n_term, :], u[..., n_term:, :]
     n = system.state_dim
     x_t = system.omega_P.from_unit(ut[..., 1:1 + n])
     s_t = torch.cat((torch.zeros_like(x_t[..., :1]), x_t), dim=-1)

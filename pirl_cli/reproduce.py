@@ -51,12 +51,13 @@ class Settings:
     paths_maps: int = 1000
     n_jobs: int = 2
     window: int = 500
+    regret_paths: int = 2  # paths per start of the PIRL policies' regret decomposition
     extra: tuple[str, ...] = ()
 
     @classmethod
     def quick(cls, out: Path) -> Settings:
         return cls(out=out, seeds=2, episodes=300, snapshots=(100, 200, 300), paths=200,
-                   paths_paper100=20, paths_maps=100, window=50)
+                   paths_paper100=20, paths_maps=100, window=50, regret_paths=1)
 
 
 def _log(msg: str) -> None:
@@ -86,11 +87,12 @@ def _setting(run: dict) -> tuple[str, float]:
     return str(cfg.algorithm.name), float(cfg.tau_D)
 
 
-def _evaluate(ckpt: str, paths: int, paths_paper100: int) -> dict:
+def _evaluate(ckpt: str, paths: int, paths_paper100: int, regret_paths: int = 0) -> dict:
     torch.set_num_threads(1)
     from .evaluate import evaluate_checkpoint
 
-    return evaluate_checkpoint(ckpt, paths=paths, paths_paper100=paths_paper100)
+    return evaluate_checkpoint(ckpt, paths=paths, paths_paper100=paths_paper100,
+                               regret_paths=regret_paths)
 
 
 def _snapshot_safety(ckpt: str, paths: int) -> list[float]:
@@ -136,7 +138,8 @@ def reproduce(s: Settings) -> dict:
     sol = exact_solution(system, 20)
     keys = sorted(by_setting)
     evals = Parallel(n_jobs=s.n_jobs, batch_size=1)(
-        delayed(_evaluate)(by_setting[k]["checkpoint"], s.paths, s.paths_paper100)
+        delayed(_evaluate)(by_setting[k]["checkpoint"], s.paths, s.paths_paper100,
+                           s.regret_paths if k[0] == "pirl" else 0)
         for k in keys)
     evals = dict(zip(keys, evals, strict=True))
     fig3_keys = [("dqn", 2.0), ("reward_shaping", 2.0), ("pirl", 2.0)]
@@ -193,6 +196,7 @@ def _tables(by_setting, evals, snaps, s: Settings) -> dict:
                 "gap": [m["optimality_gap_paper100"] for m in ms],
                 "policy_mean_paper100": [m["policy_mc_mean_paper100"] for m in ms],
                 "unsafe": _unsafe(by_setting[(algo, tau_D)]),
+                "regret_by_step": [m["regret_by_step"] for m in ms if "regret_by_step" in m],
                 "wall_s": res["wall_s"], "updates": res["updates"],
             })
     fig3 = {a: {e: snaps[((a, 2.0), e)] for e in s.snapshots}
@@ -348,8 +352,9 @@ def _report(s: Settings, tables, figs, wall, t_train, t_eval, sol) -> Path:
                      f"{_ms(r['gap'])} | {_ms(r['unsafe'])} | {r['wall_s']:.0f} |")
     se = np.mean(tables["fig4"][0]["mse_critic_vs_mc_se"])
     lines += ["", "MSE critic vs MC includes the MC noise floor mean(p(1-p)/M); its MC "
-              f"standard error per seed is about {se:.1g}.",
-              "", "## Fig. 3: policy safety (100x100 grid mean) after E episodes", "",
+              f"standard error per seed is about {se:.1g}."]
+    lines += _regret_lines(tables, s)
+    lines += ["", "## Fig. 3: policy safety (100x100 grid mean) after E episodes", "",
               "| algorithm | " + " | ".join(f"{e} episodes" for e in s.snapshots) + " |",
               "|---|" + "---|" * len(s.snapshots)]
     for a, row in tables["fig3"].items():
@@ -366,6 +371,29 @@ def _report(s: Settings, tables, figs, wall, t_train, t_eval, sol) -> Path:
     return path
 
 
+def _regret_lines(tables, s: Settings) -> list[str]:
+    """Where the PIRL policies' gap arises, by steps to go (``pirl_cli.regret``)."""
+    rows = [r for r in tables["fig4"] if r["algorithm"] == "pirl" and r["regret_by_step"]]
+    if not rows:
+        return []
+    N = len(rows[0]["regret_by_step"][0])
+    blocks = [(i, min(i + 5, N)) for i in range(0, N, 5)]  # k = 0.. : N - k steps to go
+    heads = [f"n = {N - a}..{N - b + 1}" for a, b in blocks]
+    out = ["", "### Where the policy loses: the gap by steps to go", "",
+           "The gap splits into the expected regret of the action taken with n steps to go, "
+           "along the policy's own paths, against the exact q-values (the performance-difference "
+           f"identity, `pirl_cli/regret.py`; {s.regret_paths} paths per start of the 100x100 "
+           "grid). Mean over seeds; n = 20 is the first step, at tau = 2.", "",
+           "| tau_D | gap (MC) | gap (regret sum) | " + " | ".join(heads) + " |",
+           "|---|---|---|" + "---|" * len(blocks)]
+    for r in rows:
+        reg = np.asarray(r["regret_by_step"])  # [K, N]
+        parts = [f"{reg[:, a:b].sum(1).mean():.4f}" for a, b in blocks]
+        out.append(f"| {r['tau_D']} | {np.mean(r['gap']):.4f} | {reg.sum(1).mean():.4f} | "
+                   + " | ".join(parts) + " |")
+    return out
+
+
 def _save_h5(path: Path, tables: dict, maps: dict) -> None:
     from .storage import atomic_h5, stamp
 
@@ -375,8 +403,10 @@ def _save_h5(path: Path, tables: dict, maps: dict) -> None:
             f.create_dataset(f"fig1/{k}", data=np.asarray(v), track_times=False)
         for r in tables["fig4"]:
             g = f.create_group(f"fig4/{r['algorithm']}_tauD{r['tau_D']}")
-            for k in ("mse_critic_vs_mc", "mse_critic_vs_exact", "gap", "unsafe"):
-                g.create_dataset(k, data=np.asarray(r[k]), track_times=False)
+            for k in ("mse_critic_vs_mc", "mse_critic_vs_exact", "gap", "unsafe",
+                      "regret_by_step"):
+                if len(r[k]):
+                    g.create_dataset(k, data=np.asarray(r[k]), track_times=False)
         for a, row in tables["fig3"].items():
             for e, v in row.items():
                 f.create_dataset(f"fig3/{a}/ep{e}", data=np.asarray(v), track_times=False)

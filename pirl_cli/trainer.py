@@ -101,6 +101,7 @@ class Trainer:
         self.shaping_c = float(a.shaping_c)
         self.learning_starts = int(a.learning_starts)
         self.boundary_eps = float(a.boundary_eps)
+        self.boundary_lateral = float(a.boundary_lateral)
         self.eps_min, self.eps_decay = float(a.eps_min), float(a.eps_decay)
         # environment and counters
         self.n = torch.zeros(K, dtype=torch.long)
@@ -367,7 +368,8 @@ class _HotState:
             nz = b[:, sl["noise"]].reshape(C, 2, -1)
             xi.append(normals(nz[:, 0], nz[:, 1]))
             s_B, target_B = problem.boundary_points(
-                sys_, tr.tau, b[:, sl["boundary"]].reshape(C, tr.nB, -1), tr.boundary_eps)
+                sys_, tr.tau, b[:, sl["boundary"]].reshape(C, tr.nB, -1), tr.boundary_eps,
+                tr.boundary_lateral)
             if tr.with_pde:
                 s_P = problem.pde_points(sys_, tr.tau, b[:, sl["pde"]].reshape(C, tr.nP, -1))
                 s_B = torch.cat((s_B, s_P), dim=1)

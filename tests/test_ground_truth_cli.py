@@ -82,7 +82,8 @@ def test_solve_json(tmp_path):
 
 
 def test_evaluate_against_ground_truth(tmp_path, ckpt):
-    doc = _json(run_cli("evaluate", str(ckpt), "paths=100", "paths_paper100=5", "--json"))
+    doc = _json(run_cli("evaluate", str(ckpt), "paths=100", "paths_paper100=20",
+                        "regret_paths=4", "--json"))
     assert doc["tau"] == 0.5 and len(doc["members"]) == 2
     for m in doc["members"]:
         for key in ("mse_critic_vs_mc", "mse_critic_vs_exact", "mse_policy_mc_vs_exact",
@@ -93,6 +94,10 @@ def test_evaluate_against_ground_truth(tmp_path, ckpt):
                           m["exact_mean_paper100"] - m["policy_mc_mean_paper100"])
         c, e = np.asarray(m["critic_grid"]), np.asarray(m["exact_grid"])
         assert np.isclose(m["mse_critic_vs_exact"], np.mean((c - e) ** 2))
+        # the regret decomposition sums to the same gap, up to both Monte Carlo errors
+        assert len(m["regret_by_step"]) == doc["n_steps"] and min(m["regret_by_step"]) >= 0
+        tol = 4 * np.hypot(m["regret_sum_se"], m["policy_mc_mean_paper100_se"]) + 2e-3
+        assert abs(m["regret_sum"] - m["optimality_gap_paper100"]) < tol
     p = run_cli("compare", str(ckpt.parent), f"out={tmp_path / 'cmp'}", "--json")
     groups = _json(p)["groups"]
     assert groups[0]["seeds"] == 2 and "mse_critic_vs_mc" in groups[0]
@@ -100,6 +105,6 @@ def test_evaluate_against_ground_truth(tmp_path, ckpt):
 
 def test_evaluate_bad_setting(ckpt):
     for arg, needle in (("paths=0", "paths=0 is invalid"), ("bogus=1", "unknown setting"),
-                        ("tau=0.25", "whole number")):
+                        ("tau=0.25", "whole number"), ("regret_paths=-1", "regret_paths=-1")):
         p = run_cli("evaluate", str(ckpt), arg)
         assert p.returncode == 2 and needle in p.stderr, p.stderr

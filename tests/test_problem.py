@@ -103,6 +103,17 @@ def test_boundary_points_lie_on_their_sets():
     assert torch.all(target[0, 32:] == 0.0)
 
 
+@pytest.mark.parametrize("lateral, n_lateral", [(0.0, 0), (0.25, 16), (1.0, 64)])
+def test_boundary_lateral_fraction(lateral, n_lateral):
+    system = Beard()
+    u = torch.rand(64, 4, generator=torch.Generator().manual_seed(1))
+    s, target = problem.boundary_points(system, 2.0, u, lateral=lateral)
+    on_edge = s[:, 2].abs() == 1.0
+    assert int(on_edge.sum()) == n_lateral
+    assert torch.all(s[~on_edge, 0] == 0) and torch.all(target[~on_edge] == 1.0)
+    assert torch.all(target[on_edge] == 0.0)
+
+
 def test_pde_points_fill_their_box():
     system = Beard()
     u = torch.rand(1, 4000, 3, generator=torch.Generator().manual_seed(0))

@@ -18,3 +18,4 @@ eps_start: 1.0
 eps_decay: 2.0e-4   # epsilon <- max(eps_min, epsilon * (1 - eps_decay)) every step
 eps_min: 0.01
 boundary_eps: 0.0   # eps of l_eps; 0 = the indicator 1[x in C] (the paper's experiments)
+boundary_lateral: 0.5  # fraction of S_B on the lateral boundary dC (the paper: one half)

@@ -1,0 +1,53 @@
+"""The regret decomposition against things that cannot be wrong: zero for the DP's own greedy
+policy, and summing to ``Psi* - Psi^pi`` (by an independent Monte Carlo) for a fixed policy."""
+
+import numpy as np
+import pytest
+import torch
+
+from pirl_cli import dp
+from pirl_cli.montecarlo import constant_policy, safety_probability
+from pirl_cli.regret import regret_decomposition
+from pirl_cli.systems.beard import Beard
+
+N = 6
+
+
+@pytest.fixture(scope="module")
+def setup():
+    system = Beard()
+    sol = dp.solve(system, N)
+    g = torch.Generator().manual_seed(0)
+    starts = torch.stack([torch.rand(40, generator=g) * 3 - 1.5,
+                          torch.rand(40, generator=g) * 2 - 1], dim=-1).double()
+    return system, sol, starts
+
+
+def test_dp_greedy_policy_has_no_regret(setup):
+    system, sol, starts = setup
+    per_step, per_start, _ = regret_decomposition(
+        system, sol.policy(), sol, starts, 20, generator=torch.Generator().manual_seed(1))
+    assert per_step.shape == (N,) and per_start.shape == (starts.shape[0],)
+    assert np.all(per_step >= 0) and per_step.sum() < 1e-9
+
+
+@pytest.mark.parametrize("u", [0.0, 1.0])
+def test_regret_sums_to_the_gap(setup, u):
+    system, sol, starts = setup
+    pol = constant_policy(system, u)
+    per_step, per_start, se = regret_decomposition(
+        system, pol, sol, starts, 2000, generator=torch.Generator().manual_seed(2))
+    p, p_se = safety_probability(system, pol, starts, N, 20000, dtype=torch.float64,
+                                 generator=torch.Generator().manual_seed(3))
+    gap = float(sol.value(N, starts).mean()) - float(p.mean())
+    se_gap = float(np.sqrt((p_se**2).sum()) / len(p))
+    assert gap > 0.01  # a constant control is clearly suboptimal here: the test has teeth
+    assert abs(per_step.sum() - gap) < 4 * np.hypot(se, se_gap) + 2e-4  # 2e-4: DP interpolation
+    assert np.isclose(per_start.mean(), per_step.sum())
+
+
+def test_rejects_actions_outside_the_action_set(setup):
+    system, sol, starts = setup
+    with pytest.raises(ValueError, match="outside system.actions"):
+        regret_decomposition(system, constant_policy(system, 0.3), sol, starts, 2,
+                             generator=torch.Generator().manual_seed(0))
