@@ -86,12 +86,12 @@ def boundary_points(
     """``S_B``: the terminal points at ``h = 0`` with ``x ~ U(Omega_P)`` (target ``l_eps(x)``),
     then the lateral-boundary points, ``h ~ U[0, tau]``, ``x ~ U(Omega_B)`` (target 0).
 
-    ``lateral`` is the lateral fraction (DESIGN 3: one half, the default); the lateral count
-    is ``round(lateral * M)``. ``u [..., M, 2 + n]`` uniforms; returns states
-    ``[..., M, 1 + n]`` and targets ``[..., M]``.
+    ``lateral`` is the lateral fraction (DESIGN 3: one half, the default); ``floor((1 - lateral)
+    M)`` points are terminal, the rest lateral (at 0.5 and odd ``M`` the extra one is lateral).
+    ``u [..., M, 2 + n]`` uniforms; returns states ``[..., M, 1 + n]`` and targets ``[..., M]``.
     """
     m = u.shape[-2]
-    n_term = m - round(lateral * m)
+    n_term = int(m * (1.0 - lateral))
     ut, ul = u[..., :n_term, :], u[..., n_term:, :]
     n = system.state_dim
     x_t = system.omega_P.from_unit(ut[..., 1:1 + n])

@@ -103,10 +103,11 @@ def test_boundary_points_lie_on_their_sets():
     assert torch.all(target[0, 32:] == 0.0)
 
 
-@pytest.mark.parametrize("lateral, n_lateral", [(0.0, 0), (0.25, 16), (1.0, 64)])
-def test_boundary_lateral_fraction(lateral, n_lateral):
+@pytest.mark.parametrize("lateral, m, n_lateral",
+                         [(0.0, 64, 0), (0.25, 64, 16), (1.0, 64, 64), (0.5, 65, 33)])
+def test_boundary_lateral_fraction(lateral, m, n_lateral):
     system = Beard()
-    u = torch.rand(64, 4, generator=torch.Generator().manual_seed(1))
+    u = torch.rand(m, 4, generator=torch.Generator().manual_seed(1))
     s, target = problem.boundary_points(system, 2.0, u, lateral=lateral)
     on_edge = s[:, 2].abs() == 1.0
     assert int(on_edge.sum()) == n_lateral
