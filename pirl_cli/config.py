@@ -47,6 +47,8 @@ class AlgorithmConfig:
     eps_min: float = 0.01
     boundary_eps: float = 0.0
     boundary_lateral: float = 0.5
+    boundary_actions: str = "greedy"
+    double_q: bool = False
 
 
 @dataclass
@@ -170,6 +172,8 @@ def validate_train(cfg: DictConfig) -> dict:
           "need an integer >= 2 (terminal and lateral points)")
     _need(0 <= a.boundary_lateral <= 1, "algorithm.boundary_lateral", a.boundary_lateral,
           "need a fraction in [0, 1] of S_B on the lateral boundary")
+    _need(a.boundary_actions in ("greedy", "all"), "algorithm.boundary_actions",
+          a.boundary_actions, "use greedy (the paper: Q(s, a*) only) or all (every action)")
     _need(a.learning_starts <= a.replay_capacity, "algorithm.learning_starts",
           a.learning_starts, f"must be <= algorithm.replay_capacity={a.replay_capacity}")
     _need(0 <= a.eps_min <= a.eps_start <= 1, "algorithm.eps_start", a.eps_start,

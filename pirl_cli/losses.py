@@ -9,7 +9,11 @@
   ``W_P = dQ/ds(s,a*) . f~(s,a*) + 1/2 tr[sigma~ sigma~^T d2Q/ds2(s,a*)]`` with
   ``f~ = [-1; f(x,a*)]`` and ``sigma~ = [0; sigma(x,a*)]``, the trace as the sum of the ``w``
   second directional derivatives along the columns of ``sigma~``.
-- ``L_B``: mean squared boundary residual ``Q(s_m, a*_m) - l_eps(x_m)``.
+- ``L_B``: mean squared boundary residual ``Q(s_m, a*_m) - l_eps(x_m)`` (the paper), or, with
+  ``a_B=None``, the mean over every action of ``Q(s_m, a) - l_eps(x_m)``. Both boundary sets
+  are exact for every action of the discrete-time problem (Proposition 1): at ``h = 0`` the next
+  state is absorbing, so ``q([0,x], a) = r = 1[x in C]`` whatever ``a``; a state on ``dC`` is
+  outside the open safe set, hence absorbing with ``q = 0`` for every ``a``.
 
 Every function returns per-member values ``[K]`` so that the logged terms are raw and the caller
 weights them (DeepReach style).
@@ -62,10 +66,20 @@ def pde_residual(
 
 
 def td_target(
-    q_next: torch.Tensor, reward: torch.Tensor, done: torch.Tensor
+    q_next: torch.Tensor, reward: torch.Tensor, done: torch.Tensor,
+    q_next_online: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """``y = r + (1 - done) * max_a Qhat(s', a)``; ``q_next [K, B, A]`` from the target net."""
-    return torch.where(done, reward, reward + q_next.amax(dim=-1))
+    """``y = r + (1 - done) * max_a Qhat(s', a)``; ``q_next [K, B, A]`` from the target net.
+
+    With ``q_next_online`` (the online network at ``s'``) the double-DQN target
+    ``r + Qhat(s', argmax_a Q(s', a))`` (van Hasselt et al. 2016): the online network picks the
+    action, the target network values it, which removes the max's upward bias.
+    """
+    if q_next_online is None:
+        v_next = q_next.amax(dim=-1)
+    else:
+        v_next = q_next.gather(-1, q_next_online.argmax(dim=-1, keepdim=True)).squeeze(-1)
+    return torch.where(done, reward, reward + v_next)
 
 
 
@@ -79,11 +93,13 @@ def loss_terms(
     s_P: torch.Tensor,
     a_P: torch.Tensor,
     s_B: torch.Tensor,
-    a_B: torch.Tensor,
+    a_B: torch.Tensor | None,
     target_B: torch.Tensor,
     with_pde: bool = True,
 ) -> dict[str, torch.Tensor]:
     """Raw per-member loss terms ``{"data", "pde", "boundary"}``, each ``[K]``.
+
+    ``a_B=None`` imposes the boundary condition on every action (mean over points and actions).
 
     With ``with_pde=False`` (``lambda = 0`` for every member) the residual is not computed and
     ``pde`` is reported as 0; the data and boundary terms are then one plain forward pass.
@@ -97,9 +113,12 @@ def loss_terms(
         q_extra = model(extra)
         pde = torch.zeros(s_D.shape[0], dtype=s_D.dtype)
     q_D = q_extra[:, :E_D].gather(-1, a_D.unsqueeze(-1)).squeeze(-1)
-    q_B = q_extra[:, E_D:].gather(-1, a_B.unsqueeze(-1)).squeeze(-1)
     data = ((q_D - y_D) ** 2).mean(dim=-1)
-    boundary = ((q_B - target_B) ** 2).mean(dim=-1)
+    if a_B is None:
+        boundary = ((q_extra[:, E_D:] - target_B.unsqueeze(-1)) ** 2).mean(dim=(-1, -2))
+    else:
+        q_B = q_extra[:, E_D:].gather(-1, a_B.unsqueeze(-1)).squeeze(-1)
+        boundary = ((q_B - target_B) ** 2).mean(dim=-1)
     return {"data": data, "pde": pde, "boundary": boundary}
 
 
@@ -146,7 +165,7 @@ def fused_terms_and_grad(
     ws, system: System, theta: torch.Tensor, q_B: torch.Tensor, *,
     s_D: torch.Tensor, a_D: torch.Tensor, y_D: torch.Tensor,
     s_P: torch.Tensor | None, a_P: torch.Tensor | None,
-    a_B: torch.Tensor, target_B: torch.Tensor,
+    a_B: torch.Tensor | None, target_B: torch.Tensor,
     lam: float, mu: float,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The hand-differentiated hot path of :func:`loss_terms` (same mathematics).
@@ -156,6 +175,7 @@ def fused_terms_and_grad(
     ``S_B``. Returns ``(terms [K, 4], grad [K, P])``: the raw ``data``, ``pde``, ``boundary``
     terms and ``total = data + lam pde + mu boundary`` per member, and
     ``d total_k / d theta_k`` (both buffers of the workspace, overwritten by the next call).
+    ``a_B=None`` imposes the boundary condition on every action, as in :func:`loss_terms`.
     """
     dtype = s_D.dtype
     lb = _loss_buffers(ws, system, dtype)
@@ -172,11 +192,17 @@ def fused_terms_and_grad(
     q_D_all, wp_all = ws.jet(theta)
     rD, rP, rB = lb.parts
     rD_u, rP_u, rB_u = lb.parts_u
-    a_D_u, a_B_u = a_D.unsqueeze(-1), ws.unsq(a_B)
+    a_D_u = a_D.unsqueeze(-1)
     torch.gather(q_D_all, -1, a_D_u, out=rD_u)
     rD.sub_(y_D)
-    torch.gather(q_B, -1, a_B_u, out=rB_u)
-    rB.sub_(target_B)
+    if a_B is None:  # every action: the residual [K, nB, A] is kept apart from lb.r
+        a_B_u = None
+        rB.zero_()
+        rB_all = q_B - target_B.unsqueeze(-1)
+    else:
+        a_B_u = ws.unsq(a_B)
+        torch.gather(q_B, -1, a_B_u, out=rB_u)
+        rB.sub_(target_B)
     a_P_u = ws.unsq(a_P) if nP else None
     if nP:
         torch.gather(wp_all, -1, a_P_u, out=rP_u)
@@ -187,9 +213,13 @@ def fused_terms_and_grad(
             torch.mean(sq, dim=-1, out=cols[i])
         else:
             cols[i].zero_()
+    if a_B_u is None:
+        torch.mean(rB_all * rB_all, dim=(-1, -2), out=cols[2])
     torch.mv(lb.terms3, lb.weights, out=cols[3])
     torch.mul(lb.r, lb.coef, out=lb.g)
     gD, gP, gB = lb.gparts
+    if a_B_u is None:
+        gB = rB_all.mul_(2.0 * mu / rB_all[0].numel())
     grad = ws.backward(theta, a_B_u, gB, a_D_u, gD, a_P_u, gP)
     return terms, grad
 

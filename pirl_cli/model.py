@@ -428,20 +428,24 @@ class JetWorkspace:
         raise AssertionError("unreachable")
 
     # -- reverse ----------------------------------------------------------------------------
-    def backward(self, theta: Tensor, a_B: Tensor, g_B: Tensor, a_D: Tensor, g_D: Tensor,
+    def backward(self, theta: Tensor, a_B: Tensor | None, g_B: Tensor, a_D: Tensor, g_D: Tensor,
                  a_P: Tensor | None = None, g_P: Tensor | None = None) -> Tensor:
         """``d loss / d theta [K, P]`` (a buffer, overwritten on the next call).
 
         ``g_B [K, n_B]``, ``g_D [K, n_D]``, ``g_P [K, n_P]``: the loss gradient w.r.t.
         ``Q(S_B)[a_B]``, ``Q(S_D)[a_D]`` and ``W_P[a_P]`` (each may also be given as
-        ``[K, n, 1]``).
+        ``[K, n, 1]``). ``a_B=None``: ``g_B [K, n_B, A]`` is the gradient w.r.t. every output
+        ``Q(S_B)``.
         """
         nc, sc = self.nc, self._sc
         layers = self._layer_views(theta)
         last = len(layers) - 1
         self.gz[last].zero_()
         oB, oD, oP = self._g_out
-        oB.scatter_(2, self.unsq(a_B), self.unsq(g_B))
+        if a_B is None:
+            oB.copy_(g_B)
+        else:
+            oB.scatter_(2, self.unsq(a_B), self.unsq(g_B))
         oD.scatter_(2, self.unsq(a_D), self.unsq(g_D))
         if nc:
             oP.scatter_(2, self.unsq(a_P), self.unsq(g_P))

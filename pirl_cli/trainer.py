@@ -102,6 +102,8 @@ class Trainer:
         self.learning_starts = int(a.learning_starts)
         self.boundary_eps = float(a.boundary_eps)
         self.boundary_lateral = float(a.boundary_lateral)
+        self.boundary_all = a.get("boundary_actions", "greedy") == "all"
+        self.double_q = bool(a.get("double_q", False))
         self.eps_min, self.eps_decay = float(a.eps_min), float(a.eps_decay)
         # environment and counters
         self.n = torch.zeros(K, dtype=torch.long)
@@ -190,10 +192,14 @@ class Trainer:
         ws = hs.ws
         s_D, a_D, r_D, s2_D, done_D = self.replay.sample(hs.replay_u[:, j])
         # 6. TD target from the target network
-        y_D = td_target(_forward(self.model, hs.target_layers(self), s2_D), r_D, done_D)
+        q_online = (_forward(self.model, hs.online_layers, s2_D) if self.double_q
+                    else None)
+        y_D = td_target(_forward(self.model, hs.target_layers(self), s2_D), r_D, done_D,
+                        q_online)
         terms, grad = fused_terms_and_grad(
             ws, self.system, hs.theta, hs.q_B, s_D=s_D, a_D=a_D, y_D=y_D, s_P=hs.s_P,
-            a_P=ws.a_P if ws.nc else None, a_B=ws.a_B, target_B=hs.target_B[:, j],
+            a_P=ws.a_P if ws.nc else None, a_B=None if self.boundary_all else ws.a_B,
+            target_B=hs.target_B[:, j],
             lam=self.lam, mu=self.mu)
         # 7. members are independent: the gradient of the sum is each member's own gradient
         self.opt.step(grad, upd, everyone=everyone)
@@ -327,6 +333,8 @@ class _HotState:
         self.s_env_h, self.s_env_x = ws.s_env[:, 0], ws.s_env[:, 1:]
         self.q_B = ws.zg[-1][:, :tr.nB]
         self.s_P = ws.acts[0][:, ws.p0:ws.p1] if ws.nc else None
+        # views of the online parameters (shared storage: they see the optimiser's steps)
+        self.online_layers = tr.model.layers(self.theta)
         self.chunk_src = None
         self._hat_src, self._hat_layers = None, None
         self._ready_src = None

@@ -49,7 +49,8 @@ def test_boundary_only_variant():
     ("tau=0", "tau"), ("tau_D=-1", "tau_D"), ("mu=-0.5", "mu"), ("num_seeds=0", "num_seeds"),
     ("algorithm.lr=0", "algorithm.lr"), ("network.activation=relu", "network.activation"),
     ("algorithm.batch_boundary=1", "algorithm.batch_boundary"), ("dtype=float16", "dtype"),
-    ("system.dt=-0.1", "system"),
+    ("system.dt=-0.1", "system"), ("algorithm.boundary_actions=some", "algorithm.boundary_actions"),
+    ("algorithm.boundary_lateral=1.5", "algorithm.boundary_lateral"),
 ])
 def test_invalid_values_name_their_key(override, key):
     with pytest.raises(ConfigError) as err:

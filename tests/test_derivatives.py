@@ -148,9 +148,12 @@ def _naive_loss(net, system, bt, lam, mu, detach_hessian=False):
 
         # data and boundary
         qD = q(bt["s_D"][k]).gather(-1, bt["a_D"][k, :, None]).squeeze(-1)
-        qB = q(bt["s_B"][k]).gather(-1, bt["a_B"][k, :, None]).squeeze(-1)
         data = ((qD - bt["y_D"][k]) ** 2).mean()
-        bound = ((qB - bt["target_B"][k]) ** 2).mean()
+        if bt["a_B"] is None:  # every action: mean over points and actions
+            bound = ((q(bt["s_B"][k]) - bt["target_B"][k][:, None]) ** 2).mean()
+        else:
+            qB = q(bt["s_B"][k]).gather(-1, bt["a_B"][k, :, None]).squeeze(-1)
+            bound = ((qB - bt["target_B"][k]) ** 2).mean()
         # PDE residual at the greedy action (a constant)
         s = bt["s_P"][k].clone().requires_grad_(True)
         qa = q(s).gather(-1, bt["a_P"][k, :, None]).squeeze(-1)
@@ -216,11 +219,16 @@ def test_pde_gradient_matches_naive_double_backward(act):
 
 @pytest.mark.parametrize("act", ACTS)
 @pytest.mark.parametrize("with_pde", [True, False])
-def test_full_loss_and_gradient_match_autograd(act, with_pde):
+@pytest.mark.parametrize("boundary_all", [False, True])
+def test_full_loss_and_gradient_match_autograd(act, with_pde, boundary_all):
     """The hand-written reverse pass of L = L_D + lam L_P + mu L_B against autograd (and the
-    naive double backward), per member, with the loss terms themselves."""
+    naive double backward), per member, with the loss terms themselves; the boundary term at
+    the greedy action (the paper) or over every action."""
     net, system = _net(act, K=3, hidden=(6, 5)), _system()
     bt = _batch(3, 5, 4, 6, system.num_actions, seed=7)
+    if boundary_all:
+        greedy_bound = _autograd_jet(net, system, bt, 0.37, 1.3, with_pde)[0]["boundary"]
+        bt["a_B"] = None
     lam, mu = 0.37, 1.3
     t, total, grad_ag = _autograd_jet(net, system, bt, lam, mu, with_pde)
     terms, grad = _fused(net, system, bt, lam, mu, with_pde)
@@ -233,6 +241,8 @@ def test_full_loss_and_gradient_match_autograd(act, with_pde):
     assert torch.allclose(grad, naive, atol=1e-11 * scale, rtol=0)
     if not with_pde:
         assert torch.all(terms[:, 1] == 0)
+    if boundary_all:  # a different term from the greedy-action one
+        assert (t["boundary"] - greedy_bound).abs().min() > 1e-6
 
 
 def test_members_are_independent_in_the_gradient():

@@ -48,13 +48,15 @@ def _assert_same_records(a: list[tuple], b: list[tuple], rtol: float = 1e-5) -> 
                 assert math.isclose(ra[j], rb[j], rel_tol=rtol, abs_tol=1e-9), (e, j, ra, rb)
 
 
-@pytest.mark.parametrize("algo", ["pirl", "dqn"])
+@pytest.mark.parametrize("algo", ["pirl", "dqn", "pirl_all_double"])
 def test_member_equals_standalone_run(algo):
-    ens = _run(EPISODES, f"algorithm={algo}", "num_seeds=3", "seed=5")
+    if algo == "pirl_all_double":  # the boundary condition on every action, double-DQN target
+        algo = "pirl algorithm.boundary_actions=all algorithm.double_q=true"
+    ens = _run(EPISODES, *f"algorithm={algo}".split(), "num_seeds=3", "seed=5")
     assert [len(r) for r in ens.records] == [EPISODES] * 3
     assert int(ens.updates.sum()) > 0
     for k in (0, 2):
-        solo = _run(EPISODES, f"algorithm={algo}", "num_seeds=1", f"seed={5 + k}")
+        solo = _run(EPISODES, *f"algorithm={algo}".split(), "num_seeds=1", f"seed={5 + k}")
         _assert_same_records(ens.records[k], solo.records[0])
         # same weights at the end, to float tolerance (members that finished early froze)
         assert torch.allclose(ens.theta[k], solo.theta[0], rtol=1e-4, atol=1e-6)

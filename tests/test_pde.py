@@ -87,3 +87,16 @@ def test_action_value_not_index_in_drift():
     for a, u in enumerate(system.actions[:, 0].tolist()):
         got = pde_residual(net, system, s, torch.tensor([[a]]))[0]
         assert torch.isclose(got[0, 0], torch.tensor(u, dtype=torch.float64), atol=1e-12)
+
+
+def test_td_target_plain_and_double():
+    """``r + max_a Qhat(s', a)``; double DQN values the online network's argmax with Qhat;
+    a terminal ``s'`` gives ``y = r`` in both."""
+    from pirl_cli.losses import td_target
+
+    q_hat = torch.tensor([[[1.0, 5.0], [3.0, 2.0], [4.0, 7.0]]])
+    q_on = torch.tensor([[[9.0, 0.0], [0.0, 9.0], [0.0, 1.0]]])
+    r = torch.tensor([[0.0, 1.0, 1.0]])
+    done = torch.tensor([[False, False, True]])
+    assert td_target(q_hat, r, done).tolist() == [[5.0, 4.0, 1.0]]
+    assert td_target(q_hat, r, done, q_on).tolist() == [[1.0, 3.0, 1.0]]

@@ -19,3 +19,5 @@ eps_decay: 2.0e-4   # epsilon <- max(eps_min, epsilon * (1 - eps_decay)) every s
 eps_min: 0.01
 boundary_eps: 0.0   # eps of l_eps; 0 = the indicator 1[x in C] (the paper's experiments)
 boundary_lateral: 0.5  # fraction of S_B on the lateral boundary dC (the paper: one half)
+boundary_actions: greedy  # boundary condition on Q(s, a*) only (the paper) or on every action (all)
+double_q: false     # double-DQN target r + Qhat(s', argmax_a Q(s', a)) (tried: not better)

@@ -8,3 +8,5 @@ defaults:
 name: pirl_paper
 lr: 1.0e-3
 lr_final: null
+boundary_actions: greedy   # the paper imposes the boundary conditions on Q(s, a*) only
+double_q: false
