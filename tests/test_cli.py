@@ -33,7 +33,7 @@ def test_train_writes_documented_files(trained):
         assert f.attrs["format"] == "pirl-checkpoint"
         assert int(f.attrs["format_version"]) == 1
         assert "tau_D: 1.0" in f.attrs["config"]
-        assert "lam: 0.003" in f.attrs["config"]  # the paper's lambda for tau_D = 1.0
+        assert "lam: 0.01" in f.attrs["config"]  # the tuned default's lambda (filled in)
         assert f["weights/layer0/W"].shape == (1, 3, 32)
         assert f["weights/layer3/W"].shape == (1, 32, 5)
         for grp in ("target", "optim", "replay", "rng", "env", "counters"):

@@ -15,15 +15,23 @@ def test_defaults_are_the_papers():
     assert cfg.tau == 2.0 and cfg.tau_D == 2.0 and cfg.mu == 1.0
     assert cfg.episodes == 5000
     a = cfg.algorithm
-    assert (a.batch_data, a.batch_pde, a.batch_boundary) == (64, 64, 64)
+    assert (a.batch_data, a.batch_pde, a.batch_boundary) == (64, 128, 64)  # tuned |S_P|
+    p = make_cfg("algorithm=pirl_paper").algorithm
+    assert (p.batch_data, p.batch_pde, p.batch_boundary) == (64, 64, 64)  # the paper's
     assert a.replay_capacity == 10000 and a.eta == 1e-3
     assert validate_train(cfg)["lam"] == 1e-2
 
 
 @pytest.mark.parametrize("tau_D, lam", [(2.0, 1e-2), (1.5, 5e-3), (1.0, 3e-3)])
 def test_paper_lambda_per_data_horizon(tau_D, lam):
-    assert validate_train(make_cfg(f"tau_D={tau_D}"))["lam"] == pytest.approx(lam)
+    cfg = make_cfg("algorithm=pirl_paper", f"tau_D={tau_D}")
+    assert validate_train(cfg)["lam"] == pytest.approx(lam)
     assert paper_lambda(tau_D) == pytest.approx(lam)
+    assert validate_train(make_cfg("lam=null", f"tau_D={tau_D}"))["lam"] == pytest.approx(lam)
+    # the tuned default: 1e-2 at every data horizon, the boundary conditions on every action
+    assert validate_train(make_cfg(f"tau_D={tau_D}"))["lam"] == 1e-2
+    assert make_cfg().algorithm.boundary_actions == "all"
+    assert cfg.algorithm.boundary_actions == "greedy" and cfg.algorithm.lr_final is None
 
 
 def test_explicit_lam_wins():
