@@ -1,6 +1,6 @@
 """Benchmark of the training update (issue 4): naive baseline vs ours, K = 1, 8, 32, a real run.
 
-    .venv/bin/python benchmarks/bench_update.py [--quick] [--threads N] [--compile]
+    .venv/bin/python benchmarks/bench_update.py [--quick] [--threads N] [--compile] [--pde P]
 
 Prints ``name = value`` lines. Everything is timed in one process; the step timings are
 *interleaved* (round-robin blocks of steps, repeated) so that load from other processes hits all
@@ -51,9 +51,15 @@ def out(name: str, value) -> None:
     print(f"{name} = {value}", flush=True)
 
 
+# The paper's sizes (64 data / 64 PDE / 64 boundary points), so that the numbers stay comparable
+# across default changes; the tuned default uses 128 PDE points (--pde 128 measures it).
+PAPER_SIZES = ["algorithm.batch_data=64", "algorithm.batch_pde=64", "algorithm.batch_boundary=64"]
+SIZES = list(PAPER_SIZES)
+
+
 def compose_cfg(*overrides: str):
     with initialize_config_module("pirl_cli.conf", version_base="1.3"):
-        return compose("config", overrides=list(overrides))
+        return compose("config", overrides=[*SIZES, *overrides])
 
 
 # --- (a) the naive baseline ---------------------------------------------------------------
@@ -287,7 +293,11 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     ap.add_argument("--compile", action="store_true", help="also time torch.compile")
     ap.add_argument("--skip-mc-dp", action="store_true", help="skip Monte Carlo and DP")
+    ap.add_argument("--pde", type=int, default=64,
+                    help="PDE collocation points per step (64: the paper's; the default pirl: 128)")
     opt = ap.parse_args()
+    SIZES[:] = [*PAPER_SIZES[:1], f"algorithm.batch_pde={opt.pde}", *PAPER_SIZES[2:]]
+    print(f"sizes = {' '.join(SIZES)}")
     torch.set_num_threads(opt.threads)
     t_start = time.perf_counter()
     out("threads", torch.get_num_threads())
