@@ -53,8 +53,7 @@ def out(name: str, value) -> None:
 
 # The paper's sizes (64 data / 64 PDE / 64 boundary points), so that the numbers stay comparable
 # across default changes; the tuned default uses 128 PDE points (--pde 128 measures it).
-PAPER_SIZES = ["algorithm.batch_data=64", "algorithm.batch_pde=64", "algorithm.batch_boundary=64"]
-SIZES = list(PAPER_SIZES)
+SIZES = ["algorithm.batch_data=64", "algorithm.batch_pde=64", "algorithm.batch_boundary=64"]
 
 
 def compose_cfg(*overrides: str):
@@ -296,7 +295,7 @@ def main() -> None:
     ap.add_argument("--pde", type=int, default=64,
                     help="PDE collocation points per step (64: the paper's; the default pirl: 128)")
     opt = ap.parse_args()
-    SIZES[:] = [*PAPER_SIZES[:1], f"algorithm.batch_pde={opt.pde}", *PAPER_SIZES[2:]]
+    SIZES[1] = f"algorithm.batch_pde={opt.pde}"
     print(f"sizes = {' '.join(SIZES)}")
     torch.set_num_threads(opt.threads)
     t_start = time.perf_counter()

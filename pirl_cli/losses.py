@@ -152,6 +152,7 @@ class _LossBuffers:
         self.gparts = tuple(p.unsqueeze(-1) for p in
                             (self.g[:, :nD], self.g[:, nD:nD + nP], self.g[:, nD + nP:]))
         self.key = None
+        self.rB_all = self.rB_all_sq = None  # boundary residual over every action (a_B=None)
 
 
 def _loss_buffers(ws, system: System, dtype: torch.dtype) -> _LossBuffers:
@@ -198,7 +199,9 @@ def fused_terms_and_grad(
     if a_B is None:  # every action: the residual [K, nB, A] is kept apart from lb.r
         a_B_u = None
         rB.zero_()
-        rB_all = q_B - target_B.unsqueeze(-1)
+        if lb.rB_all is None or lb.rB_all.shape != q_B.shape:
+            lb.rB_all, lb.rB_all_sq = torch.empty_like(q_B), torch.empty_like(q_B)
+        rB_all = torch.sub(q_B, target_B.unsqueeze(-1), out=lb.rB_all)
     else:
         a_B_u = ws.unsq(a_B)
         torch.gather(q_B, -1, a_B_u, out=rB_u)
@@ -214,7 +217,7 @@ def fused_terms_and_grad(
         else:
             cols[i].zero_()
     if a_B_u is None:
-        torch.mean(rB_all * rB_all, dim=(-1, -2), out=cols[2])
+        torch.mean(torch.mul(rB_all, rB_all, out=lb.rB_all_sq), dim=(-1, -2), out=cols[2])
     torch.mv(lb.terms3, lb.weights, out=cols[3])
     torch.mul(lb.r, lb.coef, out=lb.g)
     gD, gP, gB = lb.gparts
