@@ -5,7 +5,9 @@ defaults:
   - _self_
 
 policy: nominal     # nominal | checkpoint | optimal | constant | random
-checkpoint: null    # policy=checkpoint: path of a checkpoint.h5 (every member is simulated)
+checkpoint: null    # policy=checkpoint: path of a checkpoint.h5
+member: null        # policy=checkpoint: null = every member, an index, or ensemble (greedy on
+                    # the members' mean Q)
 u: 0.0              # policy=constant: the control value
 grid: paper100      # paper100 (100x100) | eval10 (10x10) | custom (box + resolution)
 box: null           # grid=custom: [[x1_lo, x1_hi], [x2_lo, x2_hi]]

@@ -11,7 +11,7 @@ box: null           # DP grid box; null = the default (safe set, widened where u
 convergence: false  # also report grid refinement and a Monte Carlo cross-check
 mc_paths: 10000     # paths per test point of the Monte Carlo cross-check
 cache: true         # reuse solutions cached under cache_dir
-cache_dir: outputs/.cache/dp
+cache_dir: null     # null: $PIRL_CACHE_DIR, else outputs/.cache/dp
 threads: null
 plot: true
 progress: true

@@ -5,8 +5,11 @@ holds several), groups runs by the config keys whose values differ between them 
 ``lam``, ``tau_D``, ...; seeds and bookkeeping keys excluded), treats every ensemble member as
 one seed, and reports per group: learning curves (moving mean of the episode return, window
 500 by default, with std bands), unsafe training episodes, and every evaluation metric found in
-``evaluation.h5`` beside the runs' checkpoints. Writes ``comparison.h5``, ``comparison.md`` and
-PNG figures into the output directory.
+``evaluation.h5`` beside the runs' checkpoints, as mean ± std (ddof = 1, :mod:`pirl_cli.stats`)
+and median over seeds. Where a run was evaluated as an ensemble (K > 1), the group also gets an
+``ensemble`` row: the ensemble estimator's metrics (one value per run; mean ± std over the
+group's runs). Writes ``comparison.h5``, ``comparison.md`` and PNG figures into the output
+directory.
 """
 
 from __future__ import annotations
@@ -18,7 +21,16 @@ import numpy as np
 from omegaconf import OmegaConf
 
 from .config import ConfigError
-from .storage import StorageError, atomic_h5, atomic_write_bytes, open_pirl_file, stamp
+from .stats import describe
+from .storage import (
+    READABLE_VERSIONS,
+    StorageError,
+    atomic_h5,
+    atomic_write_bytes,
+    open_pirl_file,
+    read_metrics,
+    stamp,
+)
 
 COMPARE_FORMAT = "pirl-comparison"
 IGNORED_KEYS = {"seed", "resume", "progress", "threads", "device", "checkpoint_every",
@@ -61,17 +73,22 @@ def moving_mean(x: np.ndarray, window: int) -> np.ndarray:
 
 def load_run(run: Path) -> dict:
     """The config, per-member metrics tables and evaluation metrics of one run."""
-    with open_pirl_file(run / "metrics.h5", "pirl-metrics") as f:
+    with open_pirl_file(run / "metrics.h5", "pirl-metrics", READABLE_VERSIONS) as f:
         cfg = OmegaConf.to_container(OmegaConf.create(str(f.attrs["config"])), resolve=True)
-        table = {k: f["episodes"][k][()] for k in f["episodes"]}
         seeds = [int(s) for s in np.asarray(f.attrs["seeds"]).ravel()]
+    table, counts = read_metrics(run / "metrics.h5")
     evals: dict[str, np.ndarray] = {}
+    ensemble: dict[str, float] = {}
     ev = run / "evaluation.h5"
     if ev.exists():
-        with open_pirl_file(ev, "pirl-evaluation") as f:
+        with open_pirl_file(ev, "pirl-evaluation", READABLE_VERSIONS) as f:
             if "summary" in f:
                 evals = {k: np.asarray(f["summary"][k][()], dtype=float) for k in f["summary"]}
-    return {"run": run, "config": cfg, "table": table, "seeds": seeds, "eval": evals}
+            if "ensemble/summary" in f:
+                g = f["ensemble/summary"]
+                ensemble = {k: float(g[k][()]) for k in g}
+    return {"run": run, "config": cfg, "table": table, "counts": counts, "seeds": seeds,
+            "eval": evals, "ensemble": ensemble}
 
 
 def group_runs(runs: list[dict]) -> tuple[list[str], dict[tuple, list[dict]]]:
@@ -91,24 +108,29 @@ def group_runs(runs: list[dict]) -> tuple[list[str], dict[tuple, list[dict]]]:
 
 
 def summarise(group: list[dict], window: int) -> dict:
-    """Mean and std over every member (seed) of a group."""
-    curves, unsafe, ret_final, evals = [], [], [], {}
+    """Statistics over every member (seed) of a group, and over its runs' ensembles."""
+    curves, unsafe, ret_final, evals, ens = [], [], [], {}, {}
     for r in group:
-        t = r["table"]
-        E = t["return"].shape[1]
-        curves.append(moving_mean(t["return"], window))
-        unsafe.append(np.sum(1.0 - t["safe"], axis=1))
-        ret_final.append(np.mean(t["return"][:, max(0, E - 100):], axis=1))
+        t, counts = r["table"], r["counts"]
+        E = int(counts.min())  # the curves of a run in progress: the episodes all members did
+        curves.append(moving_mean(t["return"][:, :E], window))
+        for k, c in enumerate(counts):
+            unsafe.append(float(c - np.sum(t["safe"][k, :c])))
+            ret_final.append(float(np.mean(t["return"][k, max(0, c - 100):c])) if c else np.nan)
         for k, v in r["eval"].items():
             evals.setdefault(k, []).append(np.atleast_1d(v))
+        for k, v in r["ensemble"].items():
+            ens.setdefault(k, []).append(v)
     E = min(c.shape[1] for c in curves)
     curve = np.concatenate([c[:, :E] for c in curves])
     stats = {"seeds": int(curve.shape[0]), "episodes": E}
     for name, vals in [("unsafe_episodes", unsafe), ("final_return_last100", ret_final),
-                       *sorted(evals.items())]:
-        v = np.concatenate(vals)
-        stats[name] = {"mean": float(np.mean(v)), "std": float(np.std(v)), "n": int(v.size)}
-    return {"stats": stats, "curve_mean": curve.mean(0), "curve_std": curve.std(0)}
+                       *sorted((k, np.concatenate(v)) for k, v in evals.items())]:
+        stats[name] = describe(vals)
+    if ens:
+        stats["ensemble"] = {k: describe(v) for k, v in sorted(ens.items())}
+    sd = curve.std(0, ddof=1) if curve.shape[0] > 1 else np.zeros(curve.shape[1])
+    return {"stats": stats, "curve_mean": curve.mean(0), "curve_std": sd}
 
 
 def label(keys: list[str], values: tuple) -> str:
@@ -140,9 +162,13 @@ def compare(paths: list[str], out: str | None = None, window: int = 500) -> dict
             g.create_dataset("curve_mean", data=s["curve_mean"], track_times=False)
             g.create_dataset("curve_std", data=s["curve_std"], track_times=False)
             for name, st in s["stats"].items():
-                if isinstance(st, dict):
-                    g.attrs[f"{name}_mean"] = st["mean"]
-                    g.attrs[f"{name}_std"] = st["std"]
+                if name == "ensemble":
+                    for key, est in st.items():
+                        g.attrs[f"ensemble_{key}_mean"] = est["mean"]
+                        g.attrs[f"ensemble_{key}_std"] = est["std"]
+                elif isinstance(st, dict):
+                    for stat in ("mean", "std", "median"):
+                        g.attrs[f"{name}_{stat}"] = st[stat]
     atomic_write_bytes(out_dir / "comparison.md", markdown_table(result).encode())
     _plot_curves(out_dir / "learning_curves.png", summaries, window)
     result["files"] = [str(out_dir / n) for n in
@@ -154,18 +180,38 @@ def metric_names(result: dict) -> list[str]:
     names: list[str] = []
     for g in result["groups"]:
         for k, v in g.items():
-            if isinstance(v, dict) and k not in names:
+            if isinstance(v, dict) and k != "ensemble" and k not in names:
                 names.append(k)
     return names
+
+
+def _cell(st: dict | None) -> str:
+    if st is None:
+        return "—"
+    if st["n"] == 1:
+        return f"{st['mean']:.4g}"
+    return f"{st['mean']:.4g} ± {st['std']:.2g} (median {st['median']:.4g})"
+
+
+def rows(result: dict) -> list[tuple[str, str, list[str]]]:
+    """``(label, seeds, cells)`` per group, then a row for its ensembles where it has some."""
+    names = metric_names(result)
+    out = []
+    for g in result["groups"]:
+        out.append((g["label"], str(g["seeds"]), [_cell(g.get(n)) for n in names]))
+        if "ensemble" in g:
+            e = g["ensemble"]
+            out.append((f"{g['label']} [ensemble]", f"{len(g['runs'])} run(s)",
+                        [_cell(e.get(n)) for n in names]))
+    return out
 
 
 def markdown_table(result: dict) -> str:
     names = metric_names(result)
     lines = ["| group | seeds | " + " | ".join(names) + " |",
              "|---|---|" + "---|" * len(names)]
-    for g in result["groups"]:
-        cells = [f"{g[n]['mean']:.4g} ± {g[n]['std']:.2g}" if n in g else "—" for n in names]
-        lines.append(f"| {g['label']} | {g['seeds']} | " + " | ".join(cells) + " |")
+    for lab, seeds, cells in rows(result):
+        lines.append(f"| {lab} | {seeds} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -203,10 +249,8 @@ def print_comparison(result: dict) -> None:
     table.add_column("seeds", justify="right")
     for n in names:
         table.add_column(n, justify="right")
-    for g in result["groups"]:
-        table.add_row(g["label"], str(g["seeds"]),
-                      *[f"{g[n]['mean']:.4g} ± {g[n]['std']:.2g}" if n in g else "—"
-                        for n in names])
+    for lab, seeds, cells in rows(result):
+        table.add_row(lab, seeds, *cells)
     console = Console()
     console.print(table)
     for p in result["files"]:

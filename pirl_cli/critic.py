@@ -15,7 +15,7 @@ from omegaconf import DictConfig, OmegaConf
 from .config import ConfigError, build_system
 from .model import EnsembleMLP
 from .montecarlo import greedy_policy
-from .storage import CHECKPOINT_FORMAT, StorageError, open_pirl_file
+from .storage import CHECKPOINT_FORMAT, READABLE_VERSIONS, StorageError, open_pirl_file
 from .systems.base import System
 
 
@@ -34,7 +34,7 @@ class Critic:
     @classmethod
     def load(cls, path: str | Path) -> Critic:
         path = Path(path)
-        with open_pirl_file(path, CHECKPOINT_FORMAT) as f:
+        with open_pirl_file(path, CHECKPOINT_FORMAT, READABLE_VERSIONS) as f:
             try:
                 cfg = OmegaConf.create(str(f.attrs["config"]))
                 seeds = [int(s) for s in np.asarray(f.attrs["seeds"]).ravel()]
@@ -82,14 +82,23 @@ class Critic:
         """The critic's safety-probability estimate ``max_a Q([tau, x], a)``: ``[K, B]``."""
         return self.q(tau, x).max(dim=-1).values
 
-    def policy(self, member: int):
-        """The greedy policy of one member as ``(n_remaining [B], x [B, n]) -> u [B, m]``."""
+    def policy(self, member: int | str):
+        """The greedy policy of one member, or with ``member="ensemble"`` the greedy policy of
+        the members' mean ``Q`` (:meth:`ensemble_q`), as
+        ``(n_remaining [B], x [B, n]) -> u [B, m]``."""
         dt = self.system.dt
-        theta = self.model.theta[member:member + 1]
+        ensemble = member == "ensemble"
+        theta = self.model.theta if ensemble else self.model.theta[member:member + 1]
 
         def q_fn(n_remaining: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
             x = x.to(theta.dtype)
             s = torch.cat(((n_remaining.to(x.dtype) * dt)[:, None], x), dim=-1)
-            return self.model(s.unsqueeze(0), theta)[0]
+            q = self.model(s.unsqueeze(0).expand(theta.shape[0], -1, -1), theta)
+            return q.mean(0) if ensemble else q[0]
 
         return greedy_policy(self.system, q_fn)
+
+    def ensemble_q(self, h: torch.Tensor | float, x: torch.Tensor) -> torch.Tensor:
+        """The members' mean ``Q([h, x], .)``: ``[B, A]`` (its greedy action is the ensemble
+        policy's)."""
+        return self.q(h, x).mean(0)

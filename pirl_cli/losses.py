@@ -147,7 +147,7 @@ class _LossBuffers:
         self.parts_u = tuple(p.unsqueeze(-1) for p in self.parts)
         self.terms = torch.zeros(K, 4, dtype=dtype)
         self.term_cols = [self.terms[:, i] for i in range(4)]
-        self.terms3 = self.terms[:, :3]
+        self.tmp = torch.zeros(K, dtype=dtype)
         self.sq = (self.r2[:, :nD], self.r2[:, nD:nD + nP], self.r2[:, nD + nP:])
         self.gparts = tuple(p.unsqueeze(-1) for p in
                             (self.g[:, :nD], self.g[:, nD:nD + nP], self.g[:, nD + nP:]))
@@ -186,7 +186,7 @@ def fused_terms_and_grad(
         lb.key = key
         lb.coef = torch.cat([torch.full((n,), c, dtype=dtype) for n, c in
                              ((nD, 2.0 / nD), (nP, 2.0 * lam / max(nP, 1)), (nB, 2.0 * mu / nB))])
-        lb.weights = torch.tensor([1.0, lam, mu], dtype=dtype)
+        lb.lam, lb.mu = torch.tensor(lam, dtype=dtype), torch.tensor(mu, dtype=dtype)
     ws.s_D.copy_(s_D)
     if nP:
         residual_inputs(ws, system, s_P, a_P)
@@ -218,7 +218,12 @@ def fused_terms_and_grad(
             cols[i].zero_()
     if a_B_u is None:
         torch.mean(torch.mul(rB_all, rB_all, out=lb.rB_all_sq), dim=(-1, -2), out=cols[2])
-    torch.mv(lb.terms3, lb.weights, out=cols[3])
+    # total = data + lam pde + mu boundary by separate elementwise products and sums (each
+    # rounded once, as IEEE prescribes): a matrix-vector product (torch.mv) rounds differently
+    # for different K, and a member must not depend on K
+    torch.mul(cols[1], lb.lam, out=cols[3])
+    cols[3].add_(cols[0])
+    cols[3].add_(torch.mul(cols[2], lb.mu, out=lb.tmp))
     torch.mul(lb.r, lb.coef, out=lb.g)
     gD, gP, gB = lb.gparts
     if a_B_u is None:

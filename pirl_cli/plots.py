@@ -16,7 +16,8 @@ import torch
 from .systems.base import System
 
 
-def _save_atomic(fig, path: str | os.PathLike) -> Path:
+def save_figure(fig, path: str | os.PathLike) -> Path:
+    """Render a matplotlib ``Figure`` to ``path`` atomically (format from the suffix)."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
 
     path = Path(path)
@@ -78,4 +79,4 @@ def plot_safety_map(
     ax.set_ylabel("$x_2$")
     if title:
         ax.set_title(title)
-    return _save_atomic(fig, path)
+    return save_figure(fig, path)

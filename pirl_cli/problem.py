@@ -3,53 +3,45 @@
 State ``s = [h, x]`` with ``h`` the remaining time. The remaining time is kept as an integer
 step count ``n`` (``h = n * dt``): ``2.0 - 20*0.1`` is not ``0.0`` in floating point.
 
-Episode of data horizon ``tau_D`` (``N = steps(tau_D, dt)``): ``s_0 = (N, x_0)``; at ``s_k`` with
-``n_k = N - k`` the agent acts, the next state is ``(n_k - 1, x_{k+1})``. The reward is a function
-of the current state, ``r(s) = 1[n == 0] * 1[s not absorbing]``, and
+Episode of data horizon ``tau_D`` (``N = tau_D / dt``, :func:`pirl_cli.config.whole_steps`):
+``s_0 = (N, x_0)``; at ``s_k`` with ``n_k = N - k`` the agent acts, the next state is
+``(n_k - 1, x_{k+1})``. The reward is a function of the current state,
+``r(s) = 1[n == 0] * 1[s not absorbing]``, and
 ``q(s,a) = r(s) + E[v(s')]`` with ``v = 0`` on ``S_abs = {n < 0 or x not in C}``. Hence:
 
 - a transition into an unsafe ``x_{k+1}`` is terminal, reward 0, no bootstrap;
 - the transition out of ``n = 0`` (with ``x`` safe) carries reward 1 and is terminal
   (``h`` becomes negative);
-- a safe episode checks exactly ``X_0..X_N`` (``N + 1`` states) and has ``N + 1`` transitions.
+- a safe episode checks exactly ``X_0..X_N`` (``N + 1`` states) and has ``N + 1`` transitions;
+- a start ``X_0`` outside C is absorbing: one terminal transition with reward 0.
 """
 
 from __future__ import annotations
-
-import math
 
 import torch
 
 from .systems.base import System
 
 
-def steps(horizon: float, dt: float, name: str = "tau") -> int:
-    """The integer number of steps ``N`` with ``N * dt == horizon``.
-
-    Raises ``ValueError`` when ``horizon`` is not a whole number of steps (to 1e-9 relative):
-    silently rounding would change every number.
-    """
-    n = round(horizon / dt)
-    if n < 0 or not math.isclose(n * dt, horizon, rel_tol=1e-9, abs_tol=1e-12):
-        raise ValueError(
-            f"{name}={horizon} is not a whole number of steps of dt={dt}; "
-            f"use a multiple of dt, e.g. {name}={max(n, 0) * dt:g}"
-        )
-    return int(n)
-
-
 def transition(
-    system: System, n: torch.Tensor, x: torch.Tensor, u: torch.Tensor, xi: torch.Tensor
+    system: System, n: torch.Tensor, x: torch.Tensor, u: torch.Tensor, xi: torch.Tensor,
+    x_safe: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """One step of the augmented chain from non-absorbing states ``(n, x)`` under control ``u``.
+    """One step of the augmented chain from states ``(n, x)`` under control ``u``.
 
-    Returns ``(reward, n_next, x_next, done)``: ``reward = 1[n == 0]`` (x is safe by
-    assumption), ``done`` when the next state is absorbing (``n == 0`` or ``x_next`` unsafe).
+    Returns ``(reward, n_next, x_next, done)``: ``reward = 1[n == 0] 1[x in C]``, ``done`` when
+    the next state is absorbing (``n == 0`` or ``x_next`` unsafe). ``x`` is safe, except where
+    ``x_safe [..]`` (given for the first state of an episode: a start drawn from an
+    ``Omega_D`` that reaches outside C) says it is not: such a state is absorbing with value 0,
+    so its transition is terminal with reward 0, exactly as Monte Carlo counts an unsafe start.
     """
     last = n == 0
     x_next = system.step_euler(x, u, xi)
     n_next = n - 1
     done = last | ~system.is_safe(x_next)
+    if x_safe is not None:
+        last = last & x_safe
+        done = done | ~x_safe
     reward = last.to(x.dtype)
     return reward, n_next, x_next, done
 

@@ -17,11 +17,21 @@ from omegaconf import DictConfig, OmegaConf
 
 from . import dp, montecarlo
 from .config import ConfigError, build_system, whole_steps
+from .rng import derived_generator
 from .storage import atomic_h5, stamp
 
 MC_FORMAT = "pirl-montecarlo"
 POLICIES = ("nominal", "checkpoint", "optimal", "constant", "random")
-DEFAULT_CACHE = "outputs/.cache/dp"
+DEFAULT_CACHE = "outputs/.cache/dp"  # unless $PIRL_CACHE_DIR names another (cluster scratch)
+CACHE_ENV = "PIRL_CACHE_DIR"
+
+
+def cache_dir(given: str | Path | None = None) -> Path:
+    """Where DP solutions are cached: ``given``, else ``$PIRL_CACHE_DIR``, else
+    :data:`DEFAULT_CACHE` (relative to the working directory)."""
+    import os
+
+    return Path(given or os.environ.get(CACHE_ENV) or DEFAULT_CACHE)
 # start states of the Monte Carlo cross-check of the DP: the interior, and close to dC
 CROSS_CHECK_POINTS = ((0.0, 0.0), (0.6, 0.5), (-1.0, 0.9), (1.2, -0.95), (0.0, 0.98))
 
@@ -34,14 +44,14 @@ def _threads(cfg: DictConfig) -> None:
 
 
 def exact_solution(system, n_steps: int, integrator: str = "euler",
-                   cache_dir: str | Path = DEFAULT_CACHE, use_cache: bool = True,
+                   cache: str | Path | None = None, use_cache: bool = True,
                    progress=None) -> dp.DPSolution:
     """``Psi*`` of the discrete-time chain by DP, cached by its settings."""
     if integrator not in dp.INTEGRATORS:
         raise ConfigError(f"integrator={integrator!r} is invalid: use one of "
                           f"{', '.join(dp.INTEGRATORS)}")
     if use_cache:
-        return dp.solve_cached(system, n_steps, cache_dir=cache_dir, integrator=integrator,
+        return dp.solve_cached(system, n_steps, cache_dir=cache_dir(cache), integrator=integrator,
                                progress=progress)
     return dp.solve(system, n_steps, integrator=integrator, progress=progress)
 
@@ -67,9 +77,10 @@ def _explicit_system(overrides: list[str]) -> bool:
 
 
 def policies_from_cfg(cfg: DictConfig, overrides: list[str], generator: torch.Generator
-                      ) -> tuple[object, list[tuple[str, object]]]:
-    """``(system, [(label, policy), ...])`` for ``cfg.policy``; one entry per member for a
-    checkpoint."""
+                      ) -> tuple[object, list[tuple[str, object, torch.Generator]]]:
+    """``(system, [(label, policy, generator), ...])`` for ``cfg.policy``: one entry per member
+    of a checkpoint (``member=k`` one, ``member=ensemble`` the greedy policy of the members'
+    mean Q), each with its own stream; the other policies share ``generator``."""
     if cfg.policy not in POLICIES:
         raise ConfigError(f"policy={cfg.policy!r} is invalid: use one of {', '.join(POLICIES)}")
     if cfg.policy == "checkpoint":
@@ -84,21 +95,34 @@ def policies_from_cfg(cfg: DictConfig, overrides: list[str], generator: torch.Ge
                 f"checkpoint={cfg.checkpoint} was trained on system {critic.system.name!r} "
                 f"({critic.system.describe()}), not the requested {requested.describe()}; drop "
                 f"the system override")
-        return critic.system, [(f"member{k} (seed {critic.seeds[k]})", critic.policy(k))
-                               for k in range(critic.K)]
+        member = cfg.get("member")
+        grid = str(cfg.grid)
+        if member == "ensemble":
+            return critic.system, [(f"ensemble of {critic.K} (seeds {critic.seeds})",
+                                    critic.policy("ensemble"),
+                                    derived_generator("mc", int(cfg.seed), "ensemble",
+                                                      *critic.seeds, grid))]
+        if member is not None and (not isinstance(member, int) or not 0 <= member < critic.K):
+            raise ConfigError(f"member={member!r} is invalid: use null (every member), 0.."
+                              f"{critic.K - 1} or ensemble")
+        ks = range(critic.K) if member is None else [member]
+        # each member its own stream, the one `pirl evaluate` uses on the same named grid
+        return critic.system, [(f"member{k} (seed {critic.seeds[k]})", critic.policy(k),
+                                derived_generator("mc", int(cfg.seed), "member",
+                                                  critic.seeds[k], grid)) for k in ks]
     system = build_system(cfg.system)
     if cfg.policy == "nominal":
         if not system.has_nominal:
             raise ConfigError(f"policy=nominal: system {system.name!r} has no nominal controller")
-        return system, [("nominal", montecarlo.nominal_policy(system))]
+        return system, [("nominal", montecarlo.nominal_policy(system), generator)]
     if cfg.policy == "constant":
         u = OmegaConf.to_container(cfg.u) if not isinstance(cfg.u, int | float) else cfg.u
-        return system, [(f"constant u={u}", montecarlo.constant_policy(system, u))]
+        return system, [(f"constant u={u}", montecarlo.constant_policy(system, u), generator)]
     if cfg.policy == "random":
-        return system, [("random", montecarlo.random_policy(system, generator))]
+        return system, [("random", montecarlo.random_policy(system, generator), generator)]
     n = whole_steps(float(cfg.tau), system.dt, "tau")
     sol = exact_solution(system, n, str(cfg.integrator))
-    return system, [("optimal (DP greedy)", sol.policy())]
+    return system, [("optimal (DP greedy)", sol.policy(), generator)]
 
 
 def run_montecarlo(cfg: DictConfig, run_dir: str | Path, overrides: list[str]) -> dict:
@@ -117,15 +141,16 @@ def run_montecarlo(cfg: DictConfig, run_dir: str | Path, overrides: list[str]) -
     system, policies = policies_from_cfg(cfg, overrides, gen)
     n_steps = whole_steps(float(cfg.tau), system.dt, "tau")
     members = []
-    for lab, pol in policies:
+    for lab, pol, g in policies:
         p, se = montecarlo.safety_probability(
             system, pol, starts, n_steps, int(cfg.paths), integrator=str(cfg.integrator),
-            substeps=int(cfg.substeps), generator=gen)
+            substeps=int(cfg.substeps), generator=g)
         members.append({"policy": lab, "grid": montecarlo.to_grid(p, x1, x2),
                         "se": montecarlo.to_grid(se, x1, x2), "mean": float(p.mean()),
                         "se_mean": montecarlo.grid_mean_se(se)})
     run_dir = Path(run_dir)
-    settings = {"policy": str(cfg.policy), "checkpoint": cfg.checkpoint, "tau": float(cfg.tau),
+    settings = {"policy": str(cfg.policy), "checkpoint": cfg.checkpoint,
+                "member": cfg.get("member"), "tau": float(cfg.tau),
                 "n_steps": n_steps, "paths": int(cfg.paths), "seed": int(cfg.seed),
                 "integrator": str(cfg.integrator), "substeps": int(cfg.substeps),
                 "system": system.describe()}
@@ -193,7 +218,7 @@ def run_solve(cfg: DictConfig, run_dir: str | Path) -> dict:
     if cfg.box is not None:
         kwargs["box"] = OmegaConf.to_container(cfg.box)
     if cfg.cache:
-        sol = dp.solve_cached(system, n_steps, cache_dir=cfg.cache_dir, **kwargs)
+        sol = dp.solve_cached(system, n_steps, cache_dir=cache_dir(cfg.cache_dir), **kwargs)
     else:
         sol = dp.solve(system, n_steps, **kwargs)
     solve_s = time.perf_counter() - t0

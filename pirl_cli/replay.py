@@ -25,16 +25,29 @@ class EnsembleReplay:
         self.size = torch.zeros(K, dtype=torch.long)
         self._rows = torch.arange(K)
 
-    def add(self, s, a, r, s2, done) -> None:
-        """Append one transition per member (every member steps every global step)."""
-        i = (self._rows, self.ptr)
-        self.s[i] = s
-        self.a[i] = a
-        self.r[i] = r
-        self.s2[i] = s2
-        self.done[i] = done
-        self.ptr = (self.ptr + 1) % self.capacity
-        self.size = torch.clamp(self.size + 1, max=self.capacity)
+    def add(self, s, a, r, s2, done, mask: torch.Tensor | None = None) -> None:
+        """Append one transition per member (``mask [K]``: only for the members where it is
+        true; the others, frozen, keep their memory as it is)."""
+        if mask is None:
+            i = (self._rows, self.ptr)
+            self.s[i] = s
+            self.a[i] = a
+            self.r[i] = r
+            self.s2[i] = s2
+            self.done[i] = done
+            self.ptr = (self.ptr + 1) % self.capacity
+            self.size = torch.clamp(self.size + 1, max=self.capacity)
+            return
+        rows = torch.nonzero(mask).flatten()
+        i = (rows, self.ptr[rows])
+        self.s[i] = s[rows]
+        self.a[i] = a[rows]
+        self.r[i] = r[rows]
+        self.s2[i] = s2[rows]
+        self.done[i] = done[rows]
+        step = mask.to(torch.long)
+        self.ptr = (self.ptr + step) % self.capacity
+        self.size = torch.clamp(self.size + step, max=self.capacity)
 
     def sample(self, u: torch.Tensor):
         """Minibatch from uniforms ``u [K, B]``: index ``floor(u * size_k)`` per member."""

@@ -7,16 +7,25 @@ either the previous file or the new one, never a half-written one.
 Checkpoint (``checkpoint.h5``), format ``pirl-checkpoint`` version :data:`FORMAT_VERSION`:
 
 - attrs: ``format``, ``format_version``, ``pirl_version``, ``config`` (resolved config, YAML),
-  ``system`` (name), ``num_members``, ``global_step``;
+  ``system`` (name), ``num_members``, ``global_step``, ``seeds``;
 - ``weights/layer{i}/W [K, in, out]``, ``weights/layer{i}/b [K, out]`` -- member axis first;
 - ``target/theta [K, P]`` (target network, flat), ``optim/{m,v,t}`` (Adam moments, step counts);
-- ``replay/*``, ``rng/*``, ``env/*``, ``counters/*``: the rest of the training state, so that a
-  resumed run continues exactly (see :mod:`pirl_cli.trainer`);
-- ``episodes [K]``: episodes completed per member.
+- ``replay/*``, ``rng/*`` (generators, chunks, one position per member), ``env/*``,
+  ``counters/*``: the rest of the training state, member axis first on every dataset, so that a
+  resumed run continues exactly and one member can be cut out (see :mod:`pirl_cli.ensemble`);
+- ``episodes [K]``: episodes completed per member;
+- ``metrics/``: every member's episode records, laid out as in ``metrics.h5``.
 
 Metrics (``metrics.h5``): group ``episodes`` with one dataset per column, each ``[K, E]``
 (member, episode): ``return``, ``safe``, ``length``, ``epsilon``, ``loss_data``, ``loss_pde``,
-``loss_boundary``, ``loss_total`` (weighted), ``updates``; attrs ``columns`` and ``config``.
+``loss_boundary``, ``loss_total`` (weighted), ``updates``; ``counts [K]``, the number of records
+of each member. Members of a run in progress (a periodic checkpoint) can have done different
+numbers of episodes: ``E = max(counts)`` and member ``k``'s row is valid up to ``counts[k]``,
+padded after it (NaN in float columns, -1 in ``length`` and ``updates``); a finished run has
+``counts = [episodes] * K`` and no padding. attrs ``columns``, ``config``, ``seeds``.
+
+Version 2 added the per-member stream positions, ``counters/steps`` and ``counts``. Version 1
+files are still read for evaluation (their weights are unchanged) but cannot be resumed.
 """
 
 from __future__ import annotations
@@ -32,9 +41,13 @@ import numpy as np
 
 from . import __version__
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+READABLE_VERSIONS = (1, 2)  # versions whose weights and metrics are read (1: not resumable)
 CHECKPOINT_FORMAT = "pirl-checkpoint"
 METRICS_FORMAT = "pirl-metrics"
+METRIC_COLUMNS = ("return", "safe", "length", "epsilon", "loss_data", "loss_pde",
+                  "loss_boundary", "loss_total", "updates")
+INT_COLUMNS = ("length", "updates")
 
 
 class StorageError(Exception):
@@ -113,8 +126,10 @@ def read_tree(group: h5py.Group) -> dict:
     return out
 
 
-def open_pirl_file(path: str | os.PathLike, expected_format: str) -> h5py.File:
-    """Open ``path`` read-only and check that it is a pirl file of the expected format/version.
+def open_pirl_file(path: str | os.PathLike, expected_format: str,
+                   versions: tuple[int, ...] = (FORMAT_VERSION,)) -> h5py.File:
+    """Open ``path`` read-only and check that it is a pirl file of the expected format and one
+    of ``versions``.
 
     Raises :class:`StorageError` with a one-line message otherwise.
     """
@@ -139,12 +154,13 @@ def open_pirl_file(path: str | os.PathLike, expected_format: str) -> h5py.File:
         ver = int(f.attrs.get("format_version", -1))
     except (TypeError, ValueError):
         ver = -1
-    if ver != FORMAT_VERSION:
+    if ver not in versions:
         f.close()
-        raise StorageError(
-            f"{p} has {expected_format} format version {ver}; this pirl ({__version__}) reads "
-            f"version {FORMAT_VERSION}"
-        )
+        allowed = " or ".join(map(str, versions))
+        hint = ("; a version-1 checkpoint can be evaluated but not resumed (retrain it)"
+                if ver in READABLE_VERSIONS else "")
+        raise StorageError(f"{p} has {expected_format} format version {ver}; this pirl "
+                           f"({__version__}) reads version {allowed} here{hint}")
     return f
 
 
@@ -154,3 +170,61 @@ def stamp(f: h5py.File, fmt: str, config_yaml: str) -> None:
     f.attrs["format_version"] = FORMAT_VERSION
     f.attrs["pirl_version"] = __version__
     f.attrs["config"] = config_yaml
+
+
+# --- episode records ------------------------------------------------------------------------
+def records_to_arrays(records: list[list[tuple]]) -> dict[str, np.ndarray]:
+    """Per-member records (tuples in :data:`METRIC_COLUMNS` order) as ``[K, max E]`` arrays
+    padded after each member's last record, plus ``counts [K]`` (see the module docstring)."""
+    counts = np.array([len(r) for r in records], dtype=np.int64)
+    E = int(counts.max()) if counts.size else 0
+    out: dict[str, np.ndarray] = {}
+    for j, col in enumerate(METRIC_COLUMNS):
+        if col in INT_COLUMNS:
+            a = np.full((len(records), E), -1, dtype=np.int64)
+        else:
+            a = np.full((len(records), E), np.nan, dtype=np.float64)
+        for k, rec in enumerate(records):
+            if rec:
+                a[k, :len(rec)] = [r[j] for r in rec]
+        out[col] = a
+    out["counts"] = counts
+    return out
+
+
+def arrays_to_records(arrays: dict) -> list[list[tuple]]:
+    """The inverse of :func:`records_to_arrays` (``counts`` absent: every row is full)."""
+    cols = [np.asarray(arrays[c]) for c in METRIC_COLUMNS]
+    K, E = cols[0].shape
+    counts = np.asarray(arrays["counts"]) if "counts" in arrays else np.full(K, E)
+    if counts.shape != (K,) or (counts < 0).any() or (counts > E).any():
+        raise ValueError(f"metrics counts {counts.tolist()} do not fit tables of shape {(K, E)}")
+    return [[tuple(c[k, e].item() for c in cols) for e in range(int(counts[k]))]
+            for k in range(K)]
+
+
+def write_metrics(group: h5py.Group, records: list[list[tuple]]) -> None:
+    """``group/episodes/<column> [K, E]`` and ``group/counts [K]``."""
+    arrays = records_to_arrays(records)
+    counts = arrays.pop("counts")
+    write_tree(group.create_group("episodes"), arrays)
+    group.create_dataset("counts", data=counts, track_times=False)
+
+
+def read_metrics(path: str | os.PathLike) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """``(tables, counts)`` of a ``metrics.h5``: ``tables[column] [K, E]`` and the number of
+    valid records of each member ``counts [K]`` (all ``E`` in a version-1 file)."""
+    with open_pirl_file(path, METRICS_FORMAT, READABLE_VERSIONS) as f:
+        try:
+            tables = {c: f["episodes"][c][()] for c in f["episodes"]}
+            K, E = tables["return"].shape
+            counts = f["counts"][()] if "counts" in f else np.full(K, E, dtype=np.int64)
+        except (KeyError, ValueError) as exc:
+            raise StorageError(f"{path}: metrics file is incomplete ({exc})") from None
+    return tables, np.asarray(counts, dtype=np.int64)
+
+
+def common_episodes(tables: dict[str, np.ndarray], counts: np.ndarray) -> dict[str, np.ndarray]:
+    """The tables cut to the episodes every member has done (``min(counts)`` columns)."""
+    E = int(counts.min()) if counts.size else 0
+    return {c: v[:, :E] for c, v in tables.items()}

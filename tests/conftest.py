@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import pytest
@@ -14,6 +15,9 @@ from hydra import compose, initialize_config_module
 from pirl_cli.systems.base import System
 
 REPO = Path(__file__).resolve().parent.parent
+# DP solutions computed by tests go to a temporary cache, never into the repository's
+# outputs/.cache (subprocesses inherit it through the environment)
+os.environ["PIRL_CACHE_DIR"] = tempfile.mkdtemp(prefix="pirl-test-dp-cache-")
 
 
 def make_cfg(*overrides: str):
@@ -23,15 +27,16 @@ def make_cfg(*overrides: str):
 
 
 class ConstantDrift(System):
-    """``dx = [0, c] dt`` (no noise), safe set ``|x2| < 1``; episodes start at ``(0, x2_0)``."""
+    """``dx = [0, c] dt`` (no noise), safe set ``|x2| < 1``; episodes start at ``(0, x2_0)``
+    (or uniformly on ``omega_D`` when given)."""
 
     state_dim = 2
     noise_dim = 2
     control_dim = 1
 
-    def __init__(self, c: float, x2_0: float, dt: float = 0.1):
+    def __init__(self, c: float, x2_0: float, dt: float = 0.1, omega_D=None):
         super().__init__("constant_drift", dt, [-1.0, 0.0, 1.0],
-                         [[0.0, 0.0], [x2_0, x2_0]], [[-1.5, 1.5], [-0.9, 0.9]],
+                         omega_D or [[0.0, 0.0], [x2_0, x2_0]], [[-1.5, 1.5], [-0.9, 0.9]],
                          [[[-1.5, 1.5], [1.0, 1.0]], [[-1.5, 1.5], [-1.0, -1.0]]])
         self.c = c
 

@@ -31,7 +31,7 @@ def test_train_writes_documented_files(trained):
     assert (run / ".hydra" / "config.yaml").exists()
     with h5py.File(run / "checkpoint.h5", "r") as f:
         assert f.attrs["format"] == "pirl-checkpoint"
-        assert int(f.attrs["format_version"]) == 1
+        assert int(f.attrs["format_version"]) == 2
         assert "tau_D: 1.0" in f.attrs["config"]
         assert "lam: 0.01" in f.attrs["config"]  # the tuned default's lambda (filled in)
         assert f["weights/layer0/W"].shape == (1, 3, 32)
@@ -144,7 +144,7 @@ def test_help_describes_every_command():
     assert p.returncode == 0 and "OVERRIDES" in p.stdout
 
 
-@pytest.mark.parametrize("version", [0, 2])
+@pytest.mark.parametrize("version", [0, 3])
 def test_evaluate_rejects_other_format_versions(trained, tmp_path, version):
     import shutil
 
@@ -155,5 +155,21 @@ def test_evaluate_rejects_other_format_versions(trained, tmp_path, version):
         f.attrs["format_version"] = version
     p = run_cli("evaluate", str(ckpt))
     assert p.returncode == 2
-    assert f"format version {version}" in p.stderr and "reads version 1" in p.stderr
+    assert f"format version {version}" in p.stderr and "reads version 1 or 2" in p.stderr
     assert not (tmp_path / "evaluation.h5").exists()
+
+
+def test_a_version_1_checkpoint_is_evaluated_but_not_resumed(trained, tmp_path):
+    import shutil
+
+    run, _ = trained
+    ckpt = tmp_path / "checkpoint.h5"
+    shutil.copy(run / "checkpoint.h5", ckpt)
+    with h5py.File(ckpt, "r+") as f:
+        f.attrs["format_version"] = 1
+    p = run_cli("evaluate", str(ckpt), "mc=false", "exact=false", "--json")
+    assert p.returncode == 0, p.stderr
+    p = run_cli("train", f"resume={ckpt}", "episodes=40", f"hydra.run.dir={tmp_path / 'r'}")
+    assert p.returncode == 2
+    assert "format version 1" in p.stderr and "not resumed" in p.stderr
+    assert len(p.stderr.strip().splitlines()) == 1

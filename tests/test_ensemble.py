@@ -1,6 +1,6 @@
-"""An ensemble member is a standalone run (issue 4): member k of ``num_seeds=K`` with seed s
-follows the run ``num_seeds=1, seed=s+k``; runs are deterministic; the masked optimiser is
-torch's Adam per member."""
+"""An ensemble member is a standalone run (issue 4, made exact by issue 11): member k of
+``num_seeds=K`` with seed s follows the run ``num_seeds=1, seed=s+k`` bit for bit; runs are
+deterministic; the masked optimiser is torch's Adam per member."""
 
 from __future__ import annotations
 
@@ -11,17 +11,20 @@ import torch
 from hydra import compose, initialize_config_module
 
 from pirl_cli.config import validate_train
+from pirl_cli.dqn import DQNTrainer as Trainer
 from pirl_cli.optim import MaskedAdam
-from pirl_cli.trainer import Trainer
 
-EPISODES = 6
-# columns of a record: return, safe, length, epsilon, 4 losses, updates
-EXACT = (0, 1, 2, 3, 8)
+EPISODES = 40
+# past learning_starts, the epsilon schedule (eps_min after ~150 steps) and part of the cosine
+# learning-rate schedule
+SCHEDULES = ("algorithm.learning_starts=16", "algorithm.eps_decay=2e-2",
+             "algorithm.eps_min=0.05", "algorithm.lr_final=1e-5",
+             "algorithm.lr_decay_episodes=30", "tau_D=1.0")
 
 
 def _trainer(*overrides: str) -> Trainer:
     with initialize_config_module("pirl_cli.conf", version_base="1.3"):
-        cfg = compose("config", overrides=["algorithm.learning_starts=16", *overrides])
+        cfg = compose("config", overrides=[*SCHEDULES, *overrides])
     torch.set_num_threads(1)
     return Trainer(cfg, validate_train(cfg))
 
@@ -36,32 +39,31 @@ def _run(episodes: int, *overrides: str) -> Trainer:
     return tr
 
 
-def _assert_same_records(a: list[tuple], b: list[tuple], rtol: float = 1e-5) -> None:
-    assert len(a) == len(b)
-    for e, (ra, rb) in enumerate(zip(a, b, strict=True)):
-        for j in EXACT:
-            assert ra[j] == rb[j], (e, j, ra, rb)
-        for j in range(4, 8):
-            if math.isnan(ra[j]):
-                assert math.isnan(rb[j]), (e, j)
-            else:
-                assert math.isclose(ra[j], rb[j], rel_tol=rtol, abs_tol=1e-9), (e, j, ra, rb)
+def _same_records(a: list[tuple], b: list[tuple]) -> bool:
+    """Equal records, NaN (an episode without updates) equal to NaN."""
+    return len(a) == len(b) and all(
+        len(ra) == len(rb) and all(x == y or (math.isnan(x) and math.isnan(y))
+                                   for x, y in zip(ra, rb, strict=True))
+        for ra, rb in zip(a, b, strict=True))
 
 
-@pytest.mark.parametrize("algo", ["pirl", "dqn", "pirl_all_double"])
-def test_member_equals_standalone_run(algo):
-    if algo == "pirl_all_double":  # the boundary condition on every action, double-DQN target
-        algo = "pirl algorithm.boundary_actions=all algorithm.double_q=true"
-    ens = _run(EPISODES, *f"algorithm={algo}".split(), "num_seeds=3", "seed=5")
+@pytest.mark.parametrize("algo", ["pirl", "dqn", "pirl_paper", "pirl_double"])
+def test_member_equals_standalone_run_bit_for_bit(algo):
+    extra = ["algorithm=pirl", "algorithm.double_q=true"] if algo == "pirl_double" else \
+        [f"algorithm={algo}"]
+    ens = _run(EPISODES, *extra, "num_seeds=3", "seed=5")
     assert [len(r) for r in ens.records] == [EPISODES] * 3
-    assert int(ens.updates.sum()) > 0
+    assert int(ens.updates.min()) > 0 and float(ens.epsilon.max()) == 0.05
     for k in (0, 2):
-        solo = _run(EPISODES, *f"algorithm={algo}".split(), "num_seeds=1", f"seed={5 + k}")
-        _assert_same_records(ens.records[k], solo.records[0])
-        # same weights at the end, to float tolerance (members that finished early froze)
-        assert torch.allclose(ens.theta[k], solo.theta[0], rtol=1e-4, atol=1e-6)
+        solo = _run(EPISODES, *extra, "num_seeds=1", f"seed={5 + k}")
+        assert _same_records(ens.records[k], solo.records[0])
+        assert torch.equal(ens.theta[k], solo.theta[0])
+        assert torch.equal(ens.theta_hat[k], solo.theta_hat[0])
+        assert torch.equal(ens.opt.m[k], solo.opt.m[0])
+        assert torch.equal(ens.opt.v[k], solo.opt.v[0])
+        assert ens.opt.t[k] == solo.opt.t[0]
     # the members are different runs
-    assert ens.records[0] != ens.records[1]
+    assert not _same_records(ens.records[0], ens.records[1])
 
 
 def test_same_seed_same_records():

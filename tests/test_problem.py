@@ -9,7 +9,7 @@ import torch
 from conftest import ConstantDrift, make_cfg
 
 from pirl_cli import problem
-from pirl_cli.config import validate_train
+from pirl_cli.config import ConfigError, validate_train, whole_steps
 from pirl_cli.rng import MemberStreams
 from pirl_cli.systems import Beard
 from pirl_cli.trainer import Trainer
@@ -29,11 +29,11 @@ def _run_episodes(tr, n):
 
 
 def test_steps_are_integers():
-    assert problem.steps(1.0, 0.1) == 10
-    assert problem.steps(2.0, 0.1) == 20
-    assert problem.steps(1.5, 0.1) == 15
-    with pytest.raises(ValueError, match="whole number"):
-        problem.steps(1.05, 0.1)
+    assert whole_steps(1.0, 0.1, "tau") == 10
+    assert whole_steps(2.0, 0.1, "tau") == 20
+    assert whole_steps(1.5, 0.1, "tau") == 15
+    with pytest.raises(ConfigError, match="whole number"):
+        whole_steps(1.05, 0.1, "tau")
 
 
 def test_safe_episode_checks_exactly_eleven_states():

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -65,12 +66,35 @@ def test_resume_rejects_a_changed_setting(tmp_path):
         train(make_cfg(*ov), tmp_path / "b", overrides=ov)
 
 
-def test_non_finite_loss_stops_with_a_message(tmp_path):
-    # mu = 1e39 overflows float32: the weighted loss becomes inf, then the weights NaN
-    cfg = make_cfg("progress=false", "episodes=200", "mu=1e39", "tau_D=0.5")
-    with pytest.raises(NonFiniteLoss, match=r"loss term '\w+' became non-finite in episode \d+"):
+@pytest.mark.parametrize("num_seeds", [1, 2])
+def test_non_finite_loss_leaves_the_last_good_checkpoint(tmp_path, num_seeds):
+    """mu = 1e39 overflows float32: the weighted loss becomes inf, then the weights NaN. With a
+    checkpoint after every episode, the run stops with a message naming the term, the episode
+    and the member, and the checkpoint on disk is the last good one: finite weights, target
+    network and optimiser state, from before the failing episode."""
+    cfg = make_cfg("progress=false", "episodes=200", "mu=1e39", "tau_D=0.5",
+                   "checkpoint_every=1", f"num_seeds={num_seeds}")
+    with pytest.raises(NonFiniteLoss) as info:
         train(cfg, tmp_path / "nan")
-    Critic.load(tmp_path / "nan" / "checkpoint.h5")  # a readable checkpoint is left
+    msg = str(info.value)
+    m = re.search(r"loss term '(\w+)' became non-finite in episode (\d+) of member (\d+) "
+                  r"\(seed (\d+)\)", msg)
+    assert m, msg
+    episode, member, seed = int(m.group(2)), int(m.group(3)), int(m.group(4))
+    assert seed == member  # seed=0: member k has seed k
+    with h5py.File(tmp_path / "nan" / "checkpoint.h5", "r") as f:
+        for name in ("weights/layer0/W", "weights/layer3/W", "target/theta", "optim/m",
+                     "optim/v", "counters/ep_loss"):
+            assert np.all(np.isfinite(f[name][()])), name
+        assert int(f["episodes"][member]) < episode
+    Critic.load(tmp_path / "nan" / "checkpoint.h5")
+
+
+def test_non_finite_loss_before_the_first_checkpoint_writes_none(tmp_path):
+    cfg = make_cfg("progress=false", "episodes=200", "mu=1e39", "tau_D=0.5")
+    with pytest.raises(NonFiniteLoss, match="member 0"):
+        train(cfg, tmp_path / "nan")
+    assert not (tmp_path / "nan" / "checkpoint.h5").exists()
 
 
 def _start(tmp_path, *extra):
@@ -93,9 +117,14 @@ def _wait_for(path, proc, timeout=120):
 def test_signal_saves_a_final_checkpoint(tmp_path, sig):
     proc = _start(tmp_path)
     ckpt = tmp_path / "run" / "checkpoint.h5"
-    _wait_for(ckpt, proc)
-    proc.send_signal(sig)
-    out, err = proc.communicate(timeout=60)
+    try:
+        _wait_for(ckpt, proc)
+        proc.send_signal(sig)
+        out, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
     assert proc.returncode == 0, err
     assert "checkpoint saved to" in err and str(ckpt) in err
     c = Critic.load(ckpt)
@@ -107,10 +136,12 @@ def test_kill_9_leaves_the_previous_checkpoint_readable(tmp_path):
     ckpt = tmp_path / "run" / "checkpoint.h5"
     for delay in (0.3, 0.9, 1.7, 2.6):
         proc = _start(tmp_path, "checkpoint_every=1")
-        _wait_for(ckpt, proc)
-        time.sleep(delay)
-        proc.kill()
-        proc.wait()
+        try:
+            _wait_for(ckpt, proc)
+            time.sleep(delay)
+        finally:
+            proc.kill()  # also when the wait failed: no training process outlives the test
+            proc.communicate()
         Critic.load(ckpt)
         leftovers = [p.name for p in (tmp_path / "run").iterdir() if p.name.endswith(".tmp")]
         # a temporary file may be left by the kill, never a half-written checkpoint.h5

@@ -1,0 +1,381 @@
+"""DQN-PIRL: Algorithm 1 (DQN integrated with PINN) for an ensemble of K independent members.
+
+One global step, for every member that still has episodes to do (members are independent runs
+with seeds ``seed + k``; nothing couples them but the batched arithmetic; a member that is done
+is frozen, see :mod:`pirl_cli.ensemble`):
+
+1. advance each stepping member's stream to its next row of uniforms (:mod:`pirl_cli.rng`);
+2. reset members whose episode ended: ``n = N_D``, ``x ~ U(Omega_D)``; a start outside the safe
+   set is an absorbing state of value 0, so its one transition is terminal with reward 0 (as
+   Monte Carlo counts it);
+3. one no-grad forward of the online network at ``[S_B; S_P; s_k]``: the greedy action for the
+   environment and the greedy actions ``a*`` of the collocation points (held constant);
+4. epsilon-greedy action, one Euler--Maruyama step, reward, termination (:mod:`.problem`);
+5. store the transition; sample ``S_D`` from the member's replay memory;
+6. TD targets from the target network; ``L_D``, ``L_P``, ``L_B`` (:mod:`.losses`);
+7. one Adam step on ``L = L_D + lam L_P + mu L_B`` and the soft update of the target network,
+   for members that are still training and have ``learning_starts`` transitions.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from omegaconf import DictConfig
+
+from . import problem
+from .ensemble import EnsembleRun
+from .losses import fused_terms_and_grad, td_target
+from .model import EnsembleMLP
+from .optim import MaskedAdam
+from .replay import EnsembleReplay
+from .rng import MemberStreams, normals
+
+
+class DQNTrainer(EnsembleRun):
+    """The state of a DQN-PIRL ensemble run and its step (see the module docstring)."""
+
+    def __init__(self, cfg: DictConfig, derived: dict):
+        a = cfg.algorithm
+        K = int(cfg.num_seeds)
+        super().__init__(K, [int(cfg.seed) + k for k in range(K)], a.lr, a.lr_final,
+                         a.lr_decay_episodes)
+        self.cfg = cfg
+        self.system = system = derived["system"]
+        self.lam = float(derived["lam"])
+        self.mu = float(cfg.mu)
+        self.N_D = derived["n_tau_D"]
+        self.tau = float(cfg.tau)
+        self.dtype = dtype = getattr(torch, cfg.dtype)
+        gens = [torch.Generator().manual_seed(s) for s in self.seeds]
+        n, w = system.state_dim, system.noise_dim
+        self.in_dim = 1 + n
+        self.model = EnsembleMLP(self.in_dim, list(cfg.network.hidden), system.num_actions,
+                                 cfg.network.activation, gens, dtype=dtype)
+        self.theta = self.model.theta
+        self.theta_hat = self.theta.detach().clone()
+        self.opt = MaskedAdam(self.theta, lr=a.lr)
+        self.eta = float(a.eta)
+        self.replay = EnsembleReplay(K, int(a.replay_capacity), self.in_dim, dtype)
+        self.nD, self.nP, self.nB = int(a.batch_data), int(a.batch_pde), int(a.batch_boundary)
+        # layout of one step's row of uniforms
+        sizes = {"reset": n, "explore": 1, "action": 1, "noise": 2 * w, "replay": self.nD,
+                 "pde": self.nP * (1 + n), "boundary": self.nB * (2 + n)}
+        self.slices: dict[str, slice] = {}
+        off = 0
+        for key, size in sizes.items():
+            self.slices[key] = slice(off, off + size)
+            off += size
+        self.streams = MemberStreams(gens, row=off, dtype=dtype)
+        self.actions = system.actions.to(dtype)
+        self.A = system.num_actions
+        self.with_pde = self.lam > 0
+        self.shaped = a.reward == "shaped"
+        self.shaping_c = float(a.shaping_c)
+        self.learning_starts = int(a.learning_starts)
+        self.boundary_eps = float(a.boundary_eps)
+        self.boundary_lateral = float(a.boundary_lateral)
+        self.boundary_all = a.get("boundary_actions", "greedy") == "all"
+        self.double_q = bool(a.get("double_q", False))
+        self.eps_min, self.eps_decay = float(a.eps_min), float(a.eps_decay)
+        # environment
+        self.n = torch.zeros(K, dtype=torch.long)
+        self.x = torch.zeros(K, n, dtype=dtype)
+        self.need_reset = torch.ones(K, dtype=torch.bool)
+        self.epsilon = torch.full((K,), float(a.eps_start), dtype=torch.float64)
+        self._set_lr()
+
+    def _set_lr(self) -> None:
+        self.opt.lr = self.lr_now()
+
+    # ------------------------------------------------------------------------------------
+    def _hot(self) -> _HotState:
+        """Buffers of the hot path, built on first use (and rebuilt if replaced); the
+        per-chunk inputs of members whose chunk of uniforms is new (a refill or a resume)."""
+        hs = getattr(self, "_hot_state", None)
+        if hs is None or hs.theta_src is not self.theta:
+            hs = self._hot_state = _HotState(self)
+            self.streams.take_fresh()
+            hs.prepare(self, range(self.K))
+        else:
+            fresh = self.streams.take_fresh()
+            if fresh:
+                hs.prepare(self, fresh)
+        return hs
+
+    def step(self, episodes: int) -> None:
+        """One global step of every member still training (the steps of the module docstring)."""
+        sys_ = self.system
+        active = self.active(episodes)
+        everyone = bool(active.all())
+        self.streams.advance(None if everyone else active.tolist())  # 1.
+        hs = self._hot()
+        j = hs.row(self.streams.pos)  # each member's current row of its chunk
+        ws = hs.ws
+        # 2. reset (a frozen member waits with its reset for a resume)
+        reset = self.need_reset if everyone else self.need_reset & active
+        x_safe = None
+        if hs.any_true(reset):
+            self.x = torch.where(reset.unsqueeze(-1), hs.at(hs.x0, j), self.x)
+            self.n = torch.where(reset, self.N_D, self.n)
+            x_safe = torch.where(reset, hs.at(hs.x0_safe, j), True)
+            self.need_reset = torch.zeros_like(self.need_reset) if everyone else \
+                self.need_reset & ~reset
+        # s = problem.to_input(n, x, dt), written into the network's input rows
+        torch.mul(self.n.to(self.dtype), sys_.dt, out=hs.s_env_h)
+        hs.s_env_x.copy_(self.x)
+        ws.s_BP.copy_(hs.at(hs.s_BP, j))
+        # 3. greedy actions at [S_B; S_P; s] (no gradient through the argmax)
+        q_greedy = ws.greedy(hs.theta)
+        ws.greedy_actions(q_greedy)
+        # 4. epsilon-greedy, environment step
+        explore = hs.at(hs.explore_u, j) < self.epsilon
+        a = torch.where(explore, hs.at(hs.a_rand, j), ws.a_env)
+        reward, n_next, x_next, done = problem.transition(sys_, self.n, self.x,
+                                                          self.actions[a], hs.at(hs.xi, j),
+                                                          x_safe=x_safe)
+        if self.shaped:
+            reward = problem.shaped_reward(reward, self.x, done, self.shaping_c)
+        safe_end = n_next < 0  # a safe episode ends with the reward transition out of n = 0
+        if x_safe is not None:
+            safe_end &= x_safe
+        if not everyone:  # frozen members do not move
+            reward = reward * active
+            done = done & active
+            n_next = torch.where(active, n_next, self.n)
+            x_next = torch.where(active.unsqueeze(-1), x_next, self.x)
+        s_next = problem.to_input(n_next, x_next, sys_.dt)
+        # 5. store, sample
+        self.replay.add(ws.s_env, a, reward, s_next, done, mask=None if everyone else active)
+        if hs.replay_ready(self):
+            upd = active
+            all_upd = everyone
+        else:
+            upd = active & (self.replay.size >= self.learning_starts)
+            all_upd = bool(upd.all())
+        if all_upd or bool(upd.any()):
+            self._update(hs, j, upd, all_upd)
+        # bookkeeping
+        if everyone:
+            self.epsilon.mul_(1.0 - self.eps_decay).clamp_(min=self.eps_min)
+            self.ep_length += 1
+            self.steps += 1
+        else:
+            self.epsilon = torch.where(
+                active, torch.clamp(self.epsilon * (1.0 - self.eps_decay), min=self.eps_min),
+                self.epsilon)
+            self.ep_length += active
+            self.steps += active
+        self.ep_return += reward
+        any_done = bool(done.any())
+        if any_done:
+            self._end_episodes(done, safe_end, self.epsilon)
+            self.need_reset = done if everyone else self.need_reset | done
+        # (the cache of any_true: only in lock step, where need_reset is reset or done)
+        hs.known_any = (self.need_reset, any_done) if everyone else (None, False)
+        self.n, self.x = n_next, x_next
+
+    def _update(self, hs: _HotState, j, upd: torch.Tensor, everyone: bool) -> None:
+        ws = hs.ws
+        s_D, a_D, r_D, s2_D, done_D = self.replay.sample(hs.at(hs.replay_u, j))
+        # 6. TD target from the target network
+        q_online = (_forward(self.model, hs.online_layers, s2_D) if self.double_q
+                    else None)
+        y_D = td_target(_forward(self.model, hs.target_layers(self), s2_D), r_D, done_D,
+                        q_online)
+        terms, grad = fused_terms_and_grad(
+            ws, self.system, hs.theta, hs.q_B, s_D=s_D, a_D=a_D, y_D=y_D, s_P=hs.s_P,
+            a_P=ws.a_P if ws.nc else None, a_B=None if self.boundary_all else ws.a_B,
+            target_B=hs.at(hs.target_B, j), lam=self.lam, mu=self.mu)
+        # 7. members are independent: the gradient of the sum is each member's own gradient
+        self.opt.step(grad, upd, everyone=everyone)
+        if everyone:
+            self.theta_hat.lerp_(hs.theta, self.eta)
+            self.ep_loss += terms
+            self.ep_updates += 1
+            self.updates += 1
+        else:
+            w = (self.eta * upd.to(self.theta.dtype)).unsqueeze(-1)
+            self.theta_hat.lerp_(hs.theta, w)
+            self.ep_loss += terms.double() * upd.to(torch.float64).unsqueeze(-1)
+            self.ep_updates += upd
+            self.updates += upd
+
+    # --- state for checkpoints ----------------------------------------------------------
+    def state(self) -> dict:
+        return {
+            "weights": self.weight_tree(),
+            "target": {"theta": self.theta_hat.clone()},
+            "optim": self.opt.state_dict(),
+            "replay": self.replay.state(),
+            "rng": self.streams.state(),
+            "env": {"n": self.n.clone(), "x": self.x.clone(),
+                    "need_reset": self.need_reset.clone()},
+            "counters": {"epsilon": self.epsilon.clone(),
+                         **{k: v.clone() for k, v in self.counters().items()}},
+        }
+
+    def weight_tree(self) -> dict:
+        tree = {}
+        for i, (w, b) in enumerate(self.model.layers()):
+            tree[f"layer{i}"] = {"W": w.detach().clone(), "b": b.detach().squeeze(1).clone()}
+        return tree
+
+    def parameters(self) -> list[torch.Tensor]:
+        """Every parameter tensor ``[K, ...]`` whose finiteness a checkpoint requires."""
+        return [self.theta, self.theta_hat]
+
+    def load(self, st: dict) -> None:
+        with torch.no_grad():
+            self.theta.copy_(theta_from_weights(st["weights"], self.model))
+        theta_hat = torch.as_tensor(st["target"]["theta"], dtype=self.dtype)
+        if theta_hat.shape != self.theta.shape:
+            raise ValueError(f"target.theta has shape {tuple(theta_hat.shape)}, expected "
+                             f"{tuple(self.theta.shape)}")
+        self.theta_hat = theta_hat.clone()
+        self.opt.load_state_dict({k: torch.as_tensor(v) for k, v in st["optim"].items()})
+        self.replay.load(st["replay"])
+        self.streams.load(st["rng"])
+        env, c = st["env"], st["counters"]
+        K, n = self.K, self.system.state_dim
+        self.n = _loaded(env["n"], torch.long, (K,), "env.n")
+        self.x = _loaded(env["x"], self.dtype, (K, n), "env.x")
+        self.need_reset = _loaded(env["need_reset"], torch.bool, (K,), "env.need_reset")
+        self.epsilon = _loaded(c["epsilon"], torch.float64, (K,), "counters.epsilon")
+        self.load_counters(c)
+
+
+def _loaded(value, dtype: torch.dtype, shape: tuple, name: str) -> torch.Tensor:
+    t = torch.as_tensor(np.asarray(value)).to(dtype)
+    if tuple(t.shape) != shape:
+        raise ValueError(f"{name} has shape {tuple(t.shape)}, expected {shape}")
+    return t.clone()
+
+
+# --- hot-path helpers (DQNTrainer.step / DQNTrainer._update) ---------------------------------
+def _forward(model: EnsembleMLP, layers: list, s: torch.Tensor) -> torch.Tensor:
+    """``model(s, theta)`` from precomputed layer views of a ``theta`` that needs no grad."""
+    a = s
+    last = len(layers) - 1
+    for i, (w, b) in enumerate(layers):
+        a = torch.baddbmm(b, a, w)
+        if i < last:
+            a = model.act.phi(a)
+    return a
+
+
+class _HotState:
+    """What the hot path keeps between steps: the network workspace, layer views of the
+    (in-place updated) parameters, and each member's chunk of uniforms turned into per-step
+    inputs.
+
+    The stream rows come in chunks (:class:`pirl_cli.rng.MemberStreams`); everything in a row that
+    does not depend on the state (reset states and whether they are safe, exploration uniforms,
+    random actions, the noise increment, the collocation and boundary points) is computed once
+    per chunk, per member (so a member's numbers do not depend on K), with exactly the per-row
+    formulas, into ``[K, chunk, ...]`` tables. Members step through their chunks in lock step
+    until one is frozen or a resume loads members at different positions; :meth:`row` and
+    :meth:`at` then gather each member's own row.
+    """
+
+    def __init__(self, tr: DQNTrainer):
+        self.theta_src = tr.theta
+        self.theta = tr.theta.detach()  # shares storage: sees the optimiser's in-place steps
+        self.ws = ws = tr.model.workspace(tr.nB, tr.nP, tr.nD, tr.system.noise_dim, tr.with_pde)
+        self.s_env_h, self.s_env_x = ws.s_env[:, 0], ws.s_env[:, 1:]
+        self.q_B = ws.zg[-1][:, :tr.nB]
+        self.s_P = ws.acts[0][:, ws.p0:ws.p1] if ws.nc else None
+        # views of the online parameters (shared storage: they see the optimiser's steps)
+        self.online_layers = tr.model.layers(self.theta)
+        self.rows = torch.arange(tr.K)
+        self._tables: dict[str, torch.Tensor] | None = None
+        self._hat_src, self._hat_layers = None, None
+        self._ready_src = None
+        self.known_any = (None, False)
+
+    def row(self, pos: list[int]) -> int | torch.Tensor:
+        """The current row of every member: one int when they agree, else ``[K]``."""
+        p0 = pos[0]
+        if all(p == p0 for p in pos):
+            return p0 - 1
+        return torch.tensor(pos, dtype=torch.long) - 1
+
+    def at(self, table: torch.Tensor, j: int | torch.Tensor) -> torch.Tensor:
+        """``table[k, j_k]`` for every member ``k`` of a ``[K, chunk, ...]`` table."""
+        if isinstance(j, int):
+            return table[:, j]
+        return table[self.rows, j]
+
+    def any_true(self, mask: torch.Tensor) -> bool:
+        """``bool(mask.any())``, known without an op when ``mask`` was set by the last step."""
+        if mask is self.known_any[0]:
+            return self.known_any[1]
+        return bool(mask.any())
+
+    def replay_ready(self, tr: DQNTrainer) -> bool:
+        """Whether every member has ``learning_starts`` transitions (then for good: the
+        replay sizes never shrink, unless a resume replaces them)."""
+        size = tr.replay.size
+        if size is self._ready_src:
+            return True
+        if bool((size >= tr.learning_starts).all()):
+            self._ready_src = size
+            return True
+        return False
+
+    def target_layers(self, tr: DQNTrainer) -> list:
+        if self._hat_src is not tr.theta_hat:  # load() replaces theta_hat
+            self._hat_src = tr.theta_hat
+            self._hat_layers = tr.model.layers(tr.theta_hat.detach())
+        return self._hat_layers
+
+    def prepare(self, tr: DQNTrainer, members) -> None:
+        """Recompute the per-step inputs of ``members`` from their chunks of uniforms."""
+        buf = tr.streams.buf  # [K, C, row]
+        for k in members:
+            rows = _chunk_inputs(tr, buf[k])
+            if self._tables is None:
+                self._tables = {key: torch.zeros((tr.K, *v.shape), dtype=v.dtype)
+                                for key, v in rows.items()}
+            for key, v in rows.items():
+                self._tables[key][k] = v
+        t = self._tables
+        self.x0, self.x0_safe, self.explore_u = t["x0"], t["x0_safe"], t["explore_u"]
+        self.a_rand, self.xi, self.s_BP, self.target_B = (t["a_rand"], t["xi"], t["s_BP"],
+                                                          t["target_B"])
+        self.replay_u = buf[:, :, tr.slices["replay"]]  # a view: follows in-place refills
+
+
+def _chunk_inputs(tr: DQNTrainer, b: torch.Tensor) -> dict[str, torch.Tensor]:
+    """One member's per-step inputs from its chunk of uniforms ``b [C, row]``."""
+    sys_, sl, C = tr.system, tr.slices, b.shape[0]
+    x0 = sys_.omega_D.from_unit(b[:, sl["reset"]])
+    nz = b[:, sl["noise"]].reshape(C, 2, -1)
+    s_B, target_B = problem.boundary_points(
+        sys_, tr.tau, b[:, sl["boundary"]].reshape(C, tr.nB, -1), tr.boundary_eps,
+        tr.boundary_lateral)
+    if tr.with_pde:
+        s_P = problem.pde_points(sys_, tr.tau, b[:, sl["pde"]].reshape(C, tr.nP, -1))
+        s_B = torch.cat((s_B, s_P), dim=1)
+    return {
+        "x0": x0,
+        "x0_safe": sys_.is_safe(x0),
+        "explore_u": b[:, sl["explore"]].squeeze(-1).double(),
+        "a_rand": torch.clamp((b[:, sl["action"]].squeeze(-1) * tr.A).long(), max=tr.A - 1),
+        "xi": normals(nz[:, 0], nz[:, 1]),
+        "s_BP": s_B,
+        "target_B": target_B,
+    }
+
+
+def theta_from_weights(tree: dict, model: EnsembleMLP) -> torch.Tensor:
+    """Flatten ``weights/layer{i}/{W,b}`` back into ``theta [K, P]`` (checking shapes)."""
+    parts = []
+    for i, (_off, fi, fo) in enumerate(model._shapes):
+        w = torch.as_tensor(np.asarray(tree[f"layer{i}"]["W"]))
+        b = torch.as_tensor(np.asarray(tree[f"layer{i}"]["b"]))
+        if tuple(w.shape) != (model.K, fi, fo) or tuple(b.shape) != (model.K, fo):
+            raise ValueError(f"layer{i} has shape {tuple(w.shape)}, the network needs "
+                             f"[{model.K}, {fi}, {fo}]")
+        parts += [w.reshape(w.shape[0], -1), b]
+    return torch.cat(parts, dim=1).to(model.theta.dtype)
