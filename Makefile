@@ -4,17 +4,34 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install run test test-all lint bench reproduce reproduce-quick clean
+# Ray gets its own environment (make test-ray): hydra-ray-launcher pins cloudpickle<3, below
+# what joblib (the base install's launcher) declares.
+RAY_VENV := $(VENV)/ray
+RAY_STAMP := $(RAY_VENV)/.installed
+
+.PHONY: install run test test-all test-ray lint bench reproduce reproduce-quick clean
 
 install: $(STAMP)
 
 # torch is pinned to the CPU wheel that these machines have locally (no multi-GB CUDA build).
+# The slurm extra (hydra-submitit-launcher, submitit: 1 s) is installed for its tests.
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
 	$(BIN)/python -m pip install -q torch==2.13.0
-	$(BIN)/python -m pip install -q -e '.[test]'
+	$(BIN)/python -m pip install -q -e '.[test,slurm]'
 	touch $(STAMP)
+
+$(RAY_STAMP): pyproject.toml
+	test -x $(RAY_VENV)/bin/python || $(PY) -m venv $(RAY_VENV)
+	$(RAY_VENV)/bin/python -m pip install -q --upgrade pip
+	$(RAY_VENV)/bin/python -m pip install -q torch==2.13.0
+	$(RAY_VENV)/bin/python -m pip install -q -e '.[test,slurm,ray]'
+	touch $(RAY_STAMP)
+
+# all the launcher tests with Ray installed (a local Ray instance; about 2 minutes)
+test-ray: $(RAY_STAMP)
+	$(RAY_VENV)/bin/python -m pytest -q tests/test_launchers.py
 
 run: install
 	$(BIN)/pirl train episodes=1000 hydra.run.dir=outputs/make-run

@@ -56,16 +56,27 @@ def _json_default(o: object):
 def _forward(task_name: str, args: list[str], as_json: bool) -> None:
     """Validate ``args`` then run the Hydra task ``task_name`` with them as ``sys.argv``."""
     from . import tasks
+    from .launchers import shares_tmp
 
     try:
-        tasks.prevalidate(task_name, args)
+        launcher = tasks.prevalidate(task_name, args)
     except UserError as exc:
         fail(f"pirl {task_name}: {exc}")
-    fd, results_file = tempfile.mkstemp(prefix="pirl-results-", suffix=".jsonl")
+    extra = [f"hydra.job.name={task_name}"]
+    results_dir = None
+    if not shares_tmp(launcher):
+        # jobs on other machines (SLURM, Ray): the results file on the shared filesystem (the
+        # working directory's outputs/, like the run directories), named in the job's config
+        results_dir = Path("outputs/.results").resolve()
+        results_dir.mkdir(parents=True, exist_ok=True)
+    fd, results_file = tempfile.mkstemp(prefix="pirl-results-", suffix=".jsonl",
+                                        dir=results_dir)
     os.close(fd)
+    if results_dir is not None:
+        extra.append(f"+hydra.job.env_set.{tasks.RESULTS_ENV}={results_file}")
     old_argv, old_env = sys.argv, os.environ.get(tasks.RESULTS_ENV)
     os.environ[tasks.RESULTS_ENV] = results_file
-    sys.argv = [f"pirl-{task_name}", *tasks.hydra_argv(args, [f"hydra.job.name={task_name}"])]
+    sys.argv = [f"pirl-{task_name}", *tasks.hydra_argv(args, extra)]
     try:
         tasks.TASKS[task_name]()
     except SystemExit as exc:
@@ -82,6 +93,7 @@ def _forward(task_name: str, args: list[str], as_json: bool) -> None:
     finally:
         Path(results_file).unlink(missing_ok=True)
     docs = [json.loads(line) for line in lines if line.strip()]
+    docs.sort(key=lambda d: d.pop("_job", 0))  # in sweep order, whichever job ended first
     errors = [d for d in docs if "error" in d]
     if as_json and docs:
         multi = any(a in ("-m", "--multirun") for a in args)
@@ -207,14 +219,19 @@ def reproduce(
 ) -> None:
     """Reproduce the paper's Figures 1-4: `pirl reproduce [quick=true] [out=DIR] [KEY=VALUE]`.
 
-    Trains every setting (8 seeds each), evaluates against Monte Carlo and the exact DP,
-    and writes figures, reproduction.h5 and REPORT.md into out (default
-    outputs/reproduction). quick=true: 2 seeds and short budgets (a smoke test, minutes).
-    Keys: quick, out, seeds, episodes, paths, paths_paper100, paths_maps, n_jobs, window.
+    Trains every setting (8 held-out seeds each, 1000-1007), evaluates every seed and the
+    ensemble against Monte Carlo and the exact DP, and writes figures, reproduction.h5 and
+    REPORT.md into out (default outputs/reproduction). quick=true: 2 seeds and short budgets
+    (a smoke test, minutes). Keys: quick, out, seeds, seed, episodes, paths, paths_paper100,
+    paths_maps, n_jobs, window, launcher (a hydra/launcher choice; default joblib); any other
+    KEY=VALUE is a Hydra override for every training run (e.g. system.sigma=0.25).
     """
+    from . import tasks
     from .reproduce import Settings
     from .reproduce import reproduce as run_reproduce
 
+    ints = ("seeds", "seed", "episodes", "paths", "paths_paper100", "paths_maps", "n_jobs",
+            "window")
     settings = dict(a.split("=", 1) for a in ctx.args if "=" in a)
     try:
         stray = [a for a in ctx.args if "=" not in a]
@@ -224,16 +241,22 @@ def reproduce(
         out = Path(settings.pop("out", "outputs/reproduction-quick" if quick
                                 else "outputs/reproduction"))
         s = Settings.quick(out) if quick else Settings(out=out)
+        s.launcher = settings.pop("launcher", s.launcher)
+        extra = [f"{k}={v}" for k, v in settings.items() if k not in ints]
         for key, val in settings.items():
-            if key not in ("seeds", "episodes", "paths", "paths_paper100", "paths_maps",
-                           "n_jobs", "window"):
-                raise ValueError(f"unknown setting {key!r}")
+            if key not in ints:
+                continue
             try:
                 setattr(s, key, int(val))
             except ValueError:
                 raise ValueError(f"{key}={val!r} is invalid: need an integer") from None
-            if getattr(s, key) < 1:
+            if getattr(s, key) < (0 if key == "seed" else 1):
                 raise ValueError(f"{key}={val!r} is invalid: need a positive integer")
+        s.extra = tuple(extra)
+        # the sweeps' overrides, checked before anything runs (every +experiment's variant)
+        for experiment in ("fig4", "baselines"):
+            tasks.prevalidate("train", ["-m", f"+experiment={experiment}",
+                                        f"hydra/launcher={s.launcher}", *extra])
         result = run_reproduce(s)
     except UserError as exc:
         fail(f"pirl reproduce: {exc}")

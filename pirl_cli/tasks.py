@@ -3,7 +3,9 @@
 Each task is a module-level ``@hydra.main`` function (picklable for the submitit launcher). A
 task writes ``result.json`` into its run directory and appends the same document as one line to
 the file named by ``$PIRL_RESULTS_FILE`` (set by the CLI), which is how the CLI collects the
-results of every job of a sweep, whichever launcher ran them.
+results of every job of a sweep, whichever launcher ran them. Under a submitit launcher the
+training task also continues an earlier attempt's checkpoint and turns submitit's preemption
+signal into save-and-requeue (:class:`pirl_cli.launchers.SubmititJob`).
 """
 
 from __future__ import annotations
@@ -41,6 +43,10 @@ def _record(doc: dict, run_dir: str | None) -> None:
         atomic_write_bytes(Path(run_dir) / "result.json", (text + "\n").encode())
     target = os.environ.get(RESULTS_ENV)
     if target:
+        try:  # the job's number in its sweep: the CLI lists the runs in that order
+            text = json.dumps({**doc, "_job": int(HydraConfig.get().job.num)}, default=str)
+        except Exception:  # a single run (no number), or no Hydra job at all
+            pass
         with open(target, "a") as fh:  # one short O_APPEND write per job
             fh.write(text + "\n")
 
@@ -85,19 +91,65 @@ def _progress_callback(cfg: DictConfig) -> tuple[Callable | None, Callable[[], N
 
 @hydra.main(config_path=CONFIG_PATH, config_name="config", version_base="1.3")
 def train_task(cfg: DictConfig) -> None:
+    from .launchers import Preempted, SubmititJob
     from .trainer import NonFiniteLoss, train
 
     hc = HydraConfig.get()
     run_dir = hc.runtime.output_dir
+    overrides = list(hc.overrides.task)
     update, stop = _progress_callback(cfg)
+    job = SubmititJob.current()  # None unless a submitit launcher runs this job
     try:
-        result = train(cfg, run_dir, list(hc.overrides.task), on_progress=update)
+        if job is not None:  # a requeued attempt continues from its checkpoint
+            cfg, overrides, done = job.continue_from(cfg, run_dir, overrides)
+            if done is not None:
+                print(f"pirl: continuing from {run_dir}/checkpoint.h5 (an earlier attempt of "
+                      f"this job, {done} episodes done)", file=sys.stderr)
+            update = job.progress(update)
+        result = train(cfg, run_dir, overrides, on_progress=update)
     except (*UserError, NonFiniteLoss) as exc:
         stop()
+        if job is not None:
+            job.close()
         _record({"error": one_line(exc), "run_dir": run_dir}, None)
         return
+    except Preempted:  # train()'s handler was out of reach: from the last periodic checkpoint
+        stop()
+        _requeue(job, run_dir)
+        return
     stop()
+    if job is not None:
+        unfinished = result["episodes"] < int(cfg.episodes)
+        if unfinished and (job.preempted or job.wait_for_preemption()):
+            _requeue(job, run_dir)  # preempted or out of time: saved, continued by a new attempt
+            return
+        job.close()
+        if unfinished:  # SIGINT/SIGTERM alone: cancelled, not preempted
+            _record({"error": f"interrupted after {result['episodes']} of {cfg.episodes} "
+                     f"episodes, checkpoint saved to {result['checkpoint']}; the same sweep "
+                     f"(its hydra.sweep.dir) continues it", "run_dir": run_dir}, None)
+            return
     _record(result, run_dir)
+    print(summary_line(result), file=sys.stderr)
+
+
+def summary_line(result: dict) -> str:
+    """One line on stderr at the end of a training run (also without a terminal)."""
+    f = result["final"]
+    return (f"pirl train: {result['members']} member(s) (seeds {result['seeds'][0]}.."
+            f"{result['seeds'][-1]}), {result['episodes']} episodes in {result['wall_s']:.1f} s; "
+            f"safe rate of the last 100 episodes {f['safe_rate_last100']:.3f}; "
+            f"run dir {result['run_dir']}; checkpoint {result['checkpoint']}")
+
+
+def _requeue(job, run_dir: str) -> None:
+    """Let submitit requeue this job (it exits here); record an error if it may not."""
+    try:
+        job.requeue()
+    except Exception as exc:  # submitit's UncompletedJobError: timed out too many times
+        _record({"error": f"not requeued: {one_line(exc)} (the checkpoint is in {run_dir}; "
+                 f"raise hydra.launcher.timeout_min or max_num_timeout)", "run_dir": run_dir},
+                None)
 
 
 def _run_job(job: Callable[[str, list[str]], dict]) -> None:
@@ -177,6 +229,11 @@ def _explain(exc: Exception) -> str:
         opts = re.findall(r"^\t([\w.-]+)\s*$", text, flags=re.M)
         if m and "/" in m.group(1):
             group, name = m.group(1).rsplit("/", 1)
+            if group == "hydra/launcher":  # e.g. a preset whose plugin is not installed
+                from .launchers import missing_extra
+
+                if missing_extra(name):
+                    return missing_extra(name)
             avail = f" (available: {', '.join(opts)})" if opts else ""
             return f"unknown {group} {name!r}{avail}"
     m = re.search(r"Could not override '([^']+)'", text)
@@ -184,6 +241,12 @@ def _explain(exc: Exception) -> str:
         return (f"unknown key {m.group(1)!r}; see `pirl train --cfg job` for the keys "
                 f"(add a new key with +{m.group(1)}=...)")
     msg = one_line(exc)
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
+    if msg.endswith(":") and len(lines) > 1:  # "In 'experiment/x': ... composing config:"
+        msg = f"{msg} {lines[1]}"
+        m = re.search(r"full_key: (\S+)", text)
+        if m and m.group(1) not in msg:
+            msg += f" (key {m.group(1)})"
     cause = exc.__cause__
     if cause is not None:
         msg = f"{msg}: {one_line(cause)}"
@@ -225,8 +288,10 @@ def _variants(overrides: list[str]) -> list[list[str]]:
     return out[:128]
 
 
-def compose(config_name: str, overrides: list[str]) -> DictConfig:
-    """Compose one config with Hydra's compose API; errors become ``ValueError`` one-liners."""
+def compose(config_name: str, overrides: list[str],
+            choices: dict | None = None) -> DictConfig:
+    """Compose one config with Hydra's compose API; errors become ``ValueError`` one-liners.
+    ``choices``, if given, receives Hydra's config-group choices (``hydra/launcher``, ...)."""
     from hydra import compose as hydra_compose
     from hydra import initialize_config_module
 
@@ -234,6 +299,8 @@ def compose(config_name: str, overrides: list[str]) -> DictConfig:
         with initialize_config_module(CONFIG_MODULE, version_base="1.3"):
             # with Hydra's own config, so hydra/launcher=... and hydra.* keys are checked too
             cfg = hydra_compose(config_name, overrides=overrides, return_hydra_config=True)
+            if choices is not None:
+                choices.update(cfg.hydra.runtime.choices)
             with open_dict(cfg):
                 del cfg["hydra"]
             return cfg
@@ -241,23 +308,29 @@ def compose(config_name: str, overrides: list[str]) -> DictConfig:
         raise ValueError(_explain(exc)) from None
 
 
-def prevalidate(task_name: str, args: list[str]) -> None:
-    """Compose and validate every variant of ``args``; raise a UserError with one line."""
+def prevalidate(task_name: str, args: list[str]) -> str | None:
+    """Compose and validate every variant of ``args``; raise a UserError with one line.
+    Returns the ``hydra/launcher`` choice (None when ``args`` launch nothing)."""
+    from .launchers import check_available
+
     overrides, launches = _split_args(args)
+    check_available(overrides)  # a launcher whose extra is missing: say which pip install
     if not launches:
-        return
+        return None
+    choices: dict = {}
     for variant in _variants(overrides):
-        cfg = compose(CONFIG_NAMES[task_name], variant)
-        VALIDATORS[task_name](cfg)
+        cfg = compose(CONFIG_NAMES[task_name], variant, choices)
+        VALIDATORS[task_name](cfg, variant)
+    return choices.get("hydra/launcher")
 
 
-def _validate_train(cfg: DictConfig) -> None:
+def _validate_train(cfg: DictConfig, overrides: list[str]) -> None:
     from .config import validate_train
 
-    if cfg.resume:
-        from .trainer import load_checkpoint
+    if cfg.resume:  # the whole restore (file, config, every part of the state), writing nothing
+        from .trainer import prepare
 
-        load_checkpoint(cfg.resume)  # StorageError on a bad file; config checks in train()
+        prepare(cfg, overrides)
         return
     validate_train(cfg)
 
@@ -270,7 +343,7 @@ def _validate_horizon(cfg: DictConfig, system) -> None:
     whole_steps(float(cfg.tau), system.dt, "tau")
 
 
-def _validate_montecarlo(cfg: DictConfig) -> None:
+def _validate_montecarlo(cfg: DictConfig, overrides: list[str]) -> None:
     from .config import ConfigError, build_system
     from .montecarlo import INTEGRATORS
     from .reference import POLICIES, grid_from_cfg
@@ -289,11 +362,17 @@ def _validate_montecarlo(cfg: DictConfig) -> None:
 
         if not cfg.checkpoint:
             raise ConfigError("policy=checkpoint needs checkpoint=PATH (a checkpoint.h5)")
-        system = Critic.load(cfg.checkpoint).system
+        critic = Critic.load(cfg.checkpoint)
+        system = critic.system
+        member = cfg.get("member")
+        if member is not None and member != "ensemble" and (
+                not isinstance(member, int) or not 0 <= member < critic.K):
+            raise ConfigError(f"member={member!r} is invalid: use null (every member), 0.."
+                              f"{critic.K - 1} or ensemble")
     _validate_horizon(cfg, system)
 
 
-def _validate_solve(cfg: DictConfig) -> None:
+def _validate_solve(cfg: DictConfig, overrides: list[str]) -> None:
     from .config import ConfigError, build_system
     from .dp import INTEGRATORS
 
@@ -303,5 +382,5 @@ def _validate_solve(cfg: DictConfig) -> None:
     _validate_horizon(cfg, build_system(cfg.system))
 
 
-VALIDATORS: dict[str, Callable[[DictConfig], None]] = {
+VALIDATORS: dict[str, Callable[[DictConfig, list[str]], None]] = {
     "train": _validate_train, "montecarlo": _validate_montecarlo, "solve": _validate_solve}

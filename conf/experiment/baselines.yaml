@@ -15,5 +15,3 @@ hydra:
   sweeper:
     params:
       algorithm: dqn,reward_shaping
-  launcher:
-    n_jobs: 2

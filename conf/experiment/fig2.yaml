@@ -1,6 +1,6 @@
 # @package _global_
 # Paper Fig. 2: learning curves of original DQN, PIRL with lambda = 0 and PIRL (tau_D = 2),
-# 8 seeds each (one ensemble of 8 per setting), both cores through the joblib launcher.
+# 8 seeds each (one ensemble of 8 per setting), the joblib launcher on every core.
 #   pirl train -m +experiment=fig2
 defaults:
   - override /hydra/launcher: joblib
@@ -14,5 +14,3 @@ hydra:
   sweeper:
     params:
       algorithm: dqn,pirl_boundary,pirl
-  launcher:
-    n_jobs: 2

@@ -14,5 +14,3 @@ hydra:
   sweeper:
     params:
       algorithm: dqn,reward_shaping,pirl
-  launcher:
-    n_jobs: 2

@@ -14,5 +14,3 @@ hydra:
     params:
       algorithm: pirl,pirl_boundary
       tau_D: 1.0,1.5,2.0
-  launcher:
-    n_jobs: 2

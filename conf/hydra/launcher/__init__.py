@@ -1,0 +1,1 @@
+"""Hydra launcher presets (package data): slurm, ray_cluster."""
