@@ -17,10 +17,12 @@ from .config import ConfigError
 from .storage import (
     CHECKPOINT_FORMAT,
     FORMAT_VERSION,
+    StorageError,
     METRIC_COLUMNS,
     METRICS_FORMAT,
     atomic_h5,
     open_pirl_file,
+    read_config,
     read_tree,
     stamp,
     write_metrics,
@@ -60,8 +62,16 @@ def load_checkpoint(path: str | Path) -> tuple[DictConfig, dict]:
     """``(config, state tree)`` of a checkpoint that can be resumed; StorageError on a bad
     file (a version-1 checkpoint is read for evaluation only, see :mod:`pirl_cli.critic`)."""
     with open_pirl_file(path, CHECKPOINT_FORMAT, (FORMAT_VERSION,)) as f:
-        cfg = OmegaConf.create(str(f.attrs["config"]))
+        cfg = read_config(f)
         tree = read_tree(f)
+        try:
+            seeds = [int(s) for s in np.asarray(f.attrs["seeds"]).ravel()]
+            expect = [int(cfg.seed) + k for k in range(int(cfg.num_seeds))]
+        except Exception:  # a missing attribute or a config without seed / num_seeds
+            seeds, expect = None, []
+    if seeds != expect:
+        raise StorageError(f"{path}: its seeds {seeds} do not match its config's seed and "
+                           f"num_seeds {expect} (a damaged checkpoint)")
     return cfg, tree
 
 

@@ -28,6 +28,7 @@ from .storage import (
     atomic_h5,
     atomic_write_bytes,
     open_pirl_file,
+    read_config,
     read_metrics,
     stamp,
 )
@@ -74,7 +75,7 @@ def moving_mean(x: np.ndarray, window: int) -> np.ndarray:
 def load_run(run: Path) -> dict:
     """The config, per-member metrics tables and evaluation metrics of one run."""
     with open_pirl_file(run / "metrics.h5", "pirl-metrics", READABLE_VERSIONS) as f:
-        cfg = OmegaConf.to_container(OmegaConf.create(str(f.attrs["config"])), resolve=True)
+        cfg = OmegaConf.to_container(read_config(f), resolve=True)
         seeds = [int(s) for s in np.asarray(f.attrs["seeds"]).ravel()]
     table, counts = read_metrics(run / "metrics.h5")
     evals: dict[str, np.ndarray] = {}

@@ -10,12 +10,20 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 
 from .config import ConfigError, build_system
-from .model import EnsembleMLP
+from .errors import one_line
+from .model import EnsembleMLP, theta_from_weights
 from .montecarlo import greedy_policy
-from .storage import CHECKPOINT_FORMAT, READABLE_VERSIONS, StorageError, open_pirl_file
+from .storage import (
+    CHECKPOINT_FORMAT,
+    READABLE_VERSIONS,
+    StorageError,
+    open_pirl_file,
+    read_config,
+    read_tree,
+)
 from .systems.base import System
 
 
@@ -33,37 +41,34 @@ class Critic:
 
     @classmethod
     def load(cls, path: str | Path) -> Critic:
+        """The critic of a checkpoint (format version 1 or 2); StorageError, one line, for a
+        missing, foreign, incomplete or inconsistent file."""
         path = Path(path)
         with open_pirl_file(path, CHECKPOINT_FORMAT, READABLE_VERSIONS) as f:
+            cfg = read_config(f)
             try:
-                cfg = OmegaConf.create(str(f.attrs["config"]))
                 seeds = [int(s) for s in np.asarray(f.attrs["seeds"]).ravel()]
-                layers = []
-                i = 0
-                while f"weights/layer{i}/W" in f:
-                    layers.append((f[f"weights/layer{i}/W"][()], f[f"weights/layer{i}/b"][()]))
-                    i += 1
+                weights = read_tree(f["weights"])
                 episodes = np.asarray(f["episodes"][()])
             except (KeyError, ValueError, TypeError) as exc:
                 raise StorageError(f"{path}: checkpoint is incomplete ({exc})") from None
-        if not layers:
-            raise StorageError(f"{path}: checkpoint holds no weights")
         try:
             system = build_system(cfg.system)
         except ConfigError as exc:
             raise StorageError(f"{path}: {exc}") from None
-        gens = [torch.Generator().manual_seed(0) for _ in seeds]
-        sizes_in = [w.shape[1] for w, _ in layers]
-        model = EnsembleMLP(sizes_in[0], sizes_in[1:], layers[-1][0].shape[2],
-                            str(cfg.network.activation), gens, dtype=getattr(torch, cfg.dtype))
-        if model.sizes != [1 + system.state_dim, *list(cfg.network.hidden),
-                           system.num_actions]:
-            raise StorageError(f"{path}: weights do not match the saved network/system config")
-        parts = []
-        for w, b in layers:
-            parts += [torch.as_tensor(w).reshape(len(seeds), -1), torch.as_tensor(b)]
+        try:
+            gens = [torch.Generator().manual_seed(0) for _ in seeds]
+            model = EnsembleMLP(1 + system.state_dim, list(cfg.network.hidden),
+                                system.num_actions, str(cfg.network.activation), gens,
+                                dtype=getattr(torch, str(cfg.dtype)))
+            theta = theta_from_weights(weights, model)
+            if episodes.shape != (len(seeds),):
+                raise ValueError(f"episodes has shape {episodes.shape} for {len(seeds)} seeds")
+        except (KeyError, ValueError, TypeError, AttributeError, RuntimeError) as exc:
+            raise StorageError(f"{path}: weights do not match the saved network/system config "
+                               f"({one_line(exc)})") from None
         with torch.no_grad():
-            model.theta.copy_(torch.cat(parts, dim=1))
+            model.theta.copy_(theta)
         model.requires_grad_(False)
         return cls(cfg, system, model, seeds, episodes, path)
 

@@ -26,7 +26,7 @@ from omegaconf import DictConfig
 from . import problem
 from .ensemble import EnsembleRun
 from .losses import fused_terms_and_grad, td_target
-from .model import EnsembleMLP
+from .model import EnsembleMLP, theta_from_weights
 from .optim import MaskedAdam
 from .replay import EnsembleReplay
 from .rng import MemberStreams, normals
@@ -366,16 +366,3 @@ def _chunk_inputs(tr: DQNTrainer, b: torch.Tensor) -> dict[str, torch.Tensor]:
         "s_BP": s_B,
         "target_B": target_B,
     }
-
-
-def theta_from_weights(tree: dict, model: EnsembleMLP) -> torch.Tensor:
-    """Flatten ``weights/layer{i}/{W,b}`` back into ``theta [K, P]`` (checking shapes)."""
-    parts = []
-    for i, (_off, fi, fo) in enumerate(model._shapes):
-        w = torch.as_tensor(np.asarray(tree[f"layer{i}"]["W"]))
-        b = torch.as_tensor(np.asarray(tree[f"layer{i}"]["b"]))
-        if tuple(w.shape) != (model.K, fi, fo) or tuple(b.shape) != (model.K, fo):
-            raise ValueError(f"layer{i} has shape {tuple(w.shape)}, the network needs "
-                             f"[{model.K}, {fi}, {fo}]")
-        parts += [w.reshape(w.shape[0], -1), b]
-    return torch.cat(parts, dim=1).to(model.theta.dtype)

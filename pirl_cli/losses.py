@@ -53,7 +53,9 @@ def pde_residual(
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """``W_P(s)`` at ``s [K, B, 1+n]`` for greedy action indices ``a_star [K, B]``.
 
-    Also returns ``Q`` at ``s_extra`` (and at ``s``), computed in the same pass.
+    Also returns ``Q`` at ``s_extra`` (and at ``s``), computed in the same pass. The reference
+    implementation (autograd-differentiable): used by the tests only, which pin the training
+    path (:func:`fused_terms_and_grad`) to it.
     """
     u = system.actions.to(s)[a_star]  # the action *value* goes into the drift, not its index
     v, dirs = augmented_directions(system, s, u)
@@ -98,6 +100,9 @@ def loss_terms(
     with_pde: bool = True,
 ) -> dict[str, torch.Tensor]:
     """Raw per-member loss terms ``{"data", "pde", "boundary"}``, each ``[K]``.
+
+    The reference implementation, differentiated by autograd: used by the tests only (training
+    runs :func:`fused_terms_and_grad`, which the tests pin to this).
 
     ``a_B=None`` imposes the boundary condition on every action (mean over points and actions).
 

@@ -18,7 +18,7 @@ layer's matmul with the primal rows. The result is exact (no finite differences)
 Two implementations:
 
 - :meth:`EnsembleMLP.jet` -- plain torch ops, differentiable by autograd (the reference path,
-  also used by :func:`pirl_cli.losses.loss_terms`).
+  used by :func:`pirl_cli.losses.loss_terms`; both by the tests only).
 - :class:`JetWorkspace` -- the training hot path: preallocated row buffers, the greedy forward
   and the PDE jet sharing one buffer, the PDE residual carried as one combined row
   ``c = t_v + S / 2`` per point (``c_y = phi' c_z + phi''/2 sum_j t_j^2``, so the output row is
@@ -156,7 +156,8 @@ class EnsembleMLP(nn.Module):
         v: Tensor,
         dirs: Tensor,
     ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-        """One pass for the PINN residual (autograd-differentiable reference implementation).
+        """One pass for the PINN residual (autograd-differentiable reference implementation,
+        used by the tests only: training runs :class:`JetWorkspace`, pinned to this).
 
         Args:
             s_extra: ``[K, E, d]`` points where only ``Q`` is wanted (data and boundary batches).
@@ -487,3 +488,23 @@ class JetWorkspace:
                 torch.bmm(lv.gz, WT, out=self.gin[i])
         return torch.cat(self._gflat, dim=1, out=self.grad)
 
+
+
+def theta_from_weights(tree: dict, model: EnsembleMLP) -> Tensor:
+    """Flatten a checkpoint's ``weights/layer{i}/{W [K, in, out], b [K, out]}`` into
+    ``theta [K, P]`` for ``model``'s sizes; ValueError naming the first layer that does not
+    fit (a missing one is a KeyError)."""
+    import numpy as np
+
+    parts = []
+    for i, (_off, fi, fo) in enumerate(model._shapes):
+        w = torch.as_tensor(np.asarray(tree[f"layer{i}"]["W"]))
+        b = torch.as_tensor(np.asarray(tree[f"layer{i}"]["b"]))
+        if tuple(w.shape) != (model.K, fi, fo) or tuple(b.shape) != (model.K, fo):
+            raise ValueError(f"layer{i} has shapes {tuple(w.shape)} and {tuple(b.shape)}, the "
+                             f"network needs [{model.K}, {fi}, {fo}] and [{model.K}, {fo}]")
+        parts += [w.reshape(w.shape[0], -1), b]
+    if f"layer{len(model._shapes)}" in tree:
+        raise ValueError(f"the weights have more layers than the network's "
+                         f"{len(model._shapes)}")
+    return torch.cat(parts, dim=1).to(model.theta.dtype)

@@ -93,6 +93,12 @@ class MaskedAdam:
         return {"m": self.m.clone(), "v": self.v.clone(), "t": self.t.clone()}
 
     def load_state_dict(self, st: dict[str, torch.Tensor]) -> None:
+        """Adam's moments and step counts; ValueError on a shape that does not fit."""
+        for key, shape in (("m", self.theta.shape), ("v", self.theta.shape),
+                           ("t", self.t.shape)):
+            if tuple(st[key].shape) != tuple(shape):
+                raise ValueError(f"optim.{key} has shape {tuple(st[key].shape)}, expected "
+                                 f"{tuple(shape)}")
         self.m = st["m"].to(self.theta).clone()
         self.v = st["v"].to(self.theta).clone()
         self.t = st["t"].to(torch.float64).clone()

@@ -164,6 +164,24 @@ def open_pirl_file(path: str | os.PathLike, expected_format: str,
     return f
 
 
+def read_config(f: h5py.File):
+    """The ``config`` attribute of a pirl file as an OmegaConf config; StorageError if it is
+    missing or not a YAML mapping."""
+    from omegaconf import DictConfig, OmegaConf
+
+    text = f.attrs.get("config")
+    if text is None:
+        raise StorageError(f"{f.filename}: has no config attribute (not a complete pirl file)")
+    try:
+        cfg = OmegaConf.create(str(text))
+    except Exception as exc:  # yaml and omegaconf errors
+        raise StorageError(f"{f.filename}: its config attribute is not valid YAML "
+                           f"({exc.__class__.__name__})") from None
+    if not isinstance(cfg, DictConfig):
+        raise StorageError(f"{f.filename}: its config attribute is not a mapping")
+    return cfg
+
+
 def stamp(f: h5py.File, fmt: str, config_yaml: str) -> None:
     """Write the common header attributes."""
     f.attrs["format"] = fmt
@@ -196,6 +214,9 @@ def arrays_to_records(arrays: dict) -> list[list[tuple]]:
     """The inverse of :func:`records_to_arrays` (``counts`` absent: every row is full)."""
     cols = [np.asarray(arrays[c]) for c in METRIC_COLUMNS]
     K, E = cols[0].shape
+    for c, a in zip(METRIC_COLUMNS, cols, strict=True):
+        if a.shape != (K, E):
+            raise ValueError(f"metrics column {c} has shape {a.shape}, the others {(K, E)}")
     counts = np.asarray(arrays["counts"]) if "counts" in arrays else np.full(K, E)
     if counts.shape != (K,) or (counts < 0).any() or (counts > E).any():
         raise ValueError(f"metrics counts {counts.tolist()} do not fit tables of shape {(K, E)}")

@@ -39,6 +39,7 @@ from .checkpoint import (
 from .config import ConfigError, resolved_yaml, validate_train
 from .dqn import DQNTrainer
 from .ensemble import LOSS_TERMS, NonFiniteLoss, member_slice, stack_members
+from .errors import one_line
 from .storage import METRIC_COLUMNS, arrays_to_records, common_episodes, records_to_arrays
 
 __all__ = ["METRIC_COLUMNS", "NonFiniteLoss", "Trainer", "load_checkpoint", "train"]
@@ -123,11 +124,12 @@ class _Snapshots:
                 got[k] = (member_slice(_as_tensors(tree), i), records[i])
 
 
-def train(cfg: DictConfig, run_dir: str | Path, overrides: list[str] | None = None,
-          on_progress: Callable[[DQNTrainer], None] | None = None) -> dict:
-    """Train per ``cfg`` into ``run_dir``; return a summary (paths, counts, final metrics)."""
-    t0 = time.perf_counter()
-    run_dir = Path(run_dir)
+def prepare(cfg: DictConfig, overrides: list[str] | None = None
+            ) -> tuple[DictConfig, DQNTrainer]:
+    """The validated config and the trainer of a run, restored from ``cfg.resume`` if set (the
+    checkpoint's config with the overrides checked against it, its state and records):
+    everything that can fail on bad input, before anything is written. ConfigError or
+    StorageError, one line, otherwise."""
     ckpt_tree = None
     if cfg.resume:
         ckpt_cfg, ckpt_tree = load_checkpoint(cfg.resume)
@@ -135,18 +137,32 @@ def train(cfg: DictConfig, run_dir: str | Path, overrides: list[str] | None = No
     derived = validate_train(cfg)
     torch.set_num_threads(int(cfg.threads))
     trainer = Trainer(cfg, derived)
-    config_yaml = resolved_yaml(cfg, lam=trainer.lam, resume=None)
-    episodes = int(cfg.episodes)
     if ckpt_tree is not None:
         try:
             trainer.load(ckpt_tree)
-            trainer.records = arrays_to_records(
-                {**ckpt_tree["metrics"]["episodes"], "counts": ckpt_tree["metrics"]["counts"]})
-            if [len(r) for r in trainer.records] != trainer.episodes_done.tolist():
+            m = ckpt_tree["metrics"]
+            trainer.records = arrays_to_records({**m["episodes"], "counts": m["counts"]})
+            done = trainer.episodes_done.tolist()
+            if [len(r) for r in trainer.records] != done:
                 raise ValueError("its records do not match its episode counts")
-        except (KeyError, ValueError, RuntimeError, TypeError) as exc:
+            if np.asarray(ckpt_tree["episodes"]).tolist() != done:
+                raise ValueError("its episodes dataset does not match its counters")
+            trainer.check_finite(trainer.parameters())
+        except (KeyError, ValueError, RuntimeError, TypeError, IndexError,
+                NonFiniteLoss) as exc:
             raise ConfigError(f"resume={cfg.resume}: checkpoint does not match its config "
-                              f"({exc})") from None
+                              f"({one_line(exc)})") from None
+    return cfg, trainer
+
+
+def train(cfg: DictConfig, run_dir: str | Path, overrides: list[str] | None = None,
+          on_progress: Callable[[DQNTrainer], None] | None = None) -> dict:
+    """Train per ``cfg`` into ``run_dir``; return a summary (paths, counts, final metrics)."""
+    t0 = time.perf_counter()
+    run_dir = Path(run_dir)
+    cfg, trainer = prepare(cfg, overrides)
+    config_yaml = resolved_yaml(cfg, lam=trainer.lam, resume=None)
+    episodes = int(cfg.episodes)
     ckpt_path, metrics_path = run_dir / "checkpoint.h5", run_dir / "metrics.h5"
     every = int(cfg.checkpoint_every)
     snapshots = _Snapshots(trainer, sorted({int(e) for e in cfg.snapshots}), run_dir,

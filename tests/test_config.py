@@ -64,3 +64,30 @@ def test_invalid_values_name_their_key(override, key):
     with pytest.raises(ConfigError) as err:
         validate_train(make_cfg(override))
     assert str(err.value).startswith(key)
+
+
+def _experiments() -> list[str]:
+    from conftest import REPO
+
+    return sorted(p.stem for p in (REPO / "conf" / "experiment").glob("*.yaml"))
+
+
+@pytest.mark.parametrize("name", _experiments())
+def test_every_experiment_config_composes_and_validates(name):
+    """Every +experiment, every value of its sweep: composed with Hydra (as a multirun would,
+    launcher included) and validated as a training config."""
+    from hydra import compose as hydra_compose
+    from hydra import initialize_config_module
+
+    with initialize_config_module("pirl_cli.conf", version_base="1.3"):
+        full = hydra_compose("config", overrides=[f"+experiment={name}"],
+                             return_hydra_config=True)
+    assert full.num_seeds == 8  # the paper's 8 seeds, as one ensemble per setting
+    params = full.hydra.sweeper.params
+    assert params, f"experiment {name} sweeps nothing"
+    values = {k: str(v).split(",") for k, v in params.items()}
+    for key, vals in values.items():
+        for v in vals:
+            cfg = make_cfg(f"+experiment={name}", f"{key}={v}")
+            validate_train(cfg)
+    assert str(full.hydra.launcher._target_).endswith("JoblibLauncher")

@@ -51,3 +51,27 @@ def test_rejects_actions_outside_the_action_set(setup):
     with pytest.raises(ValueError, match="outside system.actions"):
         regret_decomposition(system, constant_policy(system, 0.3), sol, starts, 2,
                              generator=torch.Generator().manual_seed(0))
+
+
+def test_regret_of_a_state_dependent_suboptimal_policy_is_its_gap(setup):
+    """A policy that is the DP's greedy one except in the upper half-plane (x2 > 0.3) with more
+    than 3 steps to go, where it takes the opposite action: its regret is concentrated where it
+    errs, and its sum equals the Monte Carlo gap within the standard errors."""
+    system, sol, starts = setup
+    greedy = sol.policy()
+    acts = system.actions
+
+    def pol(n, x):
+        u = greedy(n, x)
+        wrong = (x[:, 1] > 0.3) & (n > 3)
+        return torch.where(wrong[:, None], -u, u).to(acts.dtype)
+
+    per_step, per_start, se = regret_decomposition(
+        system, pol, sol, starts, 400, generator=torch.Generator().manual_seed(4))
+    p, p_se = safety_probability(system, pol, starts, N, 4000, dtype=torch.float64,
+                                 generator=torch.Generator().manual_seed(5))
+    gap = float(sol.value(N, starts).mean()) - float(p.mean())
+    se_gap = float(np.sqrt((p_se**2).sum()) / len(p))
+    assert gap > 10 * np.hypot(se, se_gap)  # the test has teeth
+    assert per_step[N - 3:].sum() < 1e-9  # with 3 or fewer steps to go it is the DP's policy
+    assert abs(per_step.sum() - gap) < 4 * np.hypot(se, se_gap) + 2e-4  # 2e-4: DP interpolation

@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import h5py
 import numpy as np
@@ -199,3 +200,63 @@ def test_fuzz_checkpoint_bytes(tmp_path, blob, hdf5_magic):
     result = runner.invoke(app, ["train", f"resume={path}", f"hydra.run.dir={tmp_path / 'r'}"])
     assert result.exit_code == 2
     _check(result, tmp_path, [path])
+
+
+@pytest.fixture(scope="module")
+def valid_checkpoint(tmp_path_factory):
+    run = tmp_path_factory.mktemp("valid") / "run"
+    train(make_cfg("progress=false", "episodes=6", "tau_D=0.3", "num_seeds=2"), run)
+    return run / "checkpoint.h5"
+
+
+# every part of a checkpoint, and what a mutation does to it
+_PARTS = ["weights/layer0/W", "weights/layer3/b", "target/theta", "optim/m", "optim/t",
+          "replay/s", "replay/size", "rng/generator", "rng/pos", "env/x", "env/need_reset",
+          "counters/epsilon", "counters/steps", "counters/episodes_done", "episodes",
+          "metrics/counts", "metrics/episodes/return", "metrics/episodes/length"]
+_ATTRS = ["config", "seeds", "format", "format_version"]
+
+
+def _mutate(path, kind: str, target: str) -> None:
+    with h5py.File(path, "r+") as f:
+        if kind == "drop_attr":
+            del f.attrs[target]
+        elif kind == "bad_config":
+            f.attrs["config"] = "tau: [unclosed"
+        elif kind == "drop":
+            del f[target]
+        else:  # "reshape": the same name, one more entry along the first axis
+            data = f[target][()]
+            del f[target]
+            f[target] = np.concatenate([data, data[:1]]) if data.ndim else np.asarray([data, data])
+
+
+@settings(max_examples=int(os.environ.get("PIRL_FUZZ_EXAMPLES", 30)), deadline=None,
+          suppress_health_check=FIXTURE_OK, derandomize=not os.environ.get("PIRL_FUZZ_RANDOM"))
+@given(mutation=st.one_of(
+    st.tuples(st.sampled_from(["drop", "reshape"]), st.sampled_from(_PARTS)),
+    st.tuples(st.just("drop_attr"), st.sampled_from(_ATTRS)),
+    st.just(("bad_config", "config"))))
+def test_fuzz_mutated_checkpoints(tmp_path, valid_checkpoint, mutation):
+    """A valid checkpoint with a dataset or attribute dropped or a shape changed: `resume`
+    refuses it with one line (exit 2) and no run directory; `evaluate` either refuses it the
+    same way or, if what it reads is intact, evaluates it."""
+    import shutil
+    import tempfile
+
+    tmp_path = Path(tempfile.mkdtemp(dir=tmp_path))  # hypothesis reuses tmp_path: one each
+    path = tmp_path / "mutated.h5"
+    shutil.copy(valid_checkpoint, path)
+    _mutate(path, *mutation)
+    run = tmp_path / "r"
+    result = runner.invoke(app, ["train", f"resume={path}", "episodes=12",
+                                 f"hydra.run.dir={run}"])
+    assert result.exit_code == 2, (mutation, result.output)
+    _check(result, tmp_path, [path])
+    assert not (run / "checkpoint.h5").exists()
+    result = runner.invoke(app, ["evaluate", str(path), "mc=false", "exact=false", "--json"])
+    assert result.exit_code in (0, 2), (mutation, result.output)
+    _check(result, tmp_path, [path, path.with_name("evaluation.h5")])
+    if mutation[1].startswith("weights") or mutation[1] in ("config", "format",
+                                                              "format_version", "seeds"):
+        assert result.exit_code == 2, mutation

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from conftest import make_cfg
 
 from pirl_cli.trainer import train
@@ -30,3 +31,22 @@ def test_lam_zero_skips_pde_term(tmp_path):
     assert res["lam"] == 0.0
     assert np.all(np.nan_to_num(m["loss_pde"]) == 0.0)
     assert np.all(np.nan_to_num(m["loss_total"]) == np.nan_to_num(m["loss_data"]))
+
+
+@pytest.mark.slow
+def test_a_short_ensemble_learns_the_safety_probability(tmp_path):
+    """Training learns (a regression guard, `make test-all`): 4 seeds x 1500 episodes on the
+    paper's system, with the learning rate decayed over those 1500, give a critic close to the
+    exact Psi* and a near-optimal ensemble policy. Bounds about twice what seeds 0-3 gave
+    (ensemble MSE 0.013, worst member 0.030, ensemble gap -0.0006); this test uses seeds
+    100-103, outside the tuning seeds and the report's."""
+    from pirl_cli.evaluate import evaluate_checkpoint
+
+    train(make_cfg("progress=false", "num_seeds=4", "seed=100", "episodes=1500",
+                   "algorithm.lr_decay_episodes=1500"), tmp_path)
+    res = evaluate_checkpoint(tmp_path / "checkpoint.h5", paths=300, paths_paper100=20)
+    ens = res["ensemble"]
+    assert ens["mse_critic_vs_exact"] < 0.03, ens["mse_critic_vs_exact"]
+    assert ens["optimality_gap_paper100"] < 0.01, ens["optimality_gap_paper100"]
+    assert ens["mse_critic_vs_exact"] < ens["member_average"]["mse_critic_vs_exact"]
+    assert max(m["mse_critic_vs_exact"] for m in res["members"]) < 0.06
