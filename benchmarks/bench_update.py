@@ -343,11 +343,11 @@ def main() -> None:
     if not opt.skip_mc_dp:
         system = trainers[1].system
         try:
-            from pirl_cli.montecarlo import make_grid, nominal_policy, safety_probability
+            from pirl_cli.montecarlo import nominal_policy, safety_probability
         except ImportError as exc:
             out("mc_skipped", repr(str(exc)))
         else:
-            _, _, starts = make_grid("paper100")
+            starts = system.eval_set("paper100").starts
             g = torch.Generator().manual_seed(0)
             t0 = time.perf_counter()
             p, _ = safety_probability(system, nominal_policy(system), starts, 20, 100,

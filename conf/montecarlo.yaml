@@ -9,9 +9,10 @@ checkpoint: null    # policy=checkpoint: path of a checkpoint.h5
 member: null        # policy=checkpoint: null = every member, an index, or ensemble (greedy on
                     # the members' mean Q)
 u: 0.0              # policy=constant: the control value
-grid: paper100      # paper100 (100x100) | eval10 (10x10) | custom (box + resolution)
-box: null           # grid=custom: [[x1_lo, x1_hi], [x2_lo, x2_hi]]
-resolution: null    # grid=custom: points per axis, an int or [n1, n2]
+grid: null          # an evaluation set of the system (null: its policy set; beard: paper100
+                    # or eval10) | custom (box + resolution)
+box: null           # grid=custom: one [lo, hi] (or a fixed number) per coordinate
+resolution: null    # grid=custom: points per varying coordinate, an int or a list
 paths: 100          # Monte Carlo paths per start state
 tau: 2.0            # outlook horizon (a whole number of dt steps)
 seed: 0

@@ -1,4 +1,8 @@
-# `pirl solve`: the exact maximal safety probability by backward dynamic programming.
+# `pirl solve`: the exact maximal safety (or reach-avoid) probability by backward dynamic
+# programming, for any system with at most 3 state coordinates (pirl_cli/dp/; 4-D and up: use
+# `pirl montecarlo`). Writes solution.h5, the value on every evaluation set of the system
+# (--json: mean_<set> and sets.<set>), a figure of the policy set, the closed form where the
+# system has one, and with convergence=true the refinement report and a Monte Carlo check.
 defaults:
   - system: beard
   - hydra: default
@@ -6,10 +10,14 @@ defaults:
 
 tau: 2.0            # outlook horizon (a whole number of dt steps)
 integrator: euler   # euler | rk4: the discrete-time chain the DP solves
-resolution: null    # grid points per axis; null = the converged default
-box: null           # DP grid box; null = the default (safe set, widened where unbounded)
-convergence: false  # also report grid refinement and a Monte Carlo cross-check
-mc_paths: 10000     # paths per test point of the Monte Carlo cross-check
+resolution: null    # grid points per axis; null = the default (s/12 across faces, s/6 along
+                    # open axes, within 2^20 nodes in 3-D: dubins [109, 109, 88])
+box: null           # DP grid box; null = the default (safe set, widened where unbounded; a
+                    # reach grid cut where the reach probability is below 1e-10)
+convergence: false  # also report grid refinement (half spacing, wide box, fine quadrature:
+                    # 3 more solves, the half spacing one 2^d times the work) and a Monte Carlo
+                    # cross-check of the DP-greedy policy
+mc_paths: 10000     # paths per test state of the Monte Carlo cross-check
 cache: true         # reuse solutions cached under cache_dir
 cache_dir: null     # null: $PIRL_CACHE_DIR, else outputs/.cache/dp
 threads: null

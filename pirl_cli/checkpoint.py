@@ -17,9 +17,9 @@ from .config import ConfigError
 from .storage import (
     CHECKPOINT_FORMAT,
     FORMAT_VERSION,
-    StorageError,
     METRIC_COLUMNS,
     METRICS_FORMAT,
+    StorageError,
     atomic_h5,
     open_pirl_file,
     read_config,

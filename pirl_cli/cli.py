@@ -268,5 +268,59 @@ def reproduce(
         print(Path(result["report"]).read_text())
 
 
+@app.command(context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
+def systems(
+    ctx: typer.Context,
+    as_json: bool = typer.Option(False, "--json", help="print one JSON document on stdout"),
+) -> None:
+    """Train and evaluate every shipped system: `pirl systems [quick=true] [KEY=VALUE]`.
+
+    Each system with its documented default (`pirl train +experiment=NAME`, an ensemble of 8
+    held-out seeds from 2000), evaluated against the exact DP (state dimension <= 3), its
+    closed form where one exists, or Monte Carlo against the baseline controller (cart-pole).
+    Writes REPORT.md and pictures into out (default docs/systems). Keys: quick, out, systems
+    (comma-separated), seeds, seed, episodes, paths, paths_policy, n_jobs; any other KEY=VALUE
+    is a Hydra override for every training run.
+    """
+    from .systems_report import SYSTEMS, Settings
+    from .systems_report import run as run_systems
+
+    ints = ("seeds", "seed", "episodes", "paths", "paths_policy", "n_jobs")
+    settings = dict(a.split("=", 1) for a in ctx.args if "=" in a)
+    try:
+        stray = [a for a in ctx.args if "=" not in a]
+        if stray:
+            raise ValueError(f"unexpected argument {stray[0]!r}; settings are key=value")
+        quick = settings.pop("quick", "false").lower() in ("1", "true", "yes")
+        out = Path(settings.pop("out", "outputs/systems-quick" if quick else "docs/systems"))
+        s = Settings.quick(out) if quick else Settings(out=out)
+        if "systems" in settings:
+            s.systems = tuple(x for x in settings.pop("systems").split(",") if x)
+            unknown = [x for x in s.systems if x not in SYSTEMS]
+            if unknown:
+                raise ValueError(f"unknown system {unknown[0]!r}; shipped: {', '.join(SYSTEMS)}")
+        for key in [k for k in settings if k in ints]:
+            val = settings.pop(key)
+            try:
+                setattr(s, key, int(val))
+            except ValueError:
+                raise ValueError(f"{key}={val!r} is invalid: need an integer") from None
+            if getattr(s, key) < (0 if key == "seed" else 1):
+                raise ValueError(f"{key}={val!r} is invalid: need a positive integer")
+        s.extra = tuple(f"{k}={v}" for k, v in settings.items())
+        from . import tasks
+
+        tasks.prevalidate("train", ["-m", f"+experiment={','.join(s.systems)}", *s.extra])
+        result = run_systems(s)
+    except UserError as exc:
+        fail(f"pirl systems: {exc}")
+    except RuntimeError as exc:
+        fail(f"pirl systems: {exc}", code=1)
+    if as_json:
+        _emit_json(result)
+    else:
+        print(Path(result["report"]).read_text())
+
+
 def main() -> None:  # pragma: no cover
     app()

@@ -5,9 +5,9 @@ with seeds ``seed + k``; nothing couples them but the batched arithmetic; a memb
 is frozen, see :mod:`pirl_cli.ensemble`):
 
 1. advance each stepping member's stream to its next row of uniforms (:mod:`pirl_cli.rng`);
-2. reset members whose episode ended: ``n = N_D``, ``x ~ U(Omega_D)``; a start outside the safe
-   set is an absorbing state of value 0, so its one transition is terminal with reward 0 (as
-   Monte Carlo counts it);
+2. reset members whose episode ended: ``n = N_D``, ``x ~ U(Omega_D)``; a start that is already
+   absorbing (outside the safe set, or in the target) has its value, so its one transition is
+   terminal with that reward (as Monte Carlo counts it);
 3. one no-grad forward of the online network at ``[S_B; S_P; s_k]``: the greedy action for the
    environment and the greedy actions ``a*`` of the collocation points (held constant);
 4. epsilon-greedy action, one Euler--Maruyama step, reward, termination (:mod:`.problem`);
@@ -114,11 +114,11 @@ class DQNTrainer(EnsembleRun):
         ws = hs.ws
         # 2. reset (a frozen member waits with its reset for a resume)
         reset = self.need_reset if everyone else self.need_reset & active
-        x_safe = None
+        start = None
         if hs.any_true(reset):
             self.x = torch.where(reset.unsqueeze(-1), hs.at(hs.x0, j), self.x)
             self.n = torch.where(reset, self.N_D, self.n)
-            x_safe = torch.where(reset, hs.at(hs.x0_safe, j), True)
+            start = (reset & hs.at(hs.x0_absorbed, j), hs.at(hs.x0_value, j))
             self.need_reset = torch.zeros_like(self.need_reset) if everyone else \
                 self.need_reset & ~reset
         # s = problem.to_input(n, x, dt), written into the network's input rows
@@ -131,14 +131,12 @@ class DQNTrainer(EnsembleRun):
         # 4. epsilon-greedy, environment step
         explore = hs.at(hs.explore_u, j) < self.epsilon
         a = torch.where(explore, hs.at(hs.a_rand, j), ws.a_env)
-        reward, n_next, x_next, done = problem.transition(sys_, self.n, self.x,
-                                                          self.actions[a], hs.at(hs.xi, j),
-                                                          x_safe=x_safe)
+        success, n_next, x_next, done = problem.transition(sys_, self.n, self.x,
+                                                           self.actions[a], hs.at(hs.xi, j),
+                                                           start=start)
+        reward = success.to(self.dtype)  # the sparse reward: 1 on a successful end
         if self.shaped:
             reward = problem.shaped_reward(reward, self.x, done, self.shaping_c)
-        safe_end = n_next < 0  # a safe episode ends with the reward transition out of n = 0
-        if x_safe is not None:
-            safe_end &= x_safe
         if not everyone:  # frozen members do not move
             reward = reward * active
             done = done & active
@@ -169,7 +167,7 @@ class DQNTrainer(EnsembleRun):
         self.ep_return += reward
         any_done = bool(done.any())
         if any_done:
-            self._end_episodes(done, safe_end, self.epsilon)
+            self._end_episodes(done, success, self.epsilon)
             self.need_reset = done if everyone else self.need_reset | done
         # (the cache of any_true: only in lock step, where need_reset is reset or done)
         hs.known_any = (self.need_reset, any_done) if everyone else (None, False)
@@ -340,7 +338,8 @@ class _HotState:
             for key, v in rows.items():
                 self._tables[key][k] = v
         t = self._tables
-        self.x0, self.x0_safe, self.explore_u = t["x0"], t["x0_safe"], t["explore_u"]
+        self.x0, self.explore_u = t["x0"], t["explore_u"]
+        self.x0_absorbed, self.x0_value = t["x0_absorbed"], t["x0_value"]
         self.a_rand, self.xi, self.s_BP, self.target_B = (t["a_rand"], t["xi"], t["s_BP"],
                                                           t["target_B"])
         self.replay_u = buf[:, :, tr.slices["replay"]]  # a view: follows in-place refills
@@ -357,9 +356,11 @@ def _chunk_inputs(tr: DQNTrainer, b: torch.Tensor) -> dict[str, torch.Tensor]:
     if tr.with_pde:
         s_P = problem.pde_points(sys_, tr.tau, b[:, sl["pde"]].reshape(C, tr.nP, -1))
         s_B = torch.cat((s_B, s_P), dim=1)
+    absorbed, value = problem.start_status(sys_, x0)
     return {
         "x0": x0,
-        "x0_safe": sys_.is_safe(x0),
+        "x0_absorbed": absorbed,
+        "x0_value": value,
         "explore_u": b[:, sl["explore"]].squeeze(-1).double(),
         "a_rand": torch.clamp((b[:, sl["action"]].squeeze(-1) * tr.A).long(), max=tr.A - 1),
         "xi": normals(nz[:, 0], nz[:, 1]),

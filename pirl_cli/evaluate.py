@@ -1,29 +1,31 @@
 """``pirl evaluate``: a checkpoint's critic and policy against Monte Carlo and the exact DP
-(DESIGN 4-5).
+(DESIGN 4-5), on the system's evaluation sets (:mod:`pirl_cli.evalsets`).
 
-For every member, on the 10x10 grid ``x1 = linspace(-1.2, 1.2, 10)``,
-``x2 = linspace(-0.9, 0.9, 10)`` (``grid[i][j]`` is the value at ``(x1[j], x2[i])``):
+Two sets, named in the system's YAML (``evaluation.critic`` and ``evaluation.policy``; on beard
+the paper's 10x10 and 100x100 grids, ``eval10`` and ``paper100``), or given as settings
+``critic_set=NAME policy_set=NAME``. For every member:
 
-- the critic's estimate ``max_a Q([tau, x], a)`` and the greedy-action map;
-- the Monte Carlo safety probability of the critic's greedy policy (``paths`` per start);
-- the exact ``Psi*`` (DP, cached) when the system allows it;
-- ``mse_critic_vs_mc`` (the paper's Fig. 4a metric), ``mse_critic_vs_exact`` and
-  ``mse_policy_mc_vs_exact``, each with the standard error of the MC noise in it (delta
-  method: ``SE^2 = sum_i (2 d_i se_i)^2 / n^2``) and the noise floor ``mean(se_i^2)`` that an
-  MSE against MC can never go below;
-- the policy's grid-mean safety on the 100x100 grid next to ``Psi*``'s, and their difference
-  ``optimality_gap_paper100`` (exact minus policy; positive up to MC noise).
+- on the critic set: the critic's estimate ``max_a Q([tau, x], a)`` and the greedy-action map;
+  the Monte Carlo probability of the critic's greedy policy (``paths`` per start); the exact
+  ``Psi*`` (DP, cached) when the system allows it; ``mse_critic_vs_mc`` (the paper's Fig. 4a
+  metric), ``mse_critic_vs_exact`` and ``mse_policy_mc_vs_exact``, each with the standard error
+  of the MC noise in it (delta method: ``SE^2 = sum_i (2 d_i se_i)^2 / n^2``) and the noise floor
+  ``mean(se_i^2)`` that an MSE against MC can never go below;
+- on the policy set: the policy's mean probability next to ``Psi*``'s, and their difference
+  ``optimality_gap_<set>`` (exact minus policy; positive up to MC noise). These keys carry the
+  set's name: ``policy_mc_mean_paper100``, ``exact_mean_paper100``, ... on beard.
 
 Every member's Monte Carlo paths come from streams derived from (evaluation seed, the member's
-training seed, the grid), so member ``k`` of an ensemble gets exactly the numbers of its
+training seed, the set's name), so member ``k`` of an ensemble gets exactly the numbers of its
 standalone run. For ``K > 1`` the *ensemble* is assessed the same way: its critic is the mean
 over members of their estimates ``max_a Q_k``, with the spread (standard deviation, ddof = 1,
-and min/max per grid point) as an uncertainty band; its policy is greedy with respect to the
-members' mean ``Q``; with the exact solution, a calibration of the bands on the 100x100 grid
+and min/max per state) as an uncertainty band; its policy is greedy with respect to the
+members' mean ``Q``; with the exact solution, a calibration of the bands on the policy set
 (:func:`calibration`, ``calibration.png``).
 
-Results go to ``evaluation.h5`` beside the checkpoint (atomically) and to a rich table or one
-JSON document.
+``--json`` writes every grid as ``{"axes": [[...], ...], "values": nested}`` (axis order,
+:meth:`EvalSet.to_json`), a sample set as ``{"points": [...], "values": [...]}``. Results go to
+``evaluation.h5`` beside the checkpoint (atomically) and to a rich table or one JSON document.
 """
 
 from __future__ import annotations
@@ -37,24 +39,33 @@ from omegaconf import OmegaConf
 
 from .config import ConfigError, whole_steps
 from .critic import Critic
-from .montecarlo import grid_mean_se, make_grid, safety_probability, to_grid
+from .evalsets import EvalSet, mean_se
+from .montecarlo import safety_probability
 from .reference import exact_solution
 from .regret import regret_decomposition
 from .rng import derived_generator
 from .storage import atomic_h5, stamp
 
 EVAL_FORMAT = "pirl-evaluation"
-SETTINGS = {"tau": None, "paths": 1000, "paths_paper100": 100, "seed": 0,
+SETTINGS = {"tau": None, "paths": 1000, "paths_policy": 100, "seed": 0,
             "integrator": "euler", "mc": True, "exact": True, "cache_dir": None,
-            "regret_paths": 0}
+            "regret_paths": 0, "critic_set": None, "policy_set": None}
+ALIASES = {"paths_paper100": "paths_policy"}  # the paper's name on beard
 GRID_KEYS = ("critic_grid", "greedy_action_grid", "policy_mc_grid", "policy_mc_se_grid",
-             "exact_grid", "regret_by_step")
+             "exact_grid")
+ENSEMBLE_GRID_KEYS = ("critic_std_grid", "critic_min_grid", "critic_max_grid",
+                      "critic_max_mean_q_grid")
 CALIBRATION_LEVELS = (0.5, 0.68, 0.8, 0.9, 0.95)
-SUMMARY_KEYS = ("critic_mean", "policy_mc_mean", "exact_mean", "mse_critic_vs_mc",
-                "mse_critic_vs_mc_se", "mse_critic_vs_exact", "mse_policy_mc_vs_exact",
-                "mse_policy_mc_vs_exact_se", "policy_mc_mean_paper100",
-                "policy_mc_mean_paper100_se", "exact_mean_paper100", "optimality_gap_paper100",
-                "regret_sum", "regret_sum_se")
+CRITIC_KEYS = ("critic_mean", "policy_mc_mean", "exact_mean", "mse_critic_vs_mc",
+               "mse_critic_vs_mc_se", "mse_critic_vs_exact", "mse_policy_mc_vs_exact",
+               "mse_policy_mc_vs_exact_se", "regret_sum", "regret_sum_se")
+
+
+def summary_keys(policy_set: str) -> tuple[str, ...]:
+    """The scalar keys of a member's result (one value per member in ``evaluation.h5``)."""
+    return (*CRITIC_KEYS[:8], f"policy_mc_mean_{policy_set}", f"policy_mc_mean_{policy_set}_se",
+            f"exact_mean_{policy_set}", f"optimality_gap_{policy_set}",
+            f"advantage_over_baseline_{policy_set}", *CRITIC_KEYS[8:])
 
 
 def parse_settings(args: list[str]) -> dict:
@@ -65,15 +76,16 @@ def parse_settings(args: list[str]) -> dict:
             raise ConfigError(f"unexpected argument {a!r}; settings are key=value "
                               f"(keys: {', '.join(SETTINGS)})")
         key, val = a.split("=", 1)
+        key = ALIASES.get(key, key)
         if key not in SETTINGS:
             raise ConfigError(f"unknown setting {key!r}; allowed: {', '.join(SETTINGS)}")
         try:  # YAML, as on Hydra's command line: true/false, numbers, null
             out[key] = yaml.safe_load(val) if val else None
         except yaml.YAMLError:
             raise ConfigError(f"{key}={val!r} cannot be parsed") from None
-    casts = {"tau": float, "paths": int, "paths_paper100": int, "seed": int,
+    casts = {"tau": float, "paths": int, "paths_policy": int, "seed": int,
              "integrator": str, "mc": bool, "exact": bool, "cache_dir": str,
-             "regret_paths": int}
+             "regret_paths": int, "critic_set": str, "policy_set": str}
     for key, cast in casts.items():
         if out[key] is None:
             continue
@@ -83,7 +95,7 @@ def parse_settings(args: list[str]) -> dict:
             out[key] = cast(out[key])
         except (TypeError, ValueError):
             raise ConfigError(f"{key}={out[key]!r} is invalid: need a {cast.__name__}") from None
-    for key in ("paths", "paths_paper100"):
+    for key in ("paths", "paths_policy"):
         if out[key] < 1:
             raise ConfigError(f"{key}={out[key]} is invalid: need at least 1 path per start")
     if out["regret_paths"] < 0:
@@ -94,55 +106,65 @@ def parse_settings(args: list[str]) -> dict:
 
 def mse_with_se(est: np.ndarray, mc: np.ndarray, se: np.ndarray) -> tuple[float, float, float]:
     """``(mean (est - mc)^2, its MC standard error, noise floor mean(se^2))``."""
-    d = (est - mc).ravel()
-    se = se.ravel()
+    d = (np.asarray(est) - np.asarray(mc)).ravel()
+    se = np.asarray(se).ravel()
     return (float(np.mean(d**2)), float(np.sqrt(np.sum((2 * d * se) ** 2)) / d.size),
             float(np.mean(se**2)))
 
 
-def _assess(system, policy, critic_grid: np.ndarray, greedy_idx: np.ndarray, *, key: tuple,
-            n_steps: int, sol, exact_grid, exact_mean100, grids, paths: int,
-            paths_paper100: int, integrator: str, mc: bool, regret_paths: int) -> dict:
-    """The numbers of one estimator: a critic grid (10x10), its greedy-action map and its
-    greedy policy, against Monte Carlo of that policy and the exact ``Psi*``.
+class _Context:
+    """What every estimator of one checkpoint is assessed against."""
+
+    def __init__(self, system, n_steps: int, cs: EvalSet, ps: EvalSet, sol, paths: int,
+                 paths_policy: int, integrator: str, mc: bool, regret_paths: int):
+        self.system, self.n_steps, self.cs, self.ps, self.sol = system, n_steps, cs, ps, sol
+        self.paths, self.paths_policy, self.integrator = paths, paths_policy, integrator
+        self.mc, self.regret_paths = mc, regret_paths
+        self.exact_c = sol.value(n_steps, cs.starts).double().numpy() if sol is not None \
+            else None
+        self.exact_p = sol.value(n_steps, ps.starts).double().numpy() if sol is not None \
+            else None
+
+
+def _assess(ctx: _Context, policy, critic: np.ndarray, greedy: np.ndarray, key: tuple) -> dict:
+    """The numbers of one estimator: its critic on the critic set ``[S]``, its greedy action
+    indices there and its greedy policy, against Monte Carlo of that policy and ``Psi*``.
 
     ``key`` names the estimator's random streams (:func:`pirl_cli.rng.derived_generator`): the
-    10x10 and 100x100 Monte Carlo and the regret paths each get their own, so a member's numbers
-    depend on nothing but its weights and the evaluation seed.
+    Monte Carlo on each set and the regret paths each get their own, so a member's numbers
+    depend on nothing but its weights and the evaluation seed. Per-start arrays are kept flat
+    (``[S]``); :func:`_to_json` turns them into the set's layout.
     """
-    (x1, x2, starts), p100_starts = grids
-    actions = system.actions[:, 0].numpy()
-    m = {
-        "critic_grid": critic_grid.tolist(),
-        "critic_mean": float(critic_grid.mean()),
-        "greedy_action_grid": actions[greedy_idx].tolist(),
-    }
-    if exact_grid is not None:
-        m["exact_grid"] = exact_grid.tolist()
-        m["exact_mean"] = float(exact_grid.mean())
-        m["mse_critic_vs_exact"] = float(np.mean((critic_grid - exact_grid) ** 2))
-        m["exact_mean_paper100"] = exact_mean100
-    if mc:
-        p, se = safety_probability(system, policy, starts, n_steps, paths,
-                                   integrator=integrator,
-                                   generator=derived_generator(*key, "eval10"))
-        pg, seg = to_grid(p, x1, x2), to_grid(se, x1, x2)
-        m["policy_mc_grid"] = pg.tolist()
-        m["policy_mc_se_grid"] = seg.tolist()
-        m["policy_mc_mean"] = float(pg.mean())
+    system, cs, ps = ctx.system, ctx.cs, ctx.ps
+    m = {"critic_grid": critic, "critic_mean": float(critic.mean()),
+         "greedy_action_grid": system.actions[torch.as_tensor(greedy), 0].numpy()
+         if system.control_dim == 1 else greedy}
+    if ctx.exact_c is not None:
+        m["exact_grid"] = ctx.exact_c
+        m["exact_mean"] = float(ctx.exact_c.mean())
+        m["mse_critic_vs_exact"] = float(np.mean((critic - ctx.exact_c) ** 2))
+        m[f"exact_mean_{ps.name}"] = float(ctx.exact_p.mean())
+    if ctx.mc:
+        p, se = safety_probability(system, policy, cs.starts, ctx.n_steps, ctx.paths,
+                                   integrator=ctx.integrator,
+                                   generator=derived_generator(*key, cs.name))
+        m["policy_mc_grid"], m["policy_mc_se_grid"] = p, se
+        m["policy_mc_mean"] = float(p.mean())
         (m["mse_critic_vs_mc"], m["mse_critic_vs_mc_se"],
-         m["mc_noise_floor"]) = mse_with_se(critic_grid, pg, seg)
-        p100, se100 = safety_probability(system, policy, p100_starts, n_steps, paths_paper100,
-                                         integrator=integrator,
-                                         generator=derived_generator(*key, "paper100"))
-        m["policy_mc_mean_paper100"] = float(p100.mean())
-        m["policy_mc_mean_paper100_se"] = grid_mean_se(se100)
-        if exact_grid is not None:
+         m["mc_noise_floor"]) = mse_with_se(critic, p, se)
+        pp, sep = safety_probability(system, policy, ps.starts, ctx.n_steps, ctx.paths_policy,
+                                     integrator=ctx.integrator,
+                                     generator=derived_generator(*key, ps.name))
+        m[f"policy_mc_mean_{ps.name}"] = float(pp.mean())
+        m[f"policy_mc_mean_{ps.name}_se"] = mean_se(sep)
+        if ctx.exact_c is not None:
             (m["mse_policy_mc_vs_exact"], m["mse_policy_mc_vs_exact_se"],
-             _) = mse_with_se(pg, exact_grid, seg)
-            m["optimality_gap_paper100"] = exact_mean100 - m["policy_mc_mean_paper100"]
-    if regret_paths > 0 and sol is not None and integrator == "euler":
-        per_step, _, rse = regret_decomposition(system, policy, sol, p100_starts, regret_paths,
+             _) = mse_with_se(p, ctx.exact_c, se)
+            m[f"optimality_gap_{ps.name}"] = (m[f"exact_mean_{ps.name}"]
+                                              - m[f"policy_mc_mean_{ps.name}"])
+    if ctx.regret_paths > 0 and ctx.sol is not None and ctx.integrator == "euler":
+        per_step, _, rse = regret_decomposition(system, policy, ctx.sol, ps.starts,
+                                                ctx.regret_paths,
                                                 generator=derived_generator(*key, "regret"))
         m["regret_by_step"] = per_step.tolist()  # index k: N - k steps to go
         m["regret_sum"] = float(per_step.sum())
@@ -179,27 +201,32 @@ def calibration(values: np.ndarray, exact: np.ndarray, levels=CALIBRATION_LEVELS
 
 
 def evaluate_checkpoint(checkpoint: str | Path, tau: float | None = None, paths: int = 1000,
-                        paths_paper100: int = 100, seed: int = 0, integrator: str = "euler",
-                        mc: bool = True, exact: bool = True,
-                        cache_dir: str | None = None, regret_paths: int = 0) -> dict:
+                        paths_policy: int = 100, seed: int = 0, integrator: str = "euler",
+                        mc: bool = True, exact: bool = True, cache_dir: str | None = None,
+                        regret_paths: int = 0, critic_set: str | None = None,
+                        policy_set: str | None = None, paths_paper100: int | None = None
+                        ) -> dict:
     """Evaluate every member of ``checkpoint`` and, for ``K > 1``, the ensemble; write
     ``evaluation.h5`` (and ``calibration.png``) beside it; return the results.
 
-    ``regret_paths > 0`` adds the regret decomposition of each greedy policy on the 100x100
-    grid (:mod:`pirl_cli.regret`; Euler and an exact solution needed): where, in steps to go,
-    the policy's gap to ``Psi*`` arises.
+    ``regret_paths > 0`` adds the regret decomposition of each greedy policy on the policy set
+    (:mod:`pirl_cli.regret`; Euler and an exact solution needed): where, in steps to go, the
+    policy's gap to ``Psi*`` arises. ``paths_paper100`` is the old name of ``paths_policy``.
     """
+    if paths_paper100 is not None:
+        paths_policy = paths_paper100
     critic = Critic.load(checkpoint)
     system = critic.system
     tau = float(critic.cfg.tau) if tau is None else float(tau)
     if not tau > 0:
         raise ConfigError(f"tau={tau!r} is invalid: the outlook horizon must be > 0")
     n_steps = whole_steps(tau, system.dt, "tau")
-    x1, x2, starts = make_grid("eval10")
-    p100_starts = make_grid("paper100")[2]
-    with torch.no_grad():
-        q = critic.q(tau, starts)  # [K, B, A]
-    value = q.max(dim=-1).values.double()
+    names = system.eval_names()
+    try:
+        cs = system.eval_set(critic_set or names[0])
+        ps = system.eval_set(policy_set or names[1])
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
     sol = None
     if exact and system.state_dim <= 3:
         try:
@@ -210,43 +237,43 @@ def evaluate_checkpoint(checkpoint: str | Path, tau: float | None = None, paths:
             exact_note = "dp"
     else:
         exact_note = "not requested" if not exact else "state dimension > 3"
-    exact_grid = sol.grid_values("eval10", n_steps) if sol is not None else None
-    exact_mean100 = sol.grid_mean("paper100", n_steps) if sol is not None else None
-    common = dict(n_steps=n_steps, sol=sol, exact_grid=exact_grid, exact_mean100=exact_mean100,
-                  grids=((x1, x2, starts), p100_starts), paths=paths,
-                  paths_paper100=paths_paper100, integrator=integrator, mc=mc,
-                  regret_paths=regret_paths)
+    ctx = _Context(system, n_steps, cs, ps, sol, paths, paths_policy, integrator, mc,
+                   regret_paths)
+    with torch.no_grad():
+        q = critic.q(tau, cs.starts)  # [K, S, A]
+    value = q.max(dim=-1).values.double().numpy()
     members = []
     for k in range(critic.K):
         m = {"member": k, "seed": critic.seeds[k], "episodes": int(critic.episodes[k])}
-        m.update(_assess(system, critic.policy(k), to_grid(value[k], x1, x2),
-                         to_grid(q[k].argmax(-1), x1, x2),
-                         key=("mc", seed, "member", critic.seeds[k]), **common))
+        m.update(_assess(ctx, critic.policy(k), value[k], q[k].argmax(-1).numpy(),
+                         ("mc", seed, "member", critic.seeds[k])))
         members.append(m)
-    ensemble = None
-    if critic.K > 1:
-        ensemble = _ensemble(critic, system, tau, q, value, starts, p100_starts, seed, sol,
-                             n_steps, members, common)
+    ensemble = _ensemble(critic, ctx, tau, q, value, seed, members) if critic.K > 1 else None
+    baseline = _baseline(ctx, seed, [*members, *([ensemble] if ensemble else [])])
     result = {
         "checkpoint": str(checkpoint),
         "system": system.name,
+        "problem": system.problem,
         "tau": tau,
         "n_steps": n_steps,
         "integrator": integrator,
         "paths": paths if mc else 0,
-        "paths_paper100": paths_paper100 if mc else 0,
+        "paths_policy": paths_policy if mc else 0,
+        "critic_set": cs.describe(),
+        "policy_set": ps.describe(),
         "exact": exact_note,
         "seed": seed,
-        "x1": x1.tolist(),
-        "x2": x2.tolist(),
     }
+    if baseline is not None:
+        result["baseline"] = baseline
+    out = Path(checkpoint).with_name("evaluation.h5")
+    _write_evaluation(out, critic, result, members, ensemble, cs, ps)
+    members = [_to_json(m, cs) for m in members]
     if critic.K == 1:
         result.update(members[0])
     else:
         result["members"] = members
-        result["ensemble"] = ensemble
-    out = Path(checkpoint).with_name("evaluation.h5")
-    _write_evaluation(out, critic, result, members, ensemble)
+        result["ensemble"] = _to_json(ensemble, cs)
     result["evaluation_file"] = str(out)
     if ensemble is not None and "calibration" in ensemble:
         result["figures"] = [str(plot_calibration(Path(checkpoint).with_name("calibration.png"),
@@ -254,61 +281,90 @@ def evaluate_checkpoint(checkpoint: str | Path, tau: float | None = None, paths:
     return result
 
 
-def _ensemble(critic, system, tau, q, value, starts, p100_starts, seed, sol, n_steps,
-              members, common) -> dict:
+def _baseline(ctx: _Context, seed: int, estimators: list[dict]) -> dict | None:
+    """Monte Carlo of the system's baseline controller (``nominal``) on the policy set, and each
+    estimator's advantage over it (the target where no exact solution exists: cart-pole)."""
+    if not ctx.mc or not ctx.system.has_nominal:
+        return None
+    from .montecarlo import nominal_policy
+
+    ps = ctx.ps
+    p, se = safety_probability(ctx.system, nominal_policy(ctx.system), ps.starts, ctx.n_steps,
+                               ctx.paths_policy, integrator=ctx.integrator,
+                               generator=derived_generator("mc", seed, "nominal", ps.name))
+    b = {"controller": "nominal", f"policy_mc_mean_{ps.name}": float(p.mean()),
+         f"policy_mc_mean_{ps.name}_se": mean_se(se)}
+    for m in estimators:
+        m[f"advantage_over_baseline_{ps.name}"] = (m[f"policy_mc_mean_{ps.name}"]
+                                                   - b[f"policy_mc_mean_{ps.name}"])
+    return b
+
+
+def _to_json(m: dict, cs: EvalSet) -> dict:
+    """A result with its per-start arrays in the critic set's layout."""
+    return {k: cs.to_json(v) if k in GRID_KEYS or k in ENSEMBLE_GRID_KEYS else v
+            for k, v in m.items()}
+
+
+def _ensemble(critic, ctx: _Context, tau, q, value, seed, members) -> dict:
     """The ensemble as one estimator: the members' mean critic with its spread, and the greedy
     policy of the members' mean Q, assessed exactly like a member (:func:`_assess`)."""
-    x1, x2 = common["grids"][0][:2]
-    vals = value.numpy()  # [K, B]
     mean_q = q.mean(0)
     e = {"members": critic.K, "seeds": list(critic.seeds)}
-    e.update(_assess(system, critic.policy("ensemble"), to_grid(vals.mean(0), x1, x2),
-                     to_grid(mean_q.argmax(-1), x1, x2),
-                     key=("mc", seed, "ensemble", *critic.seeds), **common))
-    e["critic_std_grid"] = to_grid(vals.std(0, ddof=1), x1, x2).tolist()
-    e["critic_min_grid"] = to_grid(vals.min(0), x1, x2).tolist()
-    e["critic_max_grid"] = to_grid(vals.max(0), x1, x2).tolist()
-    e["critic_max_mean_q_grid"] = to_grid(mean_q.max(-1).values.double(), x1, x2).tolist()
-    if sol is not None:
-        exact10 = np.asarray(e["exact_grid"]).ravel()
-        e["band_coverage"] = float(np.mean((exact10 >= vals.min(0)) & (exact10 <= vals.max(0))))
+    e.update(_assess(ctx, critic.policy("ensemble"), value.mean(0), mean_q.argmax(-1).numpy(),
+                     ("mc", seed, "ensemble", *critic.seeds)))
+    e["critic_std_grid"] = value.std(0, ddof=1)
+    e["critic_min_grid"] = value.min(0)
+    e["critic_max_grid"] = value.max(0)
+    e["critic_max_mean_q_grid"] = mean_q.max(-1).values.double().numpy()
+    if ctx.sol is not None:
+        e["band_coverage"] = float(np.mean((ctx.exact_c >= value.min(0))
+                                           & (ctx.exact_c <= value.max(0))))
         with torch.no_grad():
-            v100 = critic.value(tau, p100_starts).double().numpy()
-        e["calibration"] = calibration(v100, sol.value(n_steps, p100_starts).numpy())
+            vp = critic.value(tau, ctx.ps.starts).double().numpy()
+        e["calibration"] = calibration(vp, ctx.exact_p)
     # the average member, next to the ensemble (the "better than a typical member" claim)
-    e["member_average"] = {k: float(np.mean([m[k] for m in members])) for k in SUMMARY_KEYS
-                           if k in members[0]}
+    e["member_average"] = {k: float(np.mean([m[k] for m in members]))
+                           for k in summary_keys(ctx.ps.name) if k in members[0]}
     return e
 
 
 def _write_evaluation(out: Path, critic, result: dict, members: list[dict],
-                      ensemble: dict | None) -> None:
-    x1, x2 = np.asarray(result["x1"]), np.asarray(result["x2"])
+                      ensemble: dict | None, cs: EvalSet, ps: EvalSet) -> None:
+    """``evaluation.h5``: per-member arrays ``[K, *set shape]`` (axis order), one value per
+    member of every summary key (read by ``pirl compare``), the ensemble's, and the sets."""
     with atomic_h5(out) as f:
         stamp(f, EVAL_FORMAT, OmegaConf.to_yaml(critic.cfg))
-        for key in ("checkpoint", "tau", "integrator", "paths", "paths_paper100", "exact",
-                    "seed"):
+        for key in ("checkpoint", "tau", "integrator", "paths", "paths_policy", "exact",
+                    "seed", "problem"):
             f.attrs[key] = result[key]
-        f.create_dataset("x1", data=x1, track_times=False)
-        f.create_dataset("x2", data=x2, track_times=False)
+        f.attrs["critic_set"], f.attrs["policy_set"] = cs.name, ps.name
+        for s in (cs, ps):
+            g = f.require_group(f"sets/{s.name}")
+            g.create_dataset("starts", data=s.starts.numpy(), track_times=False)
+            for i, a in enumerate(s.axes):
+                g.create_dataset(f"axis{i}", data=a, track_times=False)
+            g.attrs["dims"] = np.asarray(s.dims, dtype=np.int64)
         f.create_dataset("seeds", data=np.asarray(critic.seeds), track_times=False)
         for key in GRID_KEYS:
             if key in members[0]:
-                f.create_dataset(key, data=np.stack([m[key] for m in members]),
+                f.create_dataset(key, data=np.stack([cs.reshape(m[key]) for m in members]),
                                  track_times=False)
+        if "regret_by_step" in members[0]:
+            f.create_dataset("regret_by_step", data=np.asarray(
+                [m["regret_by_step"] for m in members]), track_times=False)
         g = f.create_group("summary")  # one value per member, read by `pirl compare`
-        for key in SUMMARY_KEYS:
+        for key in summary_keys(ps.name):
             if key in members[0]:
                 g.create_dataset(key, data=np.asarray([m[key] for m in members], dtype=float),
                                  track_times=False)
         if ensemble is not None:
             ge = f.create_group("ensemble")
-            for key in (*GRID_KEYS, "critic_std_grid", "critic_min_grid", "critic_max_grid",
-                        "critic_max_mean_q_grid"):
+            for key in (*GRID_KEYS, *ENSEMBLE_GRID_KEYS):
                 if key in ensemble:
-                    ge.create_dataset(key, data=np.asarray(ensemble[key]), track_times=False)
+                    ge.create_dataset(key, data=cs.reshape(ensemble[key]), track_times=False)
             gs = ge.create_group("summary")
-            for key in (*SUMMARY_KEYS, "band_coverage"):
+            for key in (*summary_keys(ps.name), "band_coverage"):
                 if key in ensemble:
                     gs.create_dataset(key, data=float(ensemble[key]), track_times=False)
             if "calibration" in ensemble:
@@ -321,7 +377,7 @@ def _write_evaluation(out: Path, critic, result: dict, members: list[dict],
 
 
 def plot_calibration(path: Path, cal: dict, K: int) -> Path:
-    """Nominal against observed coverage of the ensemble's bands (100x100 grid)."""
+    """Nominal against observed coverage of the ensemble's bands (the policy set)."""
     from matplotlib.figure import Figure
 
     from .plots import save_figure
@@ -333,10 +389,10 @@ def plot_calibration(path: Path, cal: dict, K: int) -> Path:
     ax.plot([cal["band_nominal"]], [cal["band_coverage"]], "s", color="C3",
             label=f"[min, max] of {K} members")
     ax.set_xlabel("nominal coverage")
-    ax.set_ylabel("fraction of grid points with Psi* inside")
+    ax.set_ylabel("fraction of states with Psi* inside")
     ax.set_xlim(0, 1)
     ax.set_ylim(0, 1)
-    ax.set_title(f"ensemble calibration ({cal['points']} points)")
+    ax.set_title(f"ensemble calibration ({cal['points']} states)")
     ax.legend(fontsize=8, loc="upper left")
     return save_figure(fig, path)
 
@@ -349,18 +405,21 @@ def print_evaluation(result: dict) -> None:
 
     members = result.get("members") or [result]
     ens = result.get("ensemble")
-    table = Table(title=f"pirl evaluate: {result['system']}, tau={result['tau']}, "
-                        f"{result['integrator']}, 10x10 grid (MC {result['paths']} paths), "
-                        f"100x100 grid (MC {result['paths_paper100']} paths)")
+    cs, ps = result["critic_set"]["name"], result["policy_set"]["name"]
+    table = Table(title=f"pirl evaluate: {result['system']} ({result['problem']}), "
+                        f"tau={result['tau']}, {result['integrator']}; critic set {cs} (MC "
+                        f"{result['paths']} paths), policy set {ps} (MC "
+                        f"{result['paths_policy']} paths)")
     cols = [("critic mean", "critic_mean", "{:.4f}"),
             ("policy MC mean", "policy_mc_mean", "{:.4f}"),
             ("exact mean", "exact_mean", "{:.4f}"),
             ("MSE critic-MC", "mse_critic_vs_mc", "{:.2e}"),
             ("MSE critic-exact", "mse_critic_vs_exact", "{:.2e}"),
             ("MSE MC-exact", "mse_policy_mc_vs_exact", "{:.2e}"),
-            ("policy 100x100", "policy_mc_mean_paper100", "{:.4f}"),
-            ("exact 100x100", "exact_mean_paper100", "{:.4f}"),
-            ("gap 100x100", "optimality_gap_paper100", "{:+.4f}"),
+            (f"policy {ps}", f"policy_mc_mean_{ps}", "{:.4f}"),
+            (f"exact {ps}", f"exact_mean_{ps}", "{:.4f}"),
+            (f"gap {ps}", f"optimality_gap_{ps}", "{:+.4f}"),
+            ("over baseline", f"advantage_over_baseline_{ps}", "{:+.4f}"),
             ("gap by regret", "regret_sum", "{:+.4f}")]
     # one row per metric, one column per member: fits a terminal for up to ~8 members
     table.add_column("metric")
@@ -379,13 +438,12 @@ def print_evaluation(result: dict) -> None:
     if "mse_critic_vs_mc_se" in m0:
         console.print(f"MC standard errors (member 0): MSE critic-MC +- "
                       f"{m0['mse_critic_vs_mc_se']:.1e} (noise floor {m0['mc_noise_floor']:.1e})"
-                      f"; policy 100x100 mean +- {m0['policy_mc_mean_paper100_se']:.1e}")
+                      f"; policy {ps} mean +- {m0[f'policy_mc_mean_{ps}_se']:.1e}")
     if ens is not None and "calibration" in ens:
         c = ens["calibration"]
         console.print(f"ensemble band: Psi* inside the members' [min, max] at "
-                      f"{c['band_coverage']:.0%} of the 100x100 grid (nominal "
-                      f"{c['band_nominal']:.0%}); mean +- t s/sqrt(K) at 90%: "
-                      f"{c['coverage'][c['levels'].index(0.9)]:.0%}")
+                      f"{c['band_coverage']:.0%} of {ps} (nominal {c['band_nominal']:.0%}); "
+                      f"mean +- t s/sqrt(K) at 90%: {c['coverage'][c['levels'].index(0.9)]:.0%}")
     console.print(f"exact: {result['exact']}; written: {result['evaluation_file']}")
     for f in result.get("figures", []):
         console.print(f"written: {f}")

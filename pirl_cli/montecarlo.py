@@ -11,14 +11,11 @@ A *policy* is a callable ``policy(n_remaining, x) -> u``: ``n_remaining`` is a `
 policy needs, e.g. the greedy policy of a learned ``Q([h, x], a)`` with ``h = n * dt`` or of the
 DP solution (:mod:`pirl_cli.dp`).
 
-Grids: :data:`GRIDS` holds the paper's evaluation grids; :func:`make_grid` returns the axes and
-the start states with ``x2`` as the slow index, so that ``to_grid(values, x1, x2)[i][j]`` is the
-value at ``(x1[j], x2[i])``.
+The start states usually come from a system's evaluation sets (:mod:`pirl_cli.evalsets`).
 """
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable, Sequence
 
 import numpy as np
@@ -31,12 +28,6 @@ Policy = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
 INTEGRATORS = ("euler", "rk4")
 
-GRIDS: dict[str, tuple[np.ndarray, np.ndarray]] = {
-    # paper Fig. 1: 100 x 100 grid of start states
-    "paper100": (np.linspace(-1.5, 1.5, 100), np.linspace(-1.2, 1.2, 100)),
-    # paper Fig. 4a: 10 x 10 grid on which the learned Q is compared with Monte Carlo
-    "eval10": (np.linspace(-1.2, 1.2, 10), np.linspace(-0.9, 0.9, 10)),
-}
 
 
 # --------------------------------------------------------------------------------------------
@@ -134,11 +125,14 @@ def safety_probability(
     dtype: torch.dtype = torch.float32,
     progress: Callable[[int, int], None] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Monte Carlo estimate of ``Psi^u(N dt, x)`` for every start ``x``.
+    """Monte Carlo estimate of ``Psi^u(N dt, x)`` for every start ``x``: the probability of the
+    system's problem under the policy.
 
-    A path is safe iff ``X_0 .. X_N`` are all in ``C`` (``N + 1`` checks, ``N = n_steps``;
-    ``n_steps = 0`` gives ``p = 1[x0 in C]``). A path that has left ``C`` is frozen (dropped from
-    the simulation); a non-finite state counts as unsafe.
+    Safety: a path succeeds iff ``X_0 .. X_N`` are all in ``C`` (``N + 1`` checks,
+    ``N = n_steps``; ``n_steps = 0`` gives ``p = 1[x0 in C]``). Reach-avoid: a path succeeds iff
+    some ``X_k``, ``k <= N``, is in ``T`` with ``X_0 .. X_k`` in ``C`` (``X_0`` in ``T``
+    succeeds at once). A path that has left ``C`` (or reached ``T``) is dropped from the
+    simulation; a non-finite state counts as unsafe.
 
     Integrators (a named setting: compare only numbers computed with the same one):
 
@@ -200,6 +194,7 @@ def safety_probability(
             )
         return u.to(x.dtype)
 
+    reach = system.reach
     done = 0
     with torch.no_grad():
         for r0 in range(0, total, batch_size):
@@ -207,6 +202,10 @@ def safety_probability(
             sidx = torch.arange(r0, r1, dtype=torch.long) // paths  # start index of each path
             x = starts[sidx]
             ok = system.is_safe(x)
+            if reach:  # X_0 in T: reached at once
+                hit = ok & system.in_target(x)
+                counts += torch.bincount(sidx[hit], minlength=n_starts)
+                ok &= ~hit
             x, sidx = x[ok], sidx[ok]
             for k in range(n_steps):
                 b = x.shape[0]
@@ -219,76 +218,20 @@ def safety_probability(
                     x = system.step_euler(x, u, xi)
                 else:
                     noise = _noise_increment(system, x, u, xi)
-                    x = _rk4_flow(system, control, n_rem, x, u, substeps) + noise
+                    x = system.wrap(_rk4_flow(system, control, n_rem, x, u, substeps) + noise)
                 ok = system.is_safe(x)
+                if reach:
+                    hit = ok & system.in_target(x)
+                    if bool(hit.any()):
+                        counts += torch.bincount(sidx[hit], minlength=n_starts)
+                        ok &= ~hit
                 if not bool(ok.all()):
                     x, sidx = x[ok], sidx[ok]
-            counts += torch.bincount(sidx, minlength=n_starts)
+            if not reach:  # safe to the end
+                counts += torch.bincount(sidx, minlength=n_starts)
             done = r1
             if progress is not None:
                 progress(done, total)
     p = counts.to(torch.float64).numpy() / paths
     se = np.sqrt(p * (1.0 - p) / paths)
     return p, se
-
-
-# --------------------------------------------------------------------------------------------
-# grids
-# --------------------------------------------------------------------------------------------
-def make_grid(
-    name: str | None = None,
-    box: Sequence[Sequence[float]] | None = None,
-    resolution: int | Sequence[int] | None = None,
-) -> tuple[np.ndarray, np.ndarray, torch.Tensor]:
-    """A 2-D evaluation grid: ``(x1, x2, starts)`` with ``starts [len(x2) * len(x1), 2]``.
-
-    Either a named grid of :data:`GRIDS` or ``box=[[lo1, hi1], [lo2, hi2]]`` with
-    ``resolution=[n1, n2]`` (or one int for both). Starts are ordered with ``x2`` as the slow
-    index: ``starts[i * len(x1) + j] = (x1[j], x2[i])``, so ``to_grid(values, x1, x2)[i][j]`` is
-    the value at ``(x1[j], x2[i])``. ``starts`` is float64.
-    """
-    if name is not None:
-        if box is not None or resolution is not None:
-            raise ValueError("make_grid: give either a grid name or box and resolution, not both")
-        if name not in GRIDS:
-            raise ValueError(f"unknown grid {name!r}; allowed: {', '.join(GRIDS)}")
-        x1, x2 = (np.asarray(a, dtype=np.float64).copy() for a in GRIDS[name])
-    else:
-        if box is None or resolution is None:
-            raise ValueError("make_grid: give a grid name, or both box and resolution")
-        b = np.asarray(box, dtype=np.float64)
-        if b.shape != (2, 2):
-            raise ValueError(f"make_grid: box must be [[lo1, hi1], [lo2, hi2]], got {box!r}")
-        if not bool(np.all(b[:, 0] < b[:, 1])):
-            raise ValueError(f"make_grid: empty box {box!r}; each side needs lo < hi")
-        res = [resolution, resolution] if np.ndim(resolution) == 0 else list(resolution)
-        if len(res) != 2 or any(int(r) != r or r < 1 for r in res):
-            raise ValueError(
-                f"make_grid: resolution must be an int >= 1 or two of them, got {resolution!r}"
-            )
-        x1 = np.linspace(b[0, 0], b[0, 1], int(res[0]))
-        x2 = np.linspace(b[1, 0], b[1, 1], int(res[1]))
-    g1, g2 = np.meshgrid(x1, x2)  # [len(x2), len(x1)]: g1[i, j] = x1[j], g2[i, j] = x2[i]
-    starts = torch.from_numpy(np.stack([g1.ravel(), g2.ravel()], axis=1))
-    return x1, x2, starts
-
-
-def to_grid(values, x1: Sequence[float], x2: Sequence[float]) -> np.ndarray:
-    """Reshape per-start values (ordered as by :func:`make_grid`) to ``[len(x2), len(x1)]``."""
-    v = values.detach().cpu().numpy() if isinstance(values, torch.Tensor) else np.asarray(values)
-    n1, n2 = len(x1), len(x2)
-    if v.size != n1 * n2:
-        raise ValueError(f"to_grid: {v.size} values do not fill a {n2} x {n1} grid")
-    return v.reshape(n2, n1)
-
-
-def standard_error(p: np.ndarray, paths: int) -> np.ndarray:
-    """``sqrt(p (1 - p) / paths)``."""
-    p = np.asarray(p, dtype=np.float64)
-    return np.sqrt(p * (1.0 - p) / paths)
-
-
-def grid_mean_se(se: np.ndarray) -> float:
-    """Standard error of the mean of independent per-start estimates with errors ``se``."""
-    se = np.asarray(se, dtype=np.float64)
-    return float(math.sqrt(float(np.sum(se**2))) / se.size) if se.size else float("nan")

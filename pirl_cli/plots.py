@@ -1,4 +1,6 @@
-"""Figures: safety-probability maps (paper Fig. 1) with the drift's vector field.
+"""Figures: safety-probability maps (paper Fig. 1) with the drift's vector field, on any
+evaluation set (:func:`plot_on_set`: a line for a 1-D grid, a heatmap for a 2-D grid or slice,
+colored points for a sample).
 
 Uses matplotlib's object API with the Agg canvas (no pyplot, no global backend switch), and
 writes every file atomically: to a temporary name in the target directory, then ``os.replace``.
@@ -77,6 +79,42 @@ def plot_safety_map(
     ax.set_ylim(x2.min(), x2.max())
     ax.set_xlabel("$x_1$")
     ax.set_ylabel("$x_2$")
+    if title:
+        ax.set_title(title)
+    return save_figure(fig, path)
+
+
+def plot_on_set(path: str | os.PathLike, es, values, system: System | None = None,
+                title: str = "", label: str = "probability") -> Path | None:
+    """Plot per-start ``values`` of an evaluation set; ``None`` for a grid of more than two
+    varying coordinates (nothing to draw)."""
+    from matplotlib.figure import Figure
+
+    v = np.asarray(values.detach().cpu().numpy() if isinstance(values, torch.Tensor)
+                   else values, dtype=np.float64)
+    names = system.state_names if system is not None else None
+    if es.kind == "grid" and len(es.axes) == 2:
+        x1, x2 = es.axes
+        grid = es.reshape(v).T  # image order: [len(x2), len(x1)]
+        fixed = ", ".join(f"{names[i] if names else i}={x:g}" for i, x in es.fixed.items())
+        path = plot_safety_map(path, x1, x2, grid, system=system if not es.fixed else None,
+                               title=title + (f" ({fixed})" if fixed else ""))
+        return path
+    fig = Figure(figsize=(5.2, 4.2))
+    ax = fig.add_subplot(1, 1, 1)
+    if es.kind == "grid" and len(es.axes) == 1:
+        ax.plot(es.axes[0], v, lw=1.5)
+        ax.set_xlabel(names[es.dims[0]] if names else f"x{es.dims[0] + 1}")
+        ax.set_ylabel(label)
+        ax.set_ylim(-0.02, 1.02)
+    elif es.kind == "sample" and es.starts.shape[1] >= 2:
+        pts = es.starts.numpy()
+        sc = ax.scatter(pts[:, 0], pts[:, 1], c=v, vmin=0, vmax=1, s=6, cmap="viridis")
+        fig.colorbar(sc, ax=ax, label=label)
+        ax.set_xlabel(names[0] if names else "x1")
+        ax.set_ylabel(names[1] if names else "x2")
+    else:
+        return None
     if title:
         ax.set_title(title)
     return save_figure(fig, path)

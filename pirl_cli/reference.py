@@ -1,5 +1,5 @@
-"""Ground-truth jobs: ``pirl montecarlo`` and ``pirl solve`` (DESIGN 4-5), and the cached exact
-solution that ``pirl evaluate`` compares against.
+"""The ``pirl montecarlo`` job (DESIGN 4), and the cached exact solution that ``pirl evaluate``
+compares against (``pirl solve``'s job is :mod:`pirl_cli.solve_job`).
 
 The numerics live in :mod:`pirl_cli.montecarlo` and :mod:`pirl_cli.dp` (which depend on systems
 only); this module turns a config into those calls, writes the result files and returns the
@@ -17,6 +17,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from . import dp, montecarlo
 from .config import ConfigError, build_system, whole_steps
+from .evalsets import mean_se
 from .rng import derived_generator
 from .storage import atomic_h5, stamp
 
@@ -32,10 +33,6 @@ def cache_dir(given: str | Path | None = None) -> Path:
     import os
 
     return Path(given or os.environ.get(CACHE_ENV) or DEFAULT_CACHE)
-# start states of the Monte Carlo cross-check of the DP: the interior, and close to dC
-CROSS_CHECK_POINTS = ((0.0, 0.0), (0.6, 0.5), (-1.0, 0.9), (1.2, -0.95), (0.0, 0.98))
-
-
 def _threads(cfg: DictConfig) -> None:
     if cfg.get("threads") is not None:
         if int(cfg.threads) < 1:
@@ -56,19 +53,26 @@ def exact_solution(system, n_steps: int, integrator: str = "euler",
     return dp.solve(system, n_steps, integrator=integrator, progress=progress)
 
 
-def grid_from_cfg(cfg: DictConfig):
-    """``(x1, x2, starts)`` for ``grid=paper100|eval10|custom``."""
+def set_from_cfg(cfg: DictConfig, system):
+    """The start states of ``pirl montecarlo``: ``grid=NAME`` an evaluation set of the system
+    (default: its policy set), ``grid=custom`` a grid over ``box`` (one ``[lo, hi]`` or fixed
+    number per coordinate) with ``resolution`` points per varying coordinate."""
+    from .evalsets import custom_grid
+
     if cfg.grid == "custom":
         if cfg.box is None or cfg.resolution is None:
-            raise ConfigError("grid=custom needs box=[[x1_lo,x1_hi],[x2_lo,x2_hi]] and "
-                              "resolution=N (or [n1,n2])")
-        return montecarlo.make_grid(box=OmegaConf.to_container(cfg.box),
-                                    resolution=OmegaConf.to_container(cfg.resolution)
-                                    if not isinstance(cfg.resolution, int) else cfg.resolution)
-    if cfg.grid not in montecarlo.GRIDS:
-        raise ConfigError(f"grid={cfg.grid!r} is invalid: use one of "
-                          f"{', '.join([*montecarlo.GRIDS, 'custom'])}")
-    return montecarlo.make_grid(cfg.grid)
+            raise ConfigError("grid=custom needs box=[[lo,hi],...] (one [lo,hi] or number per "
+                              "coordinate) and resolution=N (or one per varying coordinate)")
+        res = cfg.resolution if isinstance(cfg.resolution, int) else \
+            OmegaConf.to_container(cfg.resolution)
+        try:
+            return custom_grid(OmegaConf.to_container(cfg.box), res, system.state_dim)
+        except (ValueError, TypeError) as exc:
+            raise ConfigError(f"grid=custom: {exc}") from None
+    try:
+        return system.eval_set(cfg.grid or system.eval_names()[1])
+    except ValueError as exc:
+        raise ConfigError(f"grid={cfg.grid}: {exc} (or grid=custom)") from None
 
 
 def _explicit_system(overrides: list[str]) -> bool:
@@ -136,113 +140,52 @@ def run_montecarlo(cfg: DictConfig, run_dir: str | Path, overrides: list[str]) -
     if cfg.integrator not in montecarlo.INTEGRATORS:
         raise ConfigError(f"integrator={cfg.integrator!r} is invalid: use one of "
                           f"{', '.join(montecarlo.INTEGRATORS)}")
-    x1, x2, starts = grid_from_cfg(cfg)
     gen = torch.Generator().manual_seed(int(cfg.seed))
     system, policies = policies_from_cfg(cfg, overrides, gen)
+    es = set_from_cfg(cfg, system)
     n_steps = whole_steps(float(cfg.tau), system.dt, "tau")
     members = []
     for lab, pol, g in policies:
         p, se = montecarlo.safety_probability(
-            system, pol, starts, n_steps, int(cfg.paths), integrator=str(cfg.integrator),
+            system, pol, es.starts, n_steps, int(cfg.paths), integrator=str(cfg.integrator),
             substeps=int(cfg.substeps), generator=g)
-        members.append({"policy": lab, "grid": montecarlo.to_grid(p, x1, x2),
-                        "se": montecarlo.to_grid(se, x1, x2), "mean": float(p.mean()),
-                        "se_mean": montecarlo.grid_mean_se(se)})
+        members.append({"policy": lab, "p": p, "se": se, "mean": float(p.mean()),
+                        "se_mean": mean_se(se)})
     run_dir = Path(run_dir)
     settings = {"policy": str(cfg.policy), "checkpoint": cfg.checkpoint,
                 "member": cfg.get("member"), "tau": float(cfg.tau),
                 "n_steps": n_steps, "paths": int(cfg.paths), "seed": int(cfg.seed),
                 "integrator": str(cfg.integrator), "substeps": int(cfg.substeps),
-                "system": system.describe()}
+                "system": system.describe(), "problem": system.problem, "set": es.describe()}
     with atomic_h5(run_dir / "montecarlo.h5") as f:
         stamp(f, MC_FORMAT, OmegaConf.to_yaml(cfg))
         f.attrs["settings"] = OmegaConf.to_yaml(OmegaConf.create(settings))
         f.attrs["policies"] = "\n".join(m["policy"] for m in members)
-        f.create_dataset("x1", data=x1, track_times=False)
-        f.create_dataset("x2", data=x2, track_times=False)
-        f.create_dataset("probability", data=np.stack([m["grid"] for m in members]),
+        f.create_dataset("starts", data=es.starts.numpy(), track_times=False)
+        for i, a in enumerate(es.axes):
+            f.create_dataset(f"axis{i}", data=a, track_times=False)
+        f.create_dataset("probability", data=np.stack([es.reshape(m["p"]) for m in members]),
                          track_times=False)
-        f.create_dataset("standard_error", data=np.stack([m["se"] for m in members]),
+        f.create_dataset("standard_error", data=np.stack([es.reshape(m["se"]) for m in members]),
                          track_times=False)
     figures = []
-    if cfg.plot and system.state_dim == 2:
-        from .plots import plot_safety_map
+    if cfg.plot:
+        from .plots import plot_on_set
 
         for k, m in enumerate(members):
             path = run_dir / ("montecarlo.png" if k == 0 else f"montecarlo_member{k}.png")
-            plot_safety_map(path, x1, x2, m["grid"], system=system,
-                            title=f"{m['policy']}: Psi(tau={cfg.tau}), {cfg.integrator}, "
-                                  f"{cfg.paths} paths")
-            figures.append(str(path))
+            fig = plot_on_set(path, es, m["p"], system=system,
+                              title=f"{m['policy']}: Psi(tau={cfg.tau}), {cfg.integrator}, "
+                                    f"{cfg.paths} paths")
+            if fig is not None:
+                figures.append(str(fig))
     first = members[0]
     result = {
         "run_dir": str(run_dir), "file": str(run_dir / "montecarlo.h5"), "figures": figures,
         **settings, "mean": first["mean"], "se_mean": first["se_mean"],
-        "x1": x1.tolist(), "x2": x2.tolist(), "grid": first["grid"].tolist(),
-        "wall_s": time.perf_counter() - t0,
+        "grid": es.to_json(first["p"]), "wall_s": time.perf_counter() - t0,
     }
     if len(members) > 1:
         result["members"] = [{"policy": m["policy"], "mean": m["mean"], "se_mean": m["se_mean"],
-                              "grid": m["grid"].tolist()} for m in members]
-    return result
-
-
-def cross_check(system, sol: dp.DPSolution, n_steps: int, paths: int, integrator: str,
-                seed: int = 0) -> list[dict]:
-    """MC of the DP-greedy policy at :data:`CROSS_CHECK_POINTS` against ``V_N`` there."""
-    x = torch.tensor(CROSS_CHECK_POINTS, dtype=torch.float64)
-    v = sol.value(n_steps, x).double().numpy()
-    p, se = montecarlo.safety_probability(
-        system, sol.policy(), x, n_steps, paths, integrator=integrator,
-        generator=torch.Generator().manual_seed(seed), dtype=torch.float64)
-    return [{"x": list(pt), "V": float(vv), "mc": float(pp), "se": float(ss),
-             "z": float((pp - vv) / ss) if ss > 0 else 0.0}
-            for pt, vv, pp, ss in zip(CROSS_CHECK_POINTS, v, p, se, strict=True)]
-
-
-def run_solve(cfg: DictConfig, run_dir: str | Path) -> dict:
-    """The ``pirl solve`` job."""
-    t0 = time.perf_counter()
-    _threads(cfg)
-    system = build_system(cfg.system)
-    if not float(cfg.tau) > 0:
-        raise ConfigError(f"tau={cfg.tau!r} is invalid: the outlook horizon must be > 0")
-    n_steps = whole_steps(float(cfg.tau), system.dt, "tau")
-    if cfg.integrator not in dp.INTEGRATORS:
-        raise ConfigError(f"integrator={cfg.integrator!r} is invalid: use one of "
-                          f"{', '.join(dp.INTEGRATORS)}")
-    kwargs = {"integrator": str(cfg.integrator)}
-    if cfg.resolution is not None:
-        kwargs["resolution"] = OmegaConf.to_container(cfg.resolution) \
-            if not isinstance(cfg.resolution, int) else int(cfg.resolution)
-    if cfg.box is not None:
-        kwargs["box"] = OmegaConf.to_container(cfg.box)
-    if cfg.cache:
-        sol = dp.solve_cached(system, n_steps, cache_dir=cache_dir(cfg.cache_dir), **kwargs)
-    else:
-        sol = dp.solve(system, n_steps, **kwargs)
-    solve_s = time.perf_counter() - t0
-    run_dir = Path(run_dir)
-    dp.save_solution(run_dir / "solution.h5", sol)
-    result = {"run_dir": str(run_dir), "file": str(run_dir / "solution.h5"),
-              "tau": float(cfg.tau), "n_steps": n_steps, "integrator": str(cfg.integrator),
-              "settings": sol.settings, "solve_s": solve_s}
-    if system.state_dim == 2:
-        for name in montecarlo.GRIDS:
-            result[f"mean_{name}"] = sol.grid_mean(name, n_steps)
-        if cfg.plot:
-            from .plots import plot_safety_map
-
-            x1, x2 = montecarlo.GRIDS["paper100"]
-            plot_safety_map(run_dir / "solution.png", x1, x2, sol.grid_values("paper100"),
-                            system=system, title=f"exact Psi*(tau={cfg.tau}), {cfg.integrator}")
-            result["figures"] = [str(run_dir / "solution.png")]
-    if cfg.convergence:
-        result["convergence"] = dp.convergence_report(system, n_steps, **kwargs)
-        if system.state_dim == 2:
-            checks = cross_check(system, sol, n_steps, int(cfg.mc_paths), str(cfg.integrator),
-                                 int(cfg.seed))
-            result["mc_cross_check"] = {"paths": int(cfg.mc_paths), "points": checks,
-                                        "max_abs_z": max(abs(c["z"]) for c in checks)}
-    result["wall_s"] = time.perf_counter() - t0
+                              "grid": es.to_json(m["p"])} for m in members]
     return result

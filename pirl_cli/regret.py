@@ -8,7 +8,8 @@ start ``x``,
         = E^pi[ sum_{k=0}^{N-1} 1[X_0..X_k in C] * (max_a Q*_{N-k}(X_k, a) - Q*_{N-k}(X_k, pi)) ].
 
 Each term is the *regret* of the action the policy takes with ``N - k`` steps to go, weighted by
-the chance of still being safe then. So the policy's optimality gap on a grid splits into one
+the chance of still being safe then (for reach-avoid: in C minus T, not yet absorbed, with
+``V*`` the reach-avoid value). So the policy's optimality gap on a grid splits into one
 non-negative number per step, which tells whether a learned policy loses early (large ``n``,
 e.g. beyond the data horizon ``tau_D``) or late, and, mapped over start states, where.
 Exact up to the DP's own discretisation error and the Monte Carlo noise of the paths.
@@ -56,7 +57,8 @@ def regret_decomposition(
     starts = torch.as_tensor(starts, dtype=torch.float64)
     S = starts.shape[0]
     x = starts.repeat_interleave(int(paths), dim=0)
-    alive = system.is_safe(x)
+    # a path contributes while it is in C \ T (T: reach-avoid; absorbing with value 1)
+    alive = system.is_safe(x) & ~system.in_target(x)
     total = torch.zeros(x.shape[0], dtype=torch.float64)
     per_step = np.zeros(N)
     with torch.no_grad():
@@ -74,7 +76,7 @@ def regret_decomposition(
             xi = torch.randn(x.shape[0], system.noise_dim, generator=generator,
                              dtype=torch.float64)
             x = system.step_euler(x, u, xi)
-            alive &= system.is_safe(x)
+            alive &= system.is_safe(x) & ~system.in_target(x)
     per_start = total.reshape(S, int(paths)).mean(-1).numpy()
     se = float(total.std() / np.sqrt(total.numel())) if total.numel() > 1 else 0.0
     return per_step, per_start, se

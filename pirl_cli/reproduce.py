@@ -122,7 +122,7 @@ def _evaluate(ckpt: str, paths: int, paths_paper100: int, regret_paths: int = 0)
     torch.set_num_threads(1)
     from .evaluate import evaluate_checkpoint
 
-    return evaluate_checkpoint(ckpt, paths=paths, paths_paper100=paths_paper100,
+    return evaluate_checkpoint(ckpt, paths=paths, paths_policy=paths_paper100,
                                regret_paths=regret_paths)
 
 
@@ -131,15 +131,15 @@ def _snapshot_safety(ckpt: str, paths: int) -> list[float]:
     own stream, the one ``pirl evaluate`` uses for its 100x100 grid)."""
     torch.set_num_threads(1)
     from .critic import Critic
-    from .montecarlo import make_grid, safety_probability
+    from .montecarlo import safety_probability
     from .rng import derived_generator
 
     critic = Critic.load(ckpt)
     n = round(float(critic.cfg.tau) / critic.system.dt)
-    starts = make_grid("paper100")[2]
+    ps = critic.system.eval_set(critic.system.eval_names()[1])
     return [float(safety_probability(
-        critic.system, critic.policy(k), starts, n, paths,
-        generator=derived_generator("mc", 0, "member", critic.seeds[k], "paper100"))[0].mean())
+        critic.system, critic.policy(k), ps.starts, n, paths,
+        generator=derived_generator("mc", 0, "member", critic.seeds[k], ps.name))[0].mean())
         for k in range(critic.K)]
 
 

@@ -29,24 +29,30 @@ from .stats import describe, mean_std
 
 
 def fig1_maps(system, sol, ckpt: str, n_steps: int, paths: int) -> dict:
+    """Psi(tau) maps on the policy set (the paper's 100x100 grid on beard), in image order
+    (``map[i][j]`` at ``(x1[j], x2[i])``) for ``imshow``."""
     from .critic import Critic
-    from .montecarlo import make_grid, nominal_policy, safety_probability, to_grid
+    from .montecarlo import nominal_policy, safety_probability
 
-    x1, x2, starts = make_grid("paper100")
+    ps = system.eval_set(system.eval_names()[1])
+    if ps.kind != "grid" or len(ps.axes) != 2:
+        raise ValueError(f"Fig. 1 needs a 2-D policy grid; {ps.name!r} is not one")
+    starts = ps.starts
     gen = torch.Generator().manual_seed(0)
-    maps = {"x1": x1, "x2": x2}
+    image = lambda v: ps.reshape(v).T  # noqa: E731
+    maps = {"x1": ps.axes[0], "x2": ps.axes[1]}
     if system.has_nominal:
         # rk4 with 4 substeps of dt/4: the map agrees with 10 substeps to MC noise (measured:
         # grid means 0.4810 vs 0.4806 at 100 paths) at a fraction of the cost
         for integ in ("euler", "rk4"):
             p = safety_probability(system, nominal_policy(system), starts, n_steps, paths,
                                    integrator=integ, substeps=4, generator=gen)[0]
-            maps[f"nominal_{integ}"] = to_grid(p, x1, x2)
+            maps[f"nominal_{integ}"] = image(p)
     critic = Critic.load(ckpt)
     learned = safety_probability(critic.system, critic.policy(0), starts, n_steps, paths,
                                  generator=gen)[0]
-    maps["learned"] = to_grid(learned, x1, x2)
-    maps["exact"] = sol.grid_values("paper100", n_steps)
+    maps["learned"] = image(learned)
+    maps["exact"] = image(sol.value(n_steps, starts).double())
     return maps
 
 

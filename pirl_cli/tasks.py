@@ -34,7 +34,8 @@ _VALUE_FLAGS = {"--cfg", "-c", "--package", "-p", "--info", "-i", "--config-path
 _INFO_CHOICES = {"all", "config", "defaults", "defaults-tree", "plugins", "searchpath"}
 _NO_RUN_FLAGS = {"--cfg", "-c", "--info", "-i", "--hydra-help", "--help", "-h",
                  "--shell-completion", "-sc", "--config-path", "-cp", "--config-name", "-cn",
-                 "--config-dir", "-cd", "--experimental-rerun"}
+                 "--experimental-rerun"}
+_CONFIG_DIR_FLAGS = {"--config-dir", "-cd"}  # an extra config directory (the user's systems)
 
 
 def _record(doc: dict, run_dir: str | None) -> None:
@@ -173,7 +174,7 @@ def montecarlo_task(cfg: DictConfig) -> None:
 
 @hydra.main(config_path=CONFIG_PATH, config_name="solve", version_base="1.3")
 def solve_task(cfg: DictConfig) -> None:
-    from .reference import run_solve
+    from .solve_job import run_solve
 
     _run_job(lambda run_dir, ov: run_solve(cfg, run_dir))
 
@@ -203,17 +204,21 @@ def hydra_argv(args: list[str], extra: list[str]) -> list[str]:
 
 
 def _split_args(args: list[str]) -> tuple[list[str], bool]:
-    """``(overrides, launches)``: the override strings, and whether Hydra will run a job."""
-    overrides, launches, skip = [], True, False
+    """``(overrides, launches)``: the override strings, and whether Hydra will run a job. An
+    extra config directory (``--config-dir DIR``) becomes the override
+    ``hydra.searchpath=[file://DIR]``, so that validation composes what the job will."""
+    overrides, launches, skip = [], True, None
     for a in args:
-        if skip:
-            skip = False
+        if skip is not None:
+            if skip in _CONFIG_DIR_FLAGS:
+                overrides.append(f"hydra.searchpath=[file://{Path(a).resolve()}]")
+            skip = None
             continue
         if a.startswith("-"):
             if a in _NO_RUN_FLAGS:
                 launches = False
             if a in _VALUE_FLAGS:
-                skip = True
+                skip = a
             continue
         overrides.append(a)
     return overrides, launches
@@ -346,7 +351,7 @@ def _validate_horizon(cfg: DictConfig, system) -> None:
 def _validate_montecarlo(cfg: DictConfig, overrides: list[str]) -> None:
     from .config import ConfigError, build_system
     from .montecarlo import INTEGRATORS
-    from .reference import POLICIES, grid_from_cfg
+    from .reference import POLICIES, set_from_cfg
 
     if cfg.policy not in POLICIES:
         raise ConfigError(f"policy={cfg.policy!r} is invalid: use one of {', '.join(POLICIES)}")
@@ -355,7 +360,6 @@ def _validate_montecarlo(cfg: DictConfig, overrides: list[str]) -> None:
     if cfg.integrator not in INTEGRATORS:
         raise ConfigError(f"integrator={cfg.integrator!r} is invalid: use one of "
                           f"{', '.join(INTEGRATORS)}")
-    grid_from_cfg(cfg)
     system = build_system(cfg.system)
     if cfg.policy == "checkpoint":
         from .critic import Critic
@@ -369,17 +373,14 @@ def _validate_montecarlo(cfg: DictConfig, overrides: list[str]) -> None:
                 not isinstance(member, int) or not 0 <= member < critic.K):
             raise ConfigError(f"member={member!r} is invalid: use null (every member), 0.."
                               f"{critic.K - 1} or ensemble")
+    set_from_cfg(cfg, system)
     _validate_horizon(cfg, system)
 
 
 def _validate_solve(cfg: DictConfig, overrides: list[str]) -> None:
-    from .config import ConfigError, build_system
-    from .dp import INTEGRATORS
+    from .solve_job import validate_solve
 
-    if cfg.integrator not in INTEGRATORS:
-        raise ConfigError(f"integrator={cfg.integrator!r} is invalid: use one of "
-                          f"{', '.join(INTEGRATORS)}")
-    _validate_horizon(cfg, build_system(cfg.system))
+    validate_solve(cfg)
 
 
 VALIDATORS: dict[str, Callable[[DictConfig, list[str]], None]] = {

@@ -50,19 +50,27 @@ def test_train_writes_documented_files(trained):
 
 
 def test_evaluate_json_grid_convention(trained):
+    """Every grid is {"axes": [...], "values": nested}: values[i][j] at (axes[0][i], axes[1][j])."""
     run, _ = trained
     p = run_cli("evaluate", str(run / "checkpoint.h5"), "--json")
     assert p.returncode == 0, p.stderr
     doc = json.loads(p.stdout)
-    assert doc["tau"] == 2.0
-    assert len(doc["x1"]) == 10 and len(doc["x2"]) == 10
-    grid = np.asarray(doc["critic_grid"])
-    assert grid.shape == (10, 10)
+    assert doc["tau"] == 2.0 and doc["critic_set"]["name"] == "eval10"
+    grid = doc["critic_grid"]
+    x1, x2 = grid["axes"]
+    assert len(x1) == 10 and len(x2) == 10 and x1[0] == -1.2 and x2[-1] == 0.9
+    values = np.asarray(grid["values"])
+    assert values.shape == (10, 10)
     critic = Critic.load(run / "checkpoint.h5")
     i, j = 2, 7
-    x = torch.tensor([[doc["x1"][j], doc["x2"][i]]])
-    assert abs(float(critic.value(2.0, x)[0, 0]) - grid[i][j]) < 1e-6
+    x = torch.tensor([[x1[i], x2[j]]])
+    assert abs(float(critic.value(2.0, x)[0, 0]) - values[i][j]) < 1e-6
+    assert np.asarray(doc["exact_grid"]["values"]).shape == (10, 10)
+    assert "policy_mc_mean_paper100" in doc and "optimality_gap_paper100" in doc
     assert (run / "evaluation.h5").exists()
+    with h5py.File(run / "evaluation.h5") as f:
+        np.testing.assert_allclose(f["critic_grid"][0], values, rtol=0, atol=1e-12)
+        assert f.attrs["critic_set"] == "eval10" and f.attrs["policy_set"] == "paper100"
 
 
 def test_evaluate_prints_table(trained):

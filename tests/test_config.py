@@ -66,6 +66,9 @@ def test_invalid_values_name_their_key(override, key):
     assert str(err.value).startswith(key)
 
 
+SYSTEM_EXPERIMENTS = ("interval", "reach1d", "pendulum", "dubins", "dubins_reach", "cartpole")
+
+
 def _experiments() -> list[str]:
     from conftest import REPO
 
@@ -82,8 +85,12 @@ def test_every_experiment_config_composes_and_validates(name):
     with initialize_config_module("pirl_cli.conf", version_base="1.3"):
         full = hydra_compose("config", overrides=[f"+experiment={name}"],
                              return_hydra_config=True)
-    assert full.num_seeds == 8  # the paper's 8 seeds, as one ensemble per setting
-    params = full.hydra.sweeper.params
+    assert full.num_seeds == 8  # 8 seeds, as one ensemble per setting
+    params = full.hydra.sweeper.params or {}
+    if name in SYSTEM_EXPERIMENTS:  # a system's documented default: one setting
+        assert full.system.name == name and not params
+        validate_train(make_cfg(f"+experiment={name}"))
+        return
     assert params, f"experiment {name} sweeps nothing"
     values = {k: str(v).split(",") for k, v in params.items()}
     for key, vals in values.items():

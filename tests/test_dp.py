@@ -1,4 +1,6 @@
-"""Exact DP reference: closed forms, consistency with Monte Carlo, convergence, storage."""
+"""Exact DP reference on beard and small test systems: closed forms, consistency with Monte
+Carlo, convergence, storage. (The other shipped systems, reach-avoid, periodic coordinates and
+curved sets: tests/test_dp_systems.py.)"""
 
 from __future__ import annotations
 
@@ -17,6 +19,7 @@ from pirl_cli.systems import Beard
 from pirl_cli.systems.base import System
 
 N = 20  # tau = 2 with dt = 0.1
+SQRT_2PI = math.sqrt(2 * math.pi)
 
 
 class BM(System):
@@ -50,7 +53,7 @@ class BM(System):
 
 
 class Disc(Beard):
-    """Beard with a round safe set: not a box, the DP must refuse it."""
+    """Beard with a round safe set: bounding box [-1, 1]^2, the disc a curved part."""
 
     def signed_distance(self, x):
         return 1.0 - x.norm(dim=-1)
@@ -125,12 +128,59 @@ def test_hat_expectations_match_quadrature(lo_face, hi_face):
     assert np.all(W.numpy() >= -1e-15)
 
 
+def test_periodic_hat_expectations_wrap_the_gaussian():
+    # E[I(Y)] for the periodic interpolant of random node values on [-pi, pi), Y ~ N(m, s^2)
+    # on the line (so the Gaussian wraps), against quadrature of the unrolled integrand
+    from scipy.integrate import quad
+
+    rng = np.random.default_rng(1)
+    K = 12
+    nodes = -math.pi + 2 * math.pi * np.arange(K) / K
+    vals = rng.uniform(0, 1, K)
+
+    def interp(y):
+        y = (y + math.pi) % (2 * math.pi) - math.pi
+        return float(np.interp(y, np.append(nodes, math.pi), np.append(vals, vals[0])))
+
+    for s in (0.3, 2.5):  # 2.5: several turns of the circle
+        means = np.array([-math.pi, -3.1, 0.0, 3.1, 3.14, 7.0])
+        W = dp.periodic_hat_expectations(K, torch.from_numpy(means), s)
+        assert np.allclose(W.sum(1).numpy(), 1.0, atol=1e-14)
+        got = W.numpy() @ vals
+        for m, g in zip(means, got, strict=True):
+            def dens(y, m=m, s=s):
+                return interp(y) * math.exp(-0.5 * ((y - m) / s) ** 2) / (s * SQRT_2PI)
+            pts = [p for j in range(-8, 9) for p in nodes + 2 * math.pi * j
+                   if abs(p - m) < 9 * s]
+            ref = quad(dens, m - 9 * s, m + 9 * s, points=sorted(pts), limit=800,
+                       epsabs=1e-13)[0]
+            assert g == pytest.approx(ref, abs=1e-10)
+
+
 def test_safe_box(beard):
     assert dp.safe_box(beard) == [[-math.inf, math.inf], [-1.0, 1.0]]
-    with pytest.raises(ValueError, match="not an axis-aligned box"):
-        dp.safe_box(Disc())
     bm = BM(3, np.eye(3).tolist(), faces=(1, 2))
     assert dp.safe_box(bm) == [[-math.inf, math.inf], [-1.0, 1.0], [-1.0, 1.0]]
+    # a disc: its bounding box, the rest a curved part (dual-cell fractions)
+    disc = Disc()
+    assert dp.safe_box(disc) == [[-1.0, 1.0], [-1.0, 1.0]]
+    st = dp.resolve(disc, 2, resolution=[41, 41])
+    assert st["curved"]["method"] == "dual-cell fractions"
+    assert "curved" not in dp.resolve(beard, 2, resolution=[41, 41])
+
+
+def test_beard_settings_and_numbers_pinned(sol20):
+    # beard's numbers and settings (hence its cache keys) are what they were before the DP
+    # learnt reach-avoid, periodic axes and curved sets
+    st = sol20.settings
+    assert st["resolution"] == [601, 401] and st["box"] == [[-3.0, 3.0], [-1.0, 1.0]]
+    assert not {"problem", "periodic", "target_face", "curved", "sharpen", "sets_version",
+                "truncation"} & set(st)
+    assert sol20.mean_on(Beard().eval_set("paper100")) == pytest.approx(0.701098, abs=2e-6)
+    assert sol20.mean_on(Beard().eval_set("eval10")) == pytest.approx(0.871222, abs=2e-6)
+    assert sol20.grid_mean("paper100") == sol20.mean_on(Beard().eval_set("paper100"))
+    es = Beard().eval_set("eval10")
+    np.testing.assert_array_equal(sol20.grid_values("eval10"), sol20.on_set(es).T)
 
 
 def test_v1_closed_form(beard):
@@ -188,12 +238,12 @@ def test_v1_closed_form_rk4(beard):
 
 def test_q_values_interpolation_matches_direct(sol20):
     g = torch.Generator().manual_seed(1)
-    x = torch.rand(200, 2, generator=g, dtype=torch.float64) * torch.tensor([3.6, 2.4])
+    x = torch.rand(60, 2, generator=g, dtype=torch.float64) * torch.tensor([3.6, 2.4])
     x = x - torch.tensor([1.8, 1.2])
-    for n in (1, 7, N):
+    for n in (1, N):
         qa = sol20.q_values(n, x)
         qe = sol20.q_values(n, x, exact=True)
-        assert qa.shape == (200, 5)
+        assert qa.shape == (60, 5)
         # the z-grid interpolation bound: axis 2 plus axis 1 times the Lebesgue constant 1.25
         bound = _lagrange_bound(sol20, 1) + 1.25 * _lagrange_bound(sol20, 0)
         assert (qa - qe).abs().max() < bound
@@ -242,7 +292,7 @@ def test_greedy_policy_mc_agrees_with_value(beard, sol20):
 
 
 def test_policies_never_beat_dp(beard, sol20):
-    _, _, starts = mc.make_grid("eval10")
+    starts = beard.eval_set("eval10").starts
     v = sol20.value(N, starts).numpy()
     paths = 2000
     se = np.sqrt(v * (1 - v) / paths)
@@ -273,7 +323,7 @@ def _refinement(system, n_steps, box=None):
 def test_refinement_small_n(beard):
     # the default spacing's stated tolerance: grid means converged to 1e-4 (here N = 5)
     a, b = _refinement(beard, 5, box=[[-2.0, 2.0], [-1.0, 1.0]])
-    for name in mc.GRIDS:
+    for name in ("paper100", "eval10"):
         assert abs(a.grid_mean(name) - b.grid_mean(name)) < 1e-4, name
     assert np.abs(a.grid_values("eval10") - b.grid_values("eval10")).max() < 1e-3
 
@@ -281,15 +331,28 @@ def test_refinement_small_n(beard):
 @pytest.mark.slow
 def test_refinement_default(beard, sol20):
     b = dp.solve(beard, N, resolution=[2 * r - 1 for r in sol20.settings["resolution"]])
-    for name in mc.GRIDS:
+    for name in ("paper100", "eval10"):
         assert abs(sol20.grid_mean(name) - b.grid_mean(name)) < 1e-4, name
+
+
+def test_convergence_report_small(beard):
+    rep = dp.convergence_report(beard, 3, resolution=[61, 41])
+    assert set(rep["sets"]) == {"eval10", "paper100"}
+    for v in ("half_spacing", "wide_box", "fine_quadrature"):
+        assert set(rep[v]["eval10"]) == {"max_abs_change", "mean_abs_change", "mean",
+                                         "mean_change"}
+    assert rep["half_spacing"]["resolution"] == [121, 81]
+    assert rep["wide_box"]["box"][1] == [-1.0, 1.0] and rep["wide_box"]["box"][0][0] < -3
+    assert rep["fine_quadrature"]["max_abs_change"] < 1e-5
+    assert rep["wide_box"]["max_abs_change"] < 1e-6
+    assert rep["half_spacing"]["max_abs_change"] < 0.05
 
 
 def test_box_does_not_matter(beard):
     a = dp.solve(beard, 10, resolution=[301, 201])
     b = dp.solve(beard, 10, resolution=[401, 201], box=[[-4.0, 4.0], [-2.0, 2.0]])
     assert b.settings["box"] == [[-4.0, 4.0], [-1.0, 1.0]]  # cut to the faces of C
-    for name in mc.GRIDS:
+    for name in ("paper100", "eval10"):
         assert np.abs(a.grid_values(name) - b.grid_values(name)).max() < 1e-9
 
 

@@ -15,7 +15,7 @@ from conftest import make_cfg, run_cli
 from pirl_cli import dp
 from pirl_cli.critic import Critic
 from pirl_cli.evaluate import calibration, evaluate_checkpoint
-from pirl_cli.montecarlo import make_grid, safety_probability, to_grid
+from pirl_cli.montecarlo import safety_probability
 from pirl_cli.rng import derived_generator
 from pirl_cli.trainer import train
 
@@ -43,8 +43,9 @@ def test_the_ensemble_has_every_key_of_a_member(ensemble_run):
 
 def test_ensemble_critic_is_the_members_mean_with_their_spread(ensemble_run):
     _, res = ensemble_run
-    grids = np.stack([np.asarray(m["critic_grid"]) for m in res["members"]])
-    ens = res["ensemble"]
+    grids = np.stack([np.asarray(m["critic_grid"]["values"]) for m in res["members"]])
+    ens = {k: np.asarray(v["values"]) if isinstance(v, dict) and "values" in v else v
+           for k, v in res["ensemble"].items()}
     np.testing.assert_allclose(ens["critic_grid"], grids.mean(0), rtol=0, atol=1e-12)
     np.testing.assert_allclose(ens["critic_std_grid"], grids.std(0, ddof=1), rtol=0, atol=1e-12)
     np.testing.assert_array_equal(ens["critic_min_grid"], grids.min(0))
@@ -69,42 +70,48 @@ def test_ensemble_policy_is_greedy_on_the_mean_q(ensemble_run):
     got = critic.policy("ensemble")(n, x.float())
     assert torch.equal(got, expect)
     # the ensemble's greedy-action map is the argmax of the mean Q at h = tau
-    x1, x2, starts = make_grid("eval10")
-    a = critic.system.actions[critic.ensemble_q(0.5, starts).argmax(-1), 0].numpy()
-    np.testing.assert_array_equal(res["ensemble"]["greedy_action_grid"], to_grid(a, x1, x2))
+    es = critic.system.eval_set("eval10")
+    a = critic.system.actions[critic.ensemble_q(0.5, es.starts).argmax(-1), 0].numpy()
+    np.testing.assert_array_equal(res["ensemble"]["greedy_action_grid"]["values"],
+                                  es.reshape(a))
 
 
 def test_policy_mc_is_a_separate_monte_carlo_run_with_the_same_stream(ensemble_run):
     ckpt, res = ensemble_run
     critic = Critic.load(ckpt)
-    x1, x2, starts = make_grid("eval10")
+    es = critic.system.eval_set("eval10")
     n = 5
     for k in (0, 2):
-        p, _ = safety_probability(critic.system, critic.policy(k), starts, n, KW["paths"],
+        p, _ = safety_probability(critic.system, critic.policy(k), es.starts, n, KW["paths"],
                                   generator=derived_generator("mc", KW["seed"], "member",
                                                               critic.seeds[k], "eval10"))
-        np.testing.assert_array_equal(res["members"][k]["policy_mc_grid"], to_grid(p, x1, x2))
-    p, _ = safety_probability(critic.system, critic.policy("ensemble"), starts, n, KW["paths"],
-                              generator=derived_generator("mc", KW["seed"], "ensemble",
-                                                          *critic.seeds, "eval10"))
-    np.testing.assert_array_equal(res["ensemble"]["policy_mc_grid"], to_grid(p, x1, x2))
+        np.testing.assert_array_equal(res["members"][k]["policy_mc_grid"]["values"],
+                                      es.reshape(p))
+    p, _ = safety_probability(critic.system, critic.policy("ensemble"), es.starts, n,
+                              KW["paths"], generator=derived_generator("mc", KW["seed"],
+                                                                       "ensemble",
+                                                                       *critic.seeds, "eval10"))
+    np.testing.assert_array_equal(res["ensemble"]["policy_mc_grid"]["values"], es.reshape(p))
 
 
 def test_exact_grid_is_dp_solve(ensemble_run):
     """Against a fresh (uncached) DP solve, not against the JSON's own fields."""
     ckpt, res = ensemble_run
-    sol = dp.solve(Critic.load(ckpt).system, 5)
-    np.testing.assert_allclose(res["members"][1]["exact_grid"], sol.grid_values("eval10"),
-                               rtol=0, atol=1e-12)
+    system = Critic.load(ckpt).system
+    sol = dp.solve(system, 5)
+    es, ps = system.eval_set("eval10"), system.eval_set("paper100")
+    np.testing.assert_allclose(res["members"][1]["exact_grid"]["values"],
+                               es.reshape(sol.value(5, es.starts)), rtol=0, atol=1e-12)
     assert res["members"][1]["exact_mean_paper100"] == pytest.approx(
-        sol.grid_mean("paper100"), abs=1e-12)
+        float(sol.value(5, ps.starts).mean()), abs=1e-12)
 
 
 def test_evaluation_file_and_calibration_figure(ensemble_run):
     ckpt, res = ensemble_run
     with h5py.File(ckpt.with_name("evaluation.h5"), "r") as f:
         assert f["critic_grid"].shape == (3, 10, 10)
-        np.testing.assert_array_equal(f["ensemble/critic_grid"][()], res["ensemble"]["critic_grid"])
+        np.testing.assert_array_equal(f["ensemble/critic_grid"][()],
+                                      res["ensemble"]["critic_grid"]["values"])
         assert float(f["ensemble/summary/mse_critic_vs_exact"][()]) == pytest.approx(
             res["ensemble"]["mse_critic_vs_exact"])
         assert f["ensemble/calibration/coverage"].shape == (5,)
@@ -119,12 +126,12 @@ def test_montecarlo_member_ensemble_gives_evaluates_numbers(ensemble_run, tmp_pa
     p = run_cli("montecarlo", *common, "member=ensemble", f"hydra.run.dir={tmp_path / 'e'}",
                 "--json")
     assert p.returncode == 0, p.stderr
-    np.testing.assert_array_equal(json.loads(p.stdout)["grid"],
-                                  res["ensemble"]["policy_mc_grid"])
+    np.testing.assert_array_equal(json.loads(p.stdout)["grid"]["values"],
+                                  res["ensemble"]["policy_mc_grid"]["values"])
     p = run_cli("montecarlo", *common, "member=1", f"hydra.run.dir={tmp_path / 'm'}", "--json")
     assert p.returncode == 0, p.stderr
-    np.testing.assert_array_equal(json.loads(p.stdout)["grid"],
-                                  res["members"][1]["policy_mc_grid"])
+    np.testing.assert_array_equal(json.loads(p.stdout)["grid"]["values"],
+                                  res["members"][1]["policy_mc_grid"]["values"])
     p = run_cli("montecarlo", *common, "member=7", f"hydra.run.dir={tmp_path / 'x'}")
     assert p.returncode == 2 and "member=7 is invalid" in p.stderr
     assert len(p.stderr.strip().splitlines()) == 1

@@ -27,9 +27,10 @@ def _json(p):
 def test_montecarlo_nominal_json(tmp_path):
     doc = _json(run_cli("montecarlo", "policy=nominal", "grid=eval10", "paths=200", "tau=0.5",
                         f"hydra.run.dir={tmp_path}", "--json"))
-    for key in ("mean", "se_mean", "x1", "x2", "grid"):
+    for key in ("mean", "se_mean", "grid", "set"):
         assert key in doc
-    grid = np.asarray(doc["grid"])
+    assert doc["set"]["name"] == "eval10" and len(doc["grid"]["axes"]) == 2
+    grid = np.asarray(doc["grid"]["values"])
     assert grid.shape == (10, 10) and 0 <= grid.min() and grid.max() <= 1
     assert abs(grid.mean() - doc["mean"]) < 1e-12 and doc["se_mean"] > 0
     assert (tmp_path / "montecarlo.h5").exists() and (tmp_path / "montecarlo.png").exists()
@@ -42,8 +43,9 @@ def test_montecarlo_custom_grid_and_rk4(tmp_path):
     doc = _json(run_cli("montecarlo", "policy=constant", "u=0.5", "grid=custom",
                         "box=[[-1,1],[-0.5,0.5]]", "resolution=[4,3]", "paths=50", "tau=0.3",
                         "integrator=rk4", "plot=false", f"hydra.run.dir={tmp_path}", "--json"))
-    assert np.asarray(doc["grid"]).shape == (3, 4)
-    assert np.allclose(doc["x1"], [-1, -1 / 3, 1 / 3, 1]) and np.allclose(doc["x2"], [-0.5, 0, 0.5])
+    assert np.asarray(doc["grid"]["values"]).shape == (4, 3)  # axis order: [x1, x2]
+    x1, x2 = doc["grid"]["axes"]
+    assert np.allclose(x1, [-1, -1 / 3, 1 / 3, 1]) and np.allclose(x2, [-0.5, 0, 0.5])
 
 
 def test_montecarlo_checkpoint_members(tmp_path, ckpt):
@@ -77,8 +79,50 @@ def test_solve_json(tmp_path):
     doc = _json(run_cli("solve", "tau=0.3", "resolution=[121,81]", "cache=false",
                         f"hydra.run.dir={tmp_path}", "--json"))
     assert 0 < doc["mean_eval10"] <= 1 and 0 < doc["mean_paper100"] <= doc["mean_eval10"]
+    assert doc["problem"] == "safety" and doc["sets"]["eval10"]["mean"] == doc["mean_eval10"]
+    assert np.asarray(doc["sets"]["paper100"]["values"]).shape == (100, 100)  # axis order
     with h5py.File(tmp_path / "solution.h5") as f:
         assert f["V"].shape[0] == 4  # V_0 .. V_3
+    assert (tmp_path / "solution.png").exists()
+
+
+def test_solve_json_1d_with_convergence(tmp_path):
+    doc = _json(run_cli("solve", "system=interval", "tau=0.5", "convergence=true",
+                        "mc_paths=400", "cache=false", f"hydra.run.dir={tmp_path}", "--json"))
+    for name in ("grid19", "grid99", "sample200"):
+        assert 0 < doc[f"mean_{name}"] <= 1, name
+    g = doc["sets"]["grid99"]
+    assert len(g["axes"][0]) == 99 and len(g["values"]) == 99
+    cf = doc["closed_form"]  # continuous time: below the chain's value (discrete monitoring)
+    assert cf["set"] == "grid99" and 0 < cf["mean_diff"] < 0.2
+    conv = doc["convergence"]
+    assert {"half_spacing", "fine_quadrature"} <= set(conv) and "wide_box" not in conv
+    assert conv["half_spacing"]["max_abs_change"] < 1e-3
+    assert set(conv["sets"]) == {"grid19", "grid99", "sample200"}
+    checks = doc["mc_cross_check"]
+    assert len(checks["points"]) == 6 and checks["max_abs_z"] < 5
+    assert doc["figures"] == [str(tmp_path / "solution.png")]
+
+
+def test_solve_json_3d_periodic_reach_avoid(tmp_path):
+    doc = _json(run_cli("solve", "system=dubins_reach", "tau=0.3", "resolution=[21,21,16]",
+                        "cache=false", f"hydra.run.dir={tmp_path}", "--json"))
+    st = doc["settings"]
+    assert doc["problem"] == "reach_avoid" and st["periodic"] == [2] and "curved" in st
+    assert st["box"][2] == [-np.pi, np.pi]
+    for name in ("slice_psi0", "slice_psi90", "slice_psi0_fine", "sample1000"):
+        assert 0 <= doc[f"mean_{name}"] < 1, name
+    assert np.asarray(doc["sets"]["slice_psi0"]["values"]).shape == (21, 21)
+    assert doc["sets"]["slice_psi0"]["fixed"] == {"2": 0.0}
+    assert doc["figures"] == [str(tmp_path / "solution.png")]  # a slice (the policy set is a
+    with h5py.File(tmp_path / "solution.h5") as f:  # sample)
+        assert f["V"].shape == (4, 21, 21, 16)
+
+
+def test_solve_refuses_four_dimensions(tmp_path):
+    p = run_cli("solve", "system=cartpole", f"hydra.run.dir={tmp_path / 'r'}")
+    assert p.returncode == 2 and "pirl montecarlo" in p.stderr, p.stderr
+    assert len(p.stderr.strip().splitlines()) == 1
 
 
 def test_evaluate_against_ground_truth(tmp_path, ckpt):
@@ -92,7 +136,7 @@ def test_evaluate_against_ground_truth(tmp_path, ckpt):
             assert key in m
         assert np.isclose(m["optimality_gap_paper100"],
                           m["exact_mean_paper100"] - m["policy_mc_mean_paper100"])
-        c, e = np.asarray(m["critic_grid"]), np.asarray(m["exact_grid"])
+        c, e = np.asarray(m["critic_grid"]["values"]), np.asarray(m["exact_grid"]["values"])
         assert np.isclose(m["mse_critic_vs_exact"], np.mean((c - e) ** 2))
         # the regret decomposition sums to the same gap, up to both Monte Carlo errors
         assert len(m["regret_by_step"]) == doc["n_steps"] and min(m["regret_by_step"]) >= 0

@@ -10,6 +10,7 @@ import torch
 
 from pirl_cli import dp
 from pirl_cli import montecarlo as mc
+from pirl_cli.evalsets import custom_grid, grid_set, sample_set
 from pirl_cli.systems import Beard
 from pirl_cli.systems.base import System
 
@@ -184,45 +185,62 @@ def test_input_validation():
 
 
 def test_grid_ordering():
-    x1, x2, starts = mc.make_grid("eval10")
+    """Starts enumerate the first varying coordinate fastest; reshape gives axis order."""
+    es = Beard().eval_set("eval10")
+    x1, x2 = es.axes
     np.testing.assert_allclose(x1, np.linspace(-1.2, 1.2, 10))
     np.testing.assert_allclose(x2, np.linspace(-0.9, 0.9, 10))
-    assert starts.shape == (100, 2)
-    vals = starts[:, 0] + 10.0 * starts[:, 1]
-    grid = mc.to_grid(vals, x1, x2)
+    assert es.starts.shape == (100, 2)
+    np.testing.assert_allclose(es.starts[1].numpy(), [x1[1], x2[0]])  # x1 fastest
+    vals = es.starts[:, 0] + 10.0 * es.starts[:, 1]
+    grid = es.reshape(vals)
     assert grid.shape == (10, 10)
     for i in (0, 3, 9):
         for j in (0, 5, 9):
-            assert grid[i][j] == pytest.approx(x1[j] + 10.0 * x2[i])
-    # a non-square custom grid
-    x1, x2, starts = mc.make_grid(box=[[0, 1], [-2, 2]], resolution=[3, 5])
-    assert starts.shape == (15, 2)
-    np.testing.assert_allclose(starts[1].numpy(), [0.5, -2.0])  # x1 fast
-    np.testing.assert_allclose(starts[3].numpy(), [0.0, -1.0])
-    g = mc.to_grid(starts[:, 1], x1, x2)
-    assert g.shape == (5, 3) and g[4][0] == 2.0
-    x1, x2, starts = mc.make_grid("paper100")
-    assert len(x1) == len(x2) == 100 and x1[0] == -1.5 and x2[-1] == 1.2
+            assert grid[i][j] == pytest.approx(x1[i] + 10.0 * x2[j])
+    np.testing.assert_array_equal(es.flat(grid), vals.numpy())
+    # a non-square custom grid, and a 3-D slice with a fixed coordinate
+    c = custom_grid([[0, 1], [-2, 2]], [3, 5], 2)
+    assert c.starts.shape == (15, 2) and c.shape == (3, 5)
+    np.testing.assert_allclose(c.starts[1].numpy(), [0.5, -2.0])
+    np.testing.assert_allclose(c.starts[3].numpy(), [0.0, -1.0])
+    assert c.reshape(c.starts[:, 1])[0][4] == 2.0
+    sl = grid_set("slice", [[-1, 1, 4], 0.5, [0, 2, 3]], 3)
+    assert sl.shape == (4, 3) and sl.dims == [0, 2] and sl.fixed == {1: 0.5}
+    assert bool((sl.starts[:, 1] == 0.5).all())
+    g = sl.reshape(sl.starts[:, 0] + 100 * sl.starts[:, 2])
+    assert g[3][2] == pytest.approx(1 + 200)
+    doc = sl.to_json(sl.starts[:, 0])
+    assert len(doc["axes"]) == 2 and np.asarray(doc["values"]).shape == (4, 3)
+    # a seeded sample: the same states every time
+    a, b = sample_set("s", 50, 3, [[0, 1], [0, 2]]), sample_set("s", 50, 3, [[0, 1], [0, 2]])
+    assert torch.equal(a.starts, b.starts) and a.starts[:, 1].max() <= 2
+    assert "points" in a.to_json(a.starts[:, 0])
+    p100 = Beard().eval_set("paper100")
+    assert p100.shape == (100, 100) and p100.axes[0][0] == -1.5 and p100.axes[1][-1] == 1.2
 
 
 def test_grid_validation():
     with pytest.raises(ValueError, match="empty box"):
-        mc.make_grid(box=[[1, 1], [0, 1]], resolution=4)
+        custom_grid([[1, 1], [0, 1]], 4, 2)
     with pytest.raises(ValueError, match="empty box"):
-        mc.make_grid(box=[[0, 1], [2, 1]], resolution=4)
-    with pytest.raises(ValueError, match="resolution"):
-        mc.make_grid(box=[[0, 1], [0, 1]], resolution=0)
-    with pytest.raises(ValueError, match="unknown grid"):
-        mc.make_grid("paper")
-    with pytest.raises(ValueError, match="do not fill"):
-        mc.to_grid(np.zeros(7), [0, 1], [0, 1, 2])
+        custom_grid([[0, 1], [2, 1]], 4, 2)
+    with pytest.raises(ValueError, match="lo <= hi and n >= 1"):
+        grid_set("g", [[0, 1, 0], [0, 1, 3]], 2)
+    with pytest.raises(ValueError, match="unknown evaluation set"):
+        Beard().eval_set("paper")
+    with pytest.raises(ValueError, match="values for the"):
+        Beard().eval_set("eval10").reshape(np.zeros(7))
+    with pytest.raises(ValueError, match="2 coordinates"):
+        grid_set("g", [[0, 1, 3]], 2)
 
 
 def test_plot_safety_map(tmp_path):
     from pirl_cli import plots
 
-    x1, x2, starts = mc.make_grid(box=[[-1.5, 1.5], [-1.2, 1.2]], resolution=[12, 9])
-    grid = mc.to_grid((starts[:, 1].abs() < 1).double(), x1, x2)
+    es = custom_grid([[-1.5, 1.5], [-1.2, 1.2]], [12, 9], 2)
+    x1, x2 = es.axes
+    grid = es.reshape((es.starts[:, 1].abs() < 1).double()).T  # image order for the map
     out = plots.plot_safety_map(tmp_path / "map.png", x1, x2, grid, system=Beard(), title="t")
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["map.png"]  # no temporary left

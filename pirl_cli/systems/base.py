@@ -1,19 +1,34 @@
-"""The controlled SDE ``dX = f(X,U) dt + sigma(X,U) dW`` and its safe set (DESIGN section 1).
+"""The controlled SDE ``dX = f(X,U) dt + sigma(X,U) dW`` and its problem (DESIGN 1, 9, 10).
 
-A :class:`System` owns everything that is physics: drift, diffusion, the safe set ``C`` (as a
-signed distance), the finite action set used by DQN, the sampling domains Omega_D, Omega_P and
-Omega_B, the time step ``dt`` and an optional nominal controller. Everything above this layer
-(problem, trainer, Monte Carlo, DP) talks to a system only through this interface, so a user adds
-a system by subclassing and writing a YAML file with ``_target_`` -- no trainer change.
+A :class:`System` owns everything that is physics and everything a solver asks of it: drift,
+diffusion, the safe set ``C`` (and, for reach-avoid, the target set ``T``) as signed distances,
+the finite action set used by DQN and the control box, the sampling domains Omega_D, Omega_P and
+the boundary samplers, the time step ``dt``, periodic coordinates, evaluation sets and an
+optional baseline controller and closed form. Everything above this layer (problem, trainer,
+Monte Carlo, DP) talks to a system only through this interface, so a user adds a system by
+subclassing and writing a YAML file with ``_target_`` -- nothing else changes.
 
 All methods are vectorised over leading batch dimensions and work in torch.
+
+Problems (``problem``):
+
+- ``safety``: ``Psi(tau, x) = P[X_0..X_N in C]``;
+- ``reach_avoid``: ``P[exists k <= N: X_k in T and X_0..X_k in C]``, ``T`` inside ``C``.
+
+Sets by signed distance, positive inside: ``C = {signed_distance > 0}`` (open: ``dC`` is
+unsafe), ``T = {target_distance >= 0}`` (closed: reaching its boundary counts).
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import math
+from collections.abc import Mapping, Sequence
 
 import torch
+
+from ..evalsets import EvalSet, build_set
+
+PROBLEMS = ("safety", "reach_avoid")
 
 
 class Box:
@@ -72,52 +87,124 @@ class BoxUnion:
 
 
 class System:
-    """Base class of a controlled SDE with a safe set.
+    """Base class of a controlled SDE with a safety or reach-avoid problem.
 
     Subclasses set ``state_dim``, ``noise_dim`` and ``control_dim`` and implement
-    :meth:`drift`, :meth:`diffusion` and :meth:`signed_distance`.
+    :meth:`drift`, :meth:`diffusion` (or pass ``sigma_diag``) and :meth:`signed_distance`
+    (and :meth:`target_distance` for reach-avoid). Boundary points are sampled on the boxes
+    ``omega_B`` (lateral, value 0) and ``omega_T`` (target, value 1) unless a subclass samples
+    them itself (:meth:`lateral_points`, :meth:`target_points`: e.g. on a circle).
 
     Args:
         name: the name saved with every result (checked when a checkpoint is reused).
         dt: the time step of the Euler--Maruyama discretisation.
-        actions: the finite action set, a list of scalars or of ``control_dim``-vectors.
+        actions: the finite action set, a list of scalars or of ``control_dim``-vectors;
+            ``None``: a grid of ``action_levels`` values per input over ``control_box``.
         omega_D: box of episode start states.
         omega_P: box of PDE collocation states (and of the terminal boundary points).
-        omega_B: list of boxes on the lateral boundary ``dC`` (the value is 0 there).
+        omega_B: list of boxes on the lateral boundary ``dC`` (the value is 0 there), or
+            ``None`` when the system samples ``dC`` itself (or C has no boundary).
+        problem: ``safety`` or ``reach_avoid``.
+        omega_T: list of boxes in ``T`` (on its boundary, say) where the value is 1
+            (reach-avoid), or ``None`` when the system samples ``T`` itself.
+        control_box: ``[[lo, hi], ...]`` per input (default: the actions' range).
+        action_levels: values per input of the default action grid.
+        evaluation: ``{critic: NAME, policy: NAME, sets: {NAME: spec}}`` (see
+            :mod:`pirl_cli.evalsets`).
+        state_names: a name per coordinate for tables and plots.
     """
 
     state_dim: int = 0
     noise_dim: int = 0
     control_dim: int = 1
+    periodic: tuple[int, ...] = ()  # coordinates that are angles: wrapped into [-pi, pi)
 
     def __init__(
         self,
         name: str,
         dt: float,
-        actions: Sequence,
+        actions: Sequence | None,
         omega_D: Sequence[Sequence[float]],
         omega_P: Sequence[Sequence[float]],
-        omega_B: Sequence[Sequence[Sequence[float]]],
+        omega_B: Sequence[Sequence[Sequence[float]]] | None = None,
+        *,
+        problem: str = "safety",
+        omega_T: Sequence[Sequence[Sequence[float]]] | None = None,
+        control_box: Sequence[Sequence[float]] | None = None,
+        action_levels: int = 5,
+        evaluation: Mapping | None = None,
+        state_names: Sequence[str] | None = None,
     ):
         if not dt > 0:
-            raise ValueError(f"system.dt must be > 0, got {dt}")
+            raise ValueError(f"system.dt={dt} is invalid: need a time step > 0")
+        if problem not in PROBLEMS:
+            raise ValueError(f"system.problem={problem!r} is invalid: use safety or reach_avoid")
         self.name = str(name)
         self.dt = float(dt)
-        a = torch.as_tensor(list(actions), dtype=torch.float64)
-        if a.ndim == 1:
-            a = a[:, None]
-        if a.ndim != 2 or a.shape[0] < 1 or a.shape[1] != self.control_dim:
-            raise ValueError(
-                f"system.actions must be a non-empty list of {self.control_dim}-dim controls"
-            )
+        self.problem = problem
+        m = self.control_dim
+        if control_box is not None:
+            cb = torch.as_tensor([[float(lo), float(hi)] for lo, hi in control_box],
+                                 dtype=torch.float64)
+            if cb.shape != (m, 2) or bool((cb[:, 1] < cb[:, 0]).any()):
+                raise ValueError(f"system.control_box must be {m} pairs [lo, hi] with lo <= hi "
+                                 f"(one per control input), got {control_box!r}")
+        if actions is None:
+            if control_box is None:
+                raise ValueError("system.actions is not set: give the finite action set or a "
+                                 "control_box to grid")
+            levels = [torch.linspace(float(lo), float(hi), int(action_levels))
+                      for lo, hi in cb.tolist()]
+            a = torch.cartesian_prod(*levels).reshape(-1, m).to(torch.float64)
+        else:
+            a = torch.as_tensor([list(v) if isinstance(v, Sequence) else v for v in actions],
+                                dtype=torch.float64)
+            if a.ndim == 1:
+                a = a[:, None]
+            if a.ndim != 2 or a.shape[0] < 1 or a.shape[1] != m:
+                raise ValueError(f"system.actions must be a non-empty list of {m}-dim controls "
+                                 f"(the control dimension), got {list(actions)!r}")
         self.actions = a  # [A, control_dim]
-        self.omega_D = Box(omega_D)
-        self.omega_P = Box(omega_P)
-        self.omega_B = BoxUnion(omega_B)
-        for nm, d in (("omega_D", self.omega_D.dim), ("omega_P", self.omega_P.dim),
-                      ("omega_B", self.omega_B.dim)):
-            if d != self.state_dim:
-                raise ValueError(f"system.{nm} has dimension {d}, the state has {self.state_dim}")
+        self.control_box = cb if control_box is not None else torch.stack(
+            (a.min(0).values, a.max(0).values), dim=-1)
+        if bool(((a < self.control_box[:, 0] - 1e-12) | (a > self.control_box[:, 1] + 1e-12))
+                .any()):
+            raise ValueError("system.actions lie outside system.control_box")
+        self.omega_D = self._box(omega_D, "omega_D")
+        self.omega_P = self._box(omega_P, "omega_P")
+        self.omega_B = self._union(omega_B, "omega_B") if omega_B is not None else None
+        self.omega_T = self._union(omega_T, "omega_T") if omega_T is not None else None
+        if problem == "safety" and omega_T is not None:
+            raise ValueError("system.omega_T is set but system.problem is safety: a target "
+                             "needs problem: reach_avoid")
+        names = list(state_names) if state_names is not None else \
+            [f"x{i + 1}" for i in range(self.state_dim)]
+        if len(names) != self.state_dim:
+            raise ValueError(f"system.state_names has {len(names)} names, the state has "
+                             f"{self.state_dim} coordinates")
+        self.state_names = names
+        self.evaluation = dict(evaluation or {})
+        self._eval_sets: dict[str, EvalSet] = {}
+
+    def _box(self, bounds, key: str) -> Box:
+        try:
+            box = Box(bounds)
+        except (ValueError, TypeError, RuntimeError) as exc:
+            raise ValueError(f"system.{key}: {exc}") from None
+        if box.dim != self.state_dim:
+            raise ValueError(f"system.{key} has dimension {box.dim}, the state has "
+                             f"{self.state_dim} coordinates")
+        return box
+
+    def _union(self, boxes, key: str) -> BoxUnion:
+        try:
+            u = BoxUnion(boxes)
+        except (ValueError, TypeError, RuntimeError) as exc:
+            raise ValueError(f"system.{key}: {exc}") from None
+        if u.dim != self.state_dim:
+            raise ValueError(f"system.{key} has dimension {u.dim}, the state has "
+                             f"{self.state_dim} coordinates")
+        return u
 
     # --- physics -------------------------------------------------------------------------
     def drift(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
@@ -125,50 +212,146 @@ class System:
         raise NotImplementedError
 
     def diffusion(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        """``sigma(x,u)``: ``[..., n, w]`` (columns are the noise directions)."""
-        raise NotImplementedError
+        """``sigma(x,u)``: ``[..., n, w]`` (columns are the noise directions). The default is
+        the constant diagonal ``diag(sigma_diag)`` of a system that declares one."""
+        sd = self.sigma_diag
+        if sd is None:
+            raise NotImplementedError(f"system {self.name!r} defines no diffusion")
+        return torch.diag_embed(sd.to(x)).expand(*x.shape[:-1], self.state_dim, self.noise_dim)
+
+    @property
+    def sigma_diag(self) -> torch.Tensor | None:
+        """``[n]`` if ``sigma`` is constant and diagonal (``noise_dim == state_dim``, zeros
+        allowed): the DP's exact Gaussian scheme and the step without a matmul use it.
+        ``None`` (the default) for any other diffusion."""
+        return None
 
     def signed_distance(self, x: torch.Tensor) -> torch.Tensor:
         """``dist(x, C^c)`` for ``x`` in ``C`` and ``-dist(x, C)`` outside: ``> 0`` iff safe."""
         raise NotImplementedError
 
+    def target_distance(self, x: torch.Tensor) -> torch.Tensor:
+        """Signed distance to the target ``T``, ``>= 0`` iff ``x in T`` (reach-avoid)."""
+        raise NotImplementedError(f"system {self.name!r} has no target set")
+
     def nominal(self, x: torch.Tensor) -> torch.Tensor:
-        """A nominal (continuous-action) controller ``u(x)``, ``[..., m]``; optional."""
+        """A baseline (continuous-action) controller ``u(x)``, ``[..., m]``; optional."""
         raise NotImplementedError(f"system {self.name!r} has no nominal controller")
 
     @property
     def has_nominal(self) -> bool:
         return type(self).nominal is not System.nominal
 
+    def closed_form(self, t: float, x: torch.Tensor) -> torch.Tensor:
+        """The continuous-time ``Psi*(t, x)`` where one is known; optional. (It is the limit
+        ``dt -> 0`` of the chain's value, not the chain's value: DESIGN 9.2.)"""
+        raise NotImplementedError(f"system {self.name!r} has no closed form")
+
+    @property
+    def has_closed_form(self) -> bool:
+        return type(self).closed_form is not System.closed_form
+
     # --- derived ---------------------------------------------------------------------------
     @property
     def num_actions(self) -> int:
         return int(self.actions.shape[0])
 
+    @property
+    def reach(self) -> bool:
+        return self.problem == "reach_avoid"
+
     def is_safe(self, x: torch.Tensor) -> torch.Tensor:
         """``1[x in C]`` (C is open: points on ``dC`` are unsafe)."""
         return self.signed_distance(x) > 0
 
+    def in_target(self, x: torch.Tensor) -> torch.Tensor:
+        """``1[x in T]`` (closed); all false for a safety problem."""
+        if not self.reach:
+            return torch.zeros(x.shape[:-1], dtype=torch.bool, device=x.device)
+        return self.target_distance(x) >= 0
+
     def terminal_value(self, x: torch.Tensor, eps: float = 0.0) -> torch.Tensor:
-        """``l_eps(x) = max(1 - dist(x, C_eps)/eps, 0)``; ``eps = 0`` gives ``1[x in C]``.
+        """``q([0, x], .)``: for safety ``l_eps(x) = max(1 - dist(x, C_eps)/eps, 0)`` (``eps = 0``
+        gives ``1[x in C]``); for reach-avoid ``1[x in T]``.
 
         For ``x in C`` with ``d = dist(x, C^c) < eps`` the distance to ``C_eps`` is ``eps - d``
         (exact for the flat and convex boundaries we ship), so ``l_eps = clip(d/eps, 0, 1)``.
         """
+        if self.reach:
+            return self.in_target(x).to(x.dtype)
         d = self.signed_distance(x)
         if eps <= 0:
             return (d > 0).to(x.dtype)
         return torch.clamp(d / eps, 0.0, 1.0)
 
+    def wrap(self, x: torch.Tensor) -> torch.Tensor:
+        """Periodic coordinates into ``[-pi, pi)`` (identity without any)."""
+        if not self.periodic:
+            return x
+        x = x.clone()
+        for i in self.periodic:
+            x[..., i] = torch.remainder(x[..., i] + math.pi, 2 * math.pi) - math.pi
+        return x
+
     def step_euler(self, x: torch.Tensor, u: torch.Tensor, xi: torch.Tensor) -> torch.Tensor:
-        """One Euler--Maruyama step: ``x + dt f + sqrt(dt) sigma xi`` with ``xi [..., w]``."""
-        sig = self.diffusion(x, u)
-        noise = (sig @ xi.unsqueeze(-1)).squeeze(-1)
-        return x + self.dt * self.drift(x, u) + (self.dt ** 0.5) * noise
+        """One Euler--Maruyama step: ``x + dt f + sqrt(dt) sigma xi`` with ``xi [..., w]``
+        (periodic coordinates wrapped)."""
+        sd = self.sigma_diag
+        if sd is not None:  # constant diagonal sigma: no matmul
+            noise = sd.to(x) * xi
+        else:
+            noise = (self.diffusion(x, u) @ xi.unsqueeze(-1)).squeeze(-1)
+        return self.wrap(x + self.dt * self.drift(x, u) + (self.dt ** 0.5) * noise)
+
+    # --- boundary points (DESIGN 3: S_B) ---------------------------------------------------
+    def lateral_points(self, u: torch.Tensor) -> torch.Tensor:
+        """Points on ``dC`` (value 0) from uniforms ``u [..., n + 1]``: on ``omega_B``."""
+        if self.omega_B is None:
+            raise NotImplementedError(f"system {self.name!r} has no omega_B and samples no dC")
+        return self.omega_B.from_unit(u)
+
+    def target_points(self, u: torch.Tensor) -> torch.Tensor:
+        """Points of ``T`` (value 1) from uniforms ``u [..., n + 1]``: on ``omega_T``."""
+        if self.omega_T is None:
+            raise NotImplementedError(f"system {self.name!r} has no omega_T and samples no T")
+        return self.omega_T.from_unit(u)
+
+    @property
+    def has_lateral(self) -> bool:
+        """Whether ``dC`` is sampled (not when C is the whole space, say)."""
+        return self.omega_B is not None or type(self).lateral_points is not System.lateral_points
+
+    @property
+    def has_target_points(self) -> bool:
+        return self.omega_T is not None or type(self).target_points is not System.target_points
+
+    # --- evaluation sets -------------------------------------------------------------------
+    def eval_set(self, name: str | None = None) -> EvalSet:
+        """A named evaluation set of the YAML's ``evaluation.sets`` (``None``: the critic's)."""
+        name = name or self.eval_names()[0]
+        sets = self.evaluation.get("sets") or {}
+        if name not in sets:
+            raise ValueError(f"unknown evaluation set {name!r} of system {self.name!r}; "
+                             f"allowed: {', '.join(sets) or 'none (set evaluation.sets)'}")
+        if name not in self._eval_sets:
+            self._eval_sets[name] = build_set(name, sets[name], self.state_dim,
+                                              self.omega_P.tolist())
+        return self._eval_sets[name]
+
+    def eval_names(self) -> tuple[str, str]:
+        """``(critic set, policy set)`` of ``pirl evaluate``."""
+        ev = self.evaluation
+        sets = list(ev.get("sets") or {})
+        if not sets:
+            raise ValueError(f"system {self.name!r} names no evaluation sets "
+                             f"(evaluation.sets in its YAML)")
+        critic = ev.get("critic") or sets[0]
+        return critic, ev.get("policy") or critic
 
     def describe(self) -> dict:
-        """Plain-data summary saved beside results."""
-        return {
+        """Plain-data summary saved beside results (and part of the DP cache key: a system
+        must describe every parameter that changes its dynamics or its sets)."""
+        d = {
             "name": self.name,
             "dt": self.dt,
             "state_dim": self.state_dim,
@@ -176,3 +359,8 @@ class System:
             "actions": self.actions.squeeze(-1).tolist() if self.control_dim == 1
             else self.actions.tolist(),
         }
+        if self.problem != "safety":
+            d["problem"] = self.problem
+        if self.periodic:
+            d["periodic"] = list(self.periodic)
+        return d

@@ -6,11 +6,19 @@ safe set ``C = {|x2| < 1}``.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import torch
 
 from .base import System
+
+# the paper's evaluation grids: Fig. 4a's 10x10 (critic vs MC) and Fig. 1's 100x100
+PAPER_EVALUATION = {
+    "critic": "eval10",
+    "policy": "paper100",
+    "sets": {"eval10": {"grid": [[-1.2, 1.2, 10], [-0.9, 0.9, 10]]},
+             "paper100": {"grid": [[-1.5, 1.5, 100], [-1.2, 1.2, 100]]}},
+}
 
 
 class Beard(System):
@@ -30,8 +38,10 @@ class Beard(System):
         omega_P: Sequence = ((-1.5, 1.5), (-0.9, 0.9)),
         omega_B: Sequence = (((-1.5, 1.5), (1.0, 1.0)), ((-1.5, 1.5), (-1.0, -1.0))),
         u_max: float = 1.0,
+        evaluation: Mapping | None = None,
     ):
-        super().__init__(name, dt, actions, omega_D, omega_P, omega_B)
+        super().__init__(name, dt, actions, omega_D, omega_P, omega_B,
+                         evaluation=PAPER_EVALUATION if evaluation is None else evaluation)
         if sigma < 0:
             raise ValueError(f"system.sigma must be >= 0, got {sigma}")
         self.sigma = float(sigma)
@@ -46,8 +56,12 @@ class Beard(System):
         eye = torch.eye(2, dtype=x.dtype, device=x.device) * self.sigma
         return eye.expand(*x.shape[:-1], 2, 2)
 
+    @property
+    def sigma_diag(self) -> torch.Tensor:
+        return torch.full((2,), self.sigma, dtype=torch.float64)
+
     def step_euler(self, x: torch.Tensor, u: torch.Tensor, xi: torch.Tensor) -> torch.Tensor:
-        # diagonal constant sigma: skip the batched matmul of the generic step (hot path)
+        # the base class's step with sigma_diag, written as it always was (same rounding)
         return x + self.dt * self.drift(x, u) + (self.dt ** 0.5 * self.sigma) * xi
 
     def signed_distance(self, x: torch.Tensor) -> torch.Tensor:

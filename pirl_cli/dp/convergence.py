@@ -1,0 +1,135 @@
+"""The convergence report: how much ``V_N`` moves when the discretisation is refined."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+
+import numpy as np
+
+from .gaussian import MAX_Z
+from .grid import OPEN
+from .solution import DPSolution
+
+VARIANTS = ("half_spacing", "wide_box", "fine_quadrature")
+
+
+def report_sets(system) -> dict:
+    """The system's evaluation sets by name (a 256-state sample of omega_P if it names none)."""
+    names = list(system.evaluation.get("sets") or {})
+    if names:
+        return {name: system.eval_set(name) for name in names}
+    from ..evalsets import sample_set
+
+    return {"sample256": sample_set("sample256", 256, 0, system.omega_P.tolist())}
+
+
+def compare(a: DPSolution, b: DPSolution, sets: dict) -> dict:
+    """Per set: max and mean ``|V_N^b - V_N^a|``, ``b``'s mean and the change of the mean."""
+    out = {}
+    for name, es in sets.items():
+        va = a.value(a.n_steps, es.starts).numpy()
+        vb = b.value(b.n_steps, es.starts).numpy()
+        diff = np.abs(va - vb)
+        out[name] = {"max_abs_change": float(diff.max()), "mean_abs_change": float(diff.mean()),
+                     "mean": float(vb.mean()), "mean_change": float(vb.mean() - va.mean())}
+    return out
+
+
+def refined_resolution(st: dict) -> list[int]:
+    """Half the spacing on every axis: ``2 n - 1`` nodes (``2 K`` on a periodic axis)."""
+    per = set(st.get("periodic", []))
+    return [2 * r if i in per else 2 * r - 1 for i, r in enumerate(st["resolution"])]
+
+
+def wide_box(st: dict) -> tuple[list[list[float]], list[int]]:
+    """Every open (unbounded, cut) side pushed out by a quarter of the box, same spacing."""
+    from .solver import _ends
+
+    box, res = [], []
+    for (lo, hi), r, (le, he) in zip(st["box"], st["resolution"], _ends(st), strict=True):
+        if le == "periodic":
+            box.append([lo, hi])
+            res.append(r)
+            continue
+        h = (hi - lo) / (r - 1)
+        k = int(round(0.25 * (hi - lo) / h))
+        nlo = lo - k * h if le == OPEN else lo
+        nhi = hi + k * h if he == OPEN else hi
+        box.append([nlo, nhi])
+        res.append(r + (k if le == OPEN else 0) + (k if he == OPEN else 0))
+    return box, res
+
+
+def convergence_report(
+    system,
+    n_steps: int,
+    *,
+    integrator: str = "euler",
+    resolution: int | Sequence[int] | None = None,
+    box: Sequence[Sequence[float]] | None = None,
+    scheme: str = "auto",
+    progress: Callable[[str], None] | None = None,
+    base: DPSolution | None = None,
+    variants: Sequence[str] = VARIANTS,
+    sets: dict | None = None,
+    **kwargs,
+) -> dict:
+    """Solve at the chosen settings (or take ``base``) and at refined ones; report the change
+    of ``V_N`` on the system's evaluation sets.
+
+    Variants: ``"half_spacing"`` (``2 n - 1`` nodes per axis, ``2 K`` on a periodic one),
+    ``"wide_box"`` (each open side of the box pushed out by a quarter of its width, same
+    spacing; absent when there is none), ``"fine_quadrature"`` (``zfactor`` doubled, the z
+    table's cap raised to let it, or ``gh_order`` doubled). For each, per evaluation set: max
+    and mean absolute change of ``V_N``, the mean and its change; ``max_abs_change`` over all
+    sets.
+    """
+    from . import solver
+
+    if base is None:
+        base = solver.solve(system, n_steps, integrator=integrator, resolution=resolution,
+                            box=box, scheme=scheme, **kwargs)
+    st = base.settings
+    sets = report_sets(system) if sets is None else sets
+    report = {
+        "settings": {k: v for k, v in st.items() if k != "system"},
+        "sets": list(sets),
+        "base": {"solve_seconds": st["solve_seconds"],
+                 **{name: {"mean": base.mean_on(es)} for name, es in sets.items()}},
+    }
+    if progress:
+        progress("base")
+    plan = {}
+    if "half_spacing" in variants:
+        plan["half_spacing"] = dict(resolution=refined_resolution(st), box=st["box"])
+    if "wide_box" in variants:
+        wbox, wres = wide_box(st)
+        if wbox != st["box"]:
+            plan["wide_box"] = dict(resolution=wres, box=wbox)
+    if "fine_quadrature" in variants:
+        kw = {}
+        if st["scheme"] == "exact":  # the z table may grow 8-fold (3-D: not capped again)
+            kw["zfactor"] = 2 * st["zfactor"]
+            kw["max_z"] = 8 * max(MAX_Z, math.prod(g[2] for g in st["z_grid"] if g))
+        else:
+            kw["gh_order"] = 2 * st["gh_order"]
+        plan["fine_quadrature"] = dict(resolution=st["resolution"], box=st["box"], **kw)
+    for name, v in plan.items():
+        extra = {**kwargs, **v}
+        sol = solver.solve(system, n_steps, integrator=integrator, scheme=st["scheme"], **extra)
+        changes = compare(base, sol, sets)
+        report[name] = {
+            "resolution": sol.settings["resolution"],
+            "box": sol.settings["box"],
+            "solve_seconds": sol.settings["solve_seconds"],
+            "max_abs_change": max(c["max_abs_change"] for c in changes.values()),
+            **changes,
+        }
+        if "zfactor" in v or "gh_order" in v:
+            report[name]["zfactor"] = sol.settings["zfactor"]
+            report[name]["gh_order"] = sol.settings["gh_order"]
+        del sol
+        if progress:
+            progress(name)
+    return report

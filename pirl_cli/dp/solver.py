@@ -1,0 +1,385 @@
+"""Settings and the backward recursion (see :mod:`pirl_cli.dp` for the scheme)."""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Sequence
+
+import numpy as np
+import torch
+
+from .chain import INTEGRATORS, noise_scale, noise_std, step_means
+from .gaussian import MAX_Z, build_smoothing, eval_smoothed, gh_expect, smooth_table, z_grid
+from .grid import (
+    FACE,
+    OPEN,
+    PERIODIC,
+    TARGET,
+    Axis,
+    augment,
+    axis_nodes,
+    default_box,
+    default_resolution,
+)
+from .sets import SUBSAMPLES, fractions, safe_box, target_face
+from .solution import DPSolution
+
+SCHEME_VERSION = 1
+SETS_VERSION = 1  # of the representation of curved sets and targets (part of their cache key)
+SCHEMES = ("auto", "exact", "gauss-hermite")
+SHARPEN_RATIO = 0.25  # the interpolation bias is corrected where some h_i > s_i / 4
+TRUNCATION_TOL = 1e-10  # a truncated side of a reach grid: reach probability below this
+_CHUNK = 2**17  # points per chunk in evaluations
+
+
+def reach_truncation(system, n_steps: int, axis: int, side: str, c: float, sigma: float,
+                     probe: torch.Tensor, tol: float = TRUNCATION_TOL) -> dict:
+    """Where to cut the unbounded side of a reach grid opposite the target face ``x_axis = c``.
+
+    From a state at distance ``d`` from the face, the chain reaches ``T`` within ``N`` steps
+    with probability at most that of the continuous path ``x + mu s + sigma W_s`` crossing the
+    face by ``t = N dt``, ``mu`` the largest drift towards the target over the actions (and the
+    grid's probe states): each Euler step's mean moves at most ``mu dt`` towards it and the
+    chain's states are the path sampled at ``k dt``. That is the first-passage probability
+    ``Phi((mu t - d) / (sigma sqrt t)) + exp(2 mu d / sigma^2) Phi(-(d + mu t) / (sigma sqrt t))``
+    (:func:`pirl_cli.analytic.first_passage_probability`), ``~ exp(-(d - mu t)^2 / (2 sigma^2
+    t))`` for large ``d``; the side is cut at the smallest ``d`` where it is below ``tol``
+    (reach1d, ``tau = 2``: ``d = 11.11``, ``x >= -9.11``). Beyond the cut the value (below
+    ``tol``) is extended constantly. ``mu`` is exact for drifts bounded by the action (reach1d);
+    for a state-dependent drift it is the largest seen on the probe states.
+    """
+    from ..analytic import first_passage_probability
+
+    A = system.num_actions
+    f = system.drift(probe.repeat_interleave(A, 0), system.actions.repeat(probe.shape[0], 1))
+    toward = f[:, axis] if side == "hi" else -f[:, axis]
+    mu = max(float(toward.max()), 0.0)
+    t = n_steps * system.dt
+    if t <= 0 or sigma <= 0:
+        return {"axis": axis, "side": "lo" if side == "hi" else "hi", "distance": 0.0,
+                "tol": tol, "drift_bound": mu, "sigma": sigma}
+    lo, hi = 0.0, 1.0
+    while first_passage_probability(t, -hi, 0.0, mu, sigma) > tol:
+        hi *= 2.0
+    for _ in range(100):
+        mid = 0.5 * (lo + hi)
+        if first_passage_probability(t, -mid, 0.0, mu, sigma) > tol:
+            lo = mid
+        else:
+            hi = mid
+    return {"axis": axis, "side": "lo" if side == "hi" else "hi", "distance": hi, "tol": tol,
+            "drift_bound": mu, "sigma": sigma}
+
+
+def _ends(st: dict) -> list[tuple[str, str]]:
+    """``(lo_end, hi_end)`` per axis from the settings."""
+    out = []
+    per = set(st.get("periodic", []))
+    tf = st.get("target_face")
+    for i, ((lo, hi), (slo, shi)) in enumerate(zip(st["box"], st["safe_box"], strict=True)):
+        if i in per:
+            out.append((PERIODIC, PERIODIC))
+            continue
+        le = FACE if slo is not None and lo == slo else OPEN
+        he = FACE if shi is not None and hi == shi else OPEN
+        if tf is not None and tf[0] == i:
+            if tf[1] == "hi":
+                he = TARGET
+            else:
+                le = TARGET
+        out.append((le, he))
+    return out
+
+
+def grid_axes(st: dict) -> list[np.ndarray]:
+    """The node coordinates per axis of the settings' grid."""
+    per = set(st.get("periodic", []))
+    return [axis_nodes(lo, hi, r, i in per)
+            for i, ((lo, hi), r) in enumerate(zip(st["box"], st["resolution"], strict=True))]
+
+
+def build_axes(st: dict, axes_np: list[np.ndarray]) -> list[Axis]:
+    out = []
+    for i, (nodes, (le, he)) in enumerate(zip(axes_np, _ends(st), strict=True)):
+        lo, hi = st["box"][i]
+        ax = Axis(torch.from_numpy(np.asarray(nodes, dtype=np.float64)),
+                  float(nodes[0]) if le != PERIODIC else -math.pi,
+                  float(nodes[-1]) if le != PERIODIC else math.pi, le, he)
+        if st["scheme"] == "exact":
+            s = float(st["noise_std"][i])
+            ax.s = s
+            if s > 0:
+                z0, hz, nz = st["z_grid"][i]
+                ax.z0, ax.hz, ax.nz = float(z0), float(hz), int(nz)
+                if le == PERIODIC:  # one ghost point before the period, two after
+                    ax.zper, ax.z0, ax.nz = int(nz), float(z0) - float(hz), int(nz) + 3
+                build_smoothing(ax)
+        out.append(ax)
+    return out
+
+
+def resolve(system, n_steps: int, integrator: str = "euler", resolution=None, box=None,
+            scheme: str = "auto", substeps: int = 10, zfactor: float = 8.0,
+            gh_order: int = 16, max_z: int | None = None) -> dict:
+    """Validate the arguments and return the full settings dict (plain data)."""
+    d = system.state_dim
+    if not 1 <= d <= 3:
+        raise ValueError(f"dp.solve supports state dimension 1..3, the system has {d}")
+    if int(n_steps) != n_steps or n_steps < 0:
+        raise ValueError(f"n_steps must be an integer >= 0, got {n_steps!r}")
+    if integrator not in INTEGRATORS:
+        raise ValueError(f"unknown integrator {integrator!r}; allowed: {', '.join(INTEGRATORS)}")
+    if scheme not in SCHEMES:
+        raise ValueError(f"unknown scheme {scheme!r}; allowed: {', '.join(SCHEMES)}")
+    if int(substeps) != substeps or substeps < 1:
+        raise ValueError(f"substeps must be an integer >= 1, got {substeps!r}")
+    if not zfactor >= 4:
+        raise ValueError(f"zfactor must be >= 4, got {zfactor!r}")
+    if int(gh_order) != gh_order or gh_order < 1:
+        raise ValueError(f"gh_order must be an integer >= 1, got {gh_order!r}")
+    sbox = safe_box(system)
+    # periodic axes: the whole circle unless C has faces there (then an ordinary axis)
+    periodic = []
+    for i in getattr(system, "periodic", ()) or ():
+        lo, hi = sbox[i]
+        if math.isinf(lo) and math.isinf(hi):
+            periodic.append(int(i))
+        elif not (-math.pi < lo < hi < math.pi):
+            raise ValueError(f"dp: coordinate {i} is periodic but the safe set's faces "
+                             f"{[lo, hi]} there are not inside (-pi, pi)")
+    tf = target_face(system, sbox)
+    if tf is not None and tf[0] in periodic:
+        tf = None  # a half-space in an angle is no half-space: treated as curved
+    # grid box
+    base = default_box(system, sbox)
+    for i in periodic:
+        base[i] = [-math.pi, math.pi]
+    if box is None:
+        gbox = [list(b) for b in base]
+    else:
+        b = [[float(lo), float(hi)] for lo, hi in box]
+        if len(b) != d:
+            raise ValueError(f"box must have {d} [lo, hi] pairs, got {box!r}")
+        gbox = []
+        for i, ((lo, hi), (slo, shi)) in enumerate(zip(b, sbox, strict=True)):
+            if i in periodic:
+                gbox.append([-math.pi, math.pi])
+                continue
+            if not lo < hi:
+                raise ValueError(f"box side {i} is empty: {[lo, hi]}; need lo < hi")
+            if (math.isfinite(slo) and lo > slo) or (math.isfinite(shi) and hi < shi):
+                raise ValueError(
+                    f"box side {i} {[lo, hi]} must cover the safe set's faces {[slo, shi]}"
+                )
+            gbox.append([max(lo, slo), min(hi, shi)])
+    if tf is not None:
+        i, side, c = tf
+        lo, hi = gbox[i]
+        if (side == "hi" and not (lo < c <= hi)) or (side == "lo" and not (lo <= c < hi)):
+            raise ValueError(f"box side {i} {[lo, hi]} must reach the target face {c} "
+                             f"(the grid ends there)")
+        gbox[i] = [lo, c] if side == "hi" else [c, hi]
+    # noise structure (probe on a coarse grid of the box)
+    probe = torch.stack(torch.meshgrid(
+        *[torch.linspace(lo, hi, 7, dtype=torch.float64) for lo, hi in gbox], indexing="ij"
+    ), -1).reshape(-1, d)
+    std = noise_std(system, probe)
+    if scheme == "auto":
+        scheme = "exact" if std is not None else "gauss-hermite"
+    elif scheme == "exact" and std is None:
+        raise ValueError("scheme 'exact' needs a constant diagonal sigma; use 'gauss-hermite'")
+    smax, smin = noise_scale(system, probe)
+    truncation = None
+    if tf is not None and box is None:  # cut the unbounded side opposite the target face
+        i, side, c = tf
+        far = 0 if side == "hi" else 1
+        if sbox[i][far] in (-math.inf, math.inf):
+            sig = smax[i] / math.sqrt(system.dt)
+            truncation = reach_truncation(system, n_steps, i, side, c, sig, probe)
+            cut = c - truncation["distance"] if side == "hi" else c + truncation["distance"]
+            cut = float(f"{cut:.6g}")
+            gbox[i][far] = min(gbox[i][far], cut) if side == "hi" else max(gbox[i][far], cut)
+            truncation["at"] = gbox[i][far]
+    faces = [math.isfinite(a) or math.isfinite(b) or (tf is not None and tf[0] == i)
+             for i, (a, b) in enumerate(sbox)]
+    pflags = [i in periodic for i in range(d)]
+    if resolution is None:
+        if scheme == "exact":
+            res = default_resolution(gbox, faces, std, periodic=pflags)
+        else:  # noise scale per axis: the smallest row norm of sqrt(dt) sigma seen
+            res = default_resolution(gbox, faces, smin, divisor=4.0, periodic=pflags)
+    else:
+        res = [resolution] * d if np.ndim(resolution) == 0 else list(resolution)
+        if len(res) != d or any(int(r) != r or r < 2 for r in res):
+            raise ValueError(f"resolution must be an int >= 2 or {d} of them, got {resolution!r}")
+        res = [int(r) for r in res]
+    zg = None
+    if scheme == "exact":
+        zg, zfactor = z_grid(gbox, std, float(zfactor), pflags,
+                             MAX_Z if max_z is None else int(max_z))
+    st = {
+        "system": system.describe(),
+        "dt": system.dt,
+        "n_steps": int(n_steps),
+        "integrator": integrator,
+        "substeps": int(substeps),
+        "resolution": res,
+        "box": gbox,
+        "safe_box": [[v if math.isfinite(v) else None for v in side] for side in sbox],
+        "scheme": scheme,
+        "scheme_version": SCHEME_VERSION,
+        "noise_std": std if scheme == "exact" else None,
+        "zfactor": float(zfactor) if scheme == "exact" else None,
+        "z_grid": zg,
+        "gh_order": int(gh_order) if scheme == "gauss-hermite" else None,
+    }
+    # only where they apply, so that the settings (and cache keys) of a plain box-shaped safety
+    # problem stay what they were
+    if system.reach:
+        st["problem"] = system.problem
+    if periodic:
+        st["periodic"] = periodic
+    if tf is not None:
+        st["target_face"] = tf
+    if truncation is not None:
+        st["truncation"] = truncation
+    spacing = [(hi - lo) / (r if i in periodic else r - 1)
+               for i, ((lo, hi), r) in enumerate(zip(gbox, res, strict=True))]
+    scale = std if std is not None else smin
+    if any(sc > 0 and h > SHARPEN_RATIO * sc for h, sc in zip(spacing, scale, strict=True)):
+        st["sharpen"] = True
+    curved = bool(fractions(system, build_axes({**st, "scheme": "none"}, grid_axes(st)),
+                            detect_only=True))
+    if curved:
+        st["curved"] = {"method": "dual-cell fractions", "subsamples": SUBSAMPLES.get(d, 6)}
+    if curved or system.reach or periodic:
+        st["sets_version"] = SETS_VERSION
+    return st
+
+
+def solve(
+    system,
+    n_steps: int,
+    *,
+    integrator: str = "euler",
+    resolution: int | Sequence[int] | None = None,
+    box: Sequence[Sequence[float]] | None = None,
+    scheme: str = "auto",
+    substeps: int = 10,
+    zfactor: float = 8.0,
+    gh_order: int = 16,
+    max_z: int | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> DPSolution:
+    """Backward DP for ``V_0 .. V_N`` (see :mod:`pirl_cli.dp` for the scheme).
+
+    Args:
+        system: a system with state dimension <= 3 (safety or reach-avoid).
+        n_steps: ``N``; ``V_N = Psi*(N dt, .)`` of the discrete-time chain.
+        integrator: ``"euler"`` or ``"rk4"`` (the mean of one step).
+        resolution: grid nodes per axis (an int for all axes, or one per axis). Default: spacing
+            ``s / 12`` across faces of ``C`` and ``s / 6`` along unbounded axes, ``s`` the per-step
+            noise std (``[601, 401]`` on ``beard``), within a node budget (2^20 in 3-D); see
+            :func:`default_resolution`.
+        box: the grid box ``[[lo, hi], ...]``; sides where ``C`` is bounded are cut to its faces
+            (a box side inside ``C`` is an error), periodic axes are ``[-pi, pi)``. Default: see
+            :func:`default_box` (and the truncation of a reach grid, :func:`reach_truncation`).
+        scheme: ``"exact"``, ``"gauss-hermite"`` or ``"auto"`` (exact when sigma allows).
+        substeps: RK4 substeps per ``dt`` (``rk4`` only).
+        zfactor: z-grid points per noise std (exact scheme).
+        gh_order: Gauss--Hermite points per noise dimension (gauss-hermite scheme).
+        max_z: the largest z table (entries) before ``zfactor`` is lowered (default 2^24).
+        progress: called as ``progress(n, N)`` after each backward step.
+    """
+    t0 = time.perf_counter()
+    st = resolve(system, n_steps, integrator, resolution, box, scheme, substeps, zfactor,
+                 gh_order, max_z)
+    axes_np = grid_axes(st)
+    axes = build_axes(st, axes_np)
+    frac = fractions(system, axes, st["curved"]["subsamples"]) if "curved" in st else None
+    d = len(axes)
+    grid_shape = tuple(ax.n for ax in axes)
+    nodes = torch.stack(torch.meshgrid(*[ax.nodes for ax in axes], indexing="ij"), -1)
+    nodes = nodes.reshape(-1, d)
+    A = system.num_actions
+    N = st["n_steps"]
+    means = torch.cat([
+        step_means(system, nodes[c0:c0 + _CHUNK], integrator, st["substeps"])
+        for c0 in range(0, nodes.shape[0], _CHUNK)
+    ])  # [Q, A, d]
+    V = np.empty((N + 1, *grid_shape), dtype=np.float64)
+    greedy = np.empty((N, *grid_shape), dtype=np.int16 if A < 2**15 else np.int64)
+    # V_0: 1[C] (safety: the continuation value 1) or 1[T] (reach: 0 outside T)
+    g = (torch.zeros if system.reach else torch.ones)(grid_shape, dtype=torch.float64)
+    V[0] = g.numpy()
+    if st["scheme"] == "exact":
+        per_chunk = max(_CHUNK // A, 1)
+    else:  # Gauss--Hermite: A * gh_order^w evaluation points per node
+        per_chunk = max(2**20 // (A * st["gh_order"] ** system.noise_dim), 1)
+    sharp = st.get("sharpen", False)
+    for n in range(1, N + 1):
+        table = augment(node_table(g, frac, axes, sharp), axes, ghost=st["scheme"] != "exact")
+        if st["scheme"] == "exact":
+            S = smooth_table(table, axes)
+        q = torch.empty(nodes.shape[0], A, dtype=torch.float64)
+        for c0 in range(0, nodes.shape[0], per_chunk):
+            mc = means[c0:c0 + per_chunk]
+            if st["scheme"] == "exact":
+                q[c0:c0 + per_chunk] = eval_smoothed(S, axes, mc)
+            else:
+                q[c0:c0 + per_chunk] = gh_expect(system, table, axes, nodes[c0:c0 + per_chunk],
+                                                 mc, st["gh_order"])
+        best, arg = q.max(-1)
+        g = best.clamp(0.0, 1.0).reshape(grid_shape)
+        V[n] = g.numpy()
+        greedy[n - 1] = arg.reshape(grid_shape).numpy()
+        if progress is not None:
+            progress(n, N)
+    st["solve_seconds"] = time.perf_counter() - t0
+    return DPSolution(axes=axes_np, V=V, greedy=greedy, settings=st, system=system, _ax=axes,
+                      _frac=frac if frac is not None else False)
+
+
+def sharpen(g: torch.Tensor, axes: list[Axis]) -> torch.Tensor:
+    """``g - sum_i D_i g / 12``, ``D_i`` the second difference along axis ``i`` (one-sided at a
+    face or target end, reflected at an open end, periodic on a periodic axis).
+
+    The Gaussian smoothing of the multilinear interpolant ``I[g]`` of smooth node values is,
+    to leading order, that of ``g + sum_i h_i^2 / 12 d_i^2 g`` (the hat basis adds the variance
+    ``h_i^2 / 6`` along each axis: in Fourier ``sinc^2(w h / 2) = 1 - w^2 h^2 / 12 + ...``), a
+    bias of ``O(h^2)`` per step that this correction of the node values removes. Applied where
+    the grid is coarse against the noise (:data:`SHARPEN_RATIO`).
+    """
+    out = g.clone()
+    for i, ax in enumerate(axes):
+        if ax.n < 3:
+            continue
+        if ax.periodic:
+            d2 = g.roll(1, i) - 2 * g + g.roll(-1, i)
+        else:
+            d2 = torch.zeros_like(g)
+            mid = g.narrow(i, 0, ax.n - 2) - 2 * g.narrow(i, 1, ax.n - 2) + g.narrow(i, 2, ax.n - 2)
+            d2.narrow(i, 1, ax.n - 2).copy_(mid)
+            first, last = mid.narrow(i, 0, 1), mid.narrow(i, ax.n - 3, 1)
+            if ax.lo_end == OPEN:
+                first = g.narrow(i, 1, 1) - g.narrow(i, 0, 1)
+            if ax.hi_end == OPEN:
+                last = g.narrow(i, ax.n - 2, 1) - g.narrow(i, ax.n - 1, 1)
+            d2.narrow(i, 0, 1).copy_(first)
+            d2.narrow(i, ax.n - 1, 1).copy_(last)
+        out -= d2 / 12.0
+    return out
+
+
+def node_table(g: torch.Tensor, frac, axes: list[Axis] | None = None,
+               sharp: bool = False) -> torch.Tensor:
+    """The node values whose interpolant the DP smooths: ``g`` on a box, ``a + c g`` with the
+    dual-cell fractions of curved sets (:mod:`pirl_cli.dp.sets`); with ``sharp`` ``g``
+    corrected for the interpolation bias first (:func:`sharpen`)."""
+    if sharp:
+        g = sharpen(g, axes)
+    if frac is None or frac is False:
+        return g
+    a, c = frac
+    return a + c * g

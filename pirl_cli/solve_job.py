@@ -1,0 +1,172 @@
+"""``pirl solve``: the exact maximal safety (or reach-avoid) probability by dynamic
+programming (DESIGN 5, 9.1), its result files and convergence report.
+
+For every system with at most 3 state coordinates and either problem: ``solution.h5`` (the DP
+solution), the value on every evaluation set of the system (``mean_<set>`` and the set's values
+in ``sets``), a figure of the policy set where it is a 1-D grid (a line) or a 2-D grid or slice
+(a heatmap; else the first such set), the closed form where the system has one, and with
+``convergence=true`` the convergence report (half spacing, wider box, finer quadrature, on the
+evaluation sets) and a Monte Carlo cross-check of the DP-greedy policy at a few states of the
+system (:func:`cross_check_points`). Larger systems are refused (:func:`validate_solve`).
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from . import dp, montecarlo
+from .config import ConfigError, build_system, whole_steps
+from .reference import _threads, cache_dir
+
+MAX_STATE_DIM = 3
+CROSS_CHECK_COUNT = 6  # states of the Monte Carlo cross-check
+
+
+def validate_solve(cfg: DictConfig, system=None):
+    """Check a ``pirl solve`` config before anything runs; returns the system.
+
+    One-line :class:`ConfigError` for a system with more than 3 state coordinates (no grid DP:
+    Monte Carlo is its ground truth), a bad integrator or a horizon that is not a whole number
+    of steps.
+    """
+    system = build_system(cfg.system) if system is None else system
+    if system.state_dim > MAX_STATE_DIM:
+        raise ConfigError(
+            f"system {system.name!r} has {system.state_dim} state coordinates; the grid DP of "
+            f"pirl solve handles at most {MAX_STATE_DIM}: use `pirl montecarlo "
+            f"system={system.name}` (Monte Carlo of a policy) for its ground truth")
+    if cfg.integrator not in dp.INTEGRATORS:
+        raise ConfigError(f"integrator={cfg.integrator!r} is invalid: use one of "
+                          f"{', '.join(dp.INTEGRATORS)}")
+    if not float(cfg.tau) > 0:
+        raise ConfigError(f"tau={cfg.tau!r} is invalid: the outlook horizon must be > 0")
+    whole_steps(float(cfg.tau), system.dt, "tau")
+    return system
+
+
+def cross_check_points(system, sol: dp.DPSolution, n_steps: int,
+                       count: int = CROSS_CHECK_COUNT) -> torch.Tensor:
+    """States of the Monte Carlo cross-check, taken from the system's own evaluation sets:
+    ``count`` states of its first sample set (else of its critic set), spread evenly over those
+    whose value is not trivial (``0.02 < V_N < 0.98``), topped up with the first others."""
+    sets = dp.report_sets(system)
+    pick = next((es for es in sets.values() if es.kind == "sample"), None)
+    if pick is None:
+        try:
+            pick = sets.get(system.eval_names()[0]) or next(iter(sets.values()))
+        except ValueError:
+            pick = next(iter(sets.values()))
+    x = pick.starts.to(torch.float64)
+    v = sol.value(n_steps, x)
+    live = ((v > 0.02) & (v < 0.98)).nonzero().reshape(-1).tolist()
+    if len(live) > count:
+        live = [live[int(round(k))] for k in np.linspace(0, len(live) - 1, count)]
+    rest = [i for i in range(x.shape[0]) if i not in set(live)]
+    return x[(live + rest)[:count]]
+
+
+def cross_check(system, sol: dp.DPSolution, n_steps: int, paths: int, integrator: str,
+                seed: int = 0) -> list[dict]:
+    """MC of the DP-greedy policy at :func:`cross_check_points` against ``V_N`` there."""
+    x = cross_check_points(system, sol, n_steps)
+    v = sol.value(n_steps, x).double().numpy()
+    p, se = montecarlo.safety_probability(
+        system, sol.policy(), x, n_steps, paths, integrator=integrator,
+        generator=torch.Generator().manual_seed(seed), dtype=torch.float64)
+    return [{"x": pt.tolist(), "V": float(vv), "mc": float(pp), "se": float(ss),
+             "z": float((pp - vv) / ss) if ss > 0 else 0.0}
+            for pt, vv, pp, ss in zip(x, v, p, se, strict=True)]
+
+
+def closed_form_check(system, sol: dp.DPSolution, n_steps: int, es) -> dict:
+    """The closed form ``Psi*(tau, x)`` (continuous time) on an evaluation set against the DP of
+    the chain: the difference is the discrete-monitoring bias, of order ``sqrt(dt)`` (DESIGN
+    9.2), plus the DP's own error."""
+    tau = n_steps * system.dt
+    v = sol.value(n_steps, es.starts).double().numpy()
+    cf = np.asarray(system.closed_form(tau, es.starts.double()).detach().cpu().numpy(),
+                    dtype=np.float64).reshape(-1)
+    d = v - cf
+    return {"set": es.name, "mean_dp": float(v.mean()), "mean_closed_form": float(cf.mean()),
+            "mean_diff": float(d.mean()), "max_abs_diff": float(np.abs(d).max()),
+            "mean_abs_diff": float(np.abs(d).mean()), "closed_form": es.to_json(cf),
+            "note": "closed form of the continuous-time problem; the chain's DP differs by the "
+                    "discrete-monitoring bias, of order sqrt(dt)"}
+
+
+def _plot_set(system):
+    """The policy set if it is a 1-D or 2-D grid, else the first such set (or ``None``)."""
+    sets = dp.report_sets(system)
+    try:
+        first = [sets[system.eval_names()[1]]]
+    except (ValueError, KeyError):
+        first = []
+    for es in first + list(sets.values()):
+        if es.kind == "grid" and len(es.axes) in (1, 2):
+            return es
+    return None
+
+
+def _kwargs(cfg: DictConfig) -> dict:
+    kwargs = {"integrator": str(cfg.integrator)}
+    if cfg.resolution is not None:
+        kwargs["resolution"] = OmegaConf.to_container(cfg.resolution) \
+            if not isinstance(cfg.resolution, int) else int(cfg.resolution)
+    if cfg.box is not None:
+        kwargs["box"] = OmegaConf.to_container(cfg.box)
+    return kwargs
+
+
+def run_solve(cfg: DictConfig, run_dir: str | Path) -> dict:
+    """The ``pirl solve`` job."""
+    t0 = time.perf_counter()
+    _threads(cfg)
+    system = validate_solve(cfg)
+    n_steps = whole_steps(float(cfg.tau), system.dt, "tau")
+    kwargs = _kwargs(cfg)
+    if cfg.cache:
+        sol = dp.solve_cached(system, n_steps, cache_dir=cache_dir(cfg.cache_dir), **kwargs)
+    else:
+        sol = dp.solve(system, n_steps, **kwargs)
+    solve_s = time.perf_counter() - t0
+    run_dir = Path(run_dir)
+    dp.save_solution(run_dir / "solution.h5", sol)
+    result = {"run_dir": str(run_dir), "file": str(run_dir / "solution.h5"),
+              "system": system.name, "problem": system.problem, "tau": float(cfg.tau),
+              "n_steps": n_steps, "integrator": str(cfg.integrator), "settings": sol.settings,
+              "solve_s": solve_s}
+    sets = dp.report_sets(system)
+    result["sets"] = {}
+    for name, es in sets.items():
+        v = sol.value(n_steps, es.starts).double()
+        result[f"mean_{name}"] = float(v.mean())
+        result["sets"][name] = {"mean": float(v.mean()), **es.to_json(v)}
+    if cfg.plot:
+        es = _plot_set(system)
+        if es is not None:
+            from .plots import plot_on_set
+
+            label = "reach-avoid probability" if system.reach else "safety probability"
+            path = plot_on_set(run_dir / "solution.png", es, sol.value(n_steps, es.starts),
+                               system=system, label=label,
+                               title=f"exact Psi*(tau={cfg.tau}) on {es.name}, "
+                                     f"{cfg.integrator}")
+            if path is not None:
+                result["figures"] = [str(path)]
+    if system.has_closed_form:
+        ps = sets.get(system.eval_names()[1]) if system.evaluation.get("sets") else None
+        result["closed_form"] = closed_form_check(system, sol, n_steps,
+                                                  ps or next(iter(sets.values())))
+    if cfg.convergence:
+        result["convergence"] = dp.convergence_report(system, n_steps, base=sol, **kwargs)
+        checks = cross_check(system, sol, n_steps, int(cfg.mc_paths), str(cfg.integrator),
+                             int(cfg.seed))
+        result["mc_cross_check"] = {"paths": int(cfg.mc_paths), "points": checks,
+                                    "max_abs_z": max(abs(c["z"]) for c in checks)}
+    result["wall_s"] = time.perf_counter() - t0
+    return result

@@ -1,0 +1,228 @@
+"""``pirl systems``: train every shipped system with its documented default (``+experiment=NAME``,
+an ensemble per system), evaluate it against the strongest ground truth it has, and write
+``REPORT.md`` with one row per system and pictures (critic, truth and error on its sets).
+
+Ground truth per system: the exact DP of the discrete chain where the state has at most 3
+coordinates (every shipped system but cart-pole), the continuous-time closed form next to it
+where one exists (interval, reach1d: the chain's value differs from it by the discrete-monitoring
+bias, DESIGN 9.2), and for cart-pole Monte Carlo of the learned policy against the baseline
+controller's. Seeds are a held-out block (:data:`HELDOUT_SEED`): the defaults were tuned on
+seeds 0-15.
+
+Targets (issue 12): with DP ground truth, the ensemble critic's MSE against it <= 0.005 and the
+ensemble policy within 0.005 of Psi*'s mean on the policy set; on cart-pole the learned policy's
+Monte Carlo safety at least the baseline controller's.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .stats import describe, mean_std
+
+SYSTEMS = ("interval", "reach1d", "pendulum", "dubins", "dubins_reach", "cartpole")
+HELDOUT_SEED = 2000
+TARGETS = {"mse_critic_vs_exact": 0.005, "gap": 0.005}
+
+
+@dataclass
+class Settings:
+    out: Path
+    systems: tuple[str, ...] = SYSTEMS
+    seeds: int = 8
+    seed: int = HELDOUT_SEED
+    episodes: int | None = None  # None: each experiment's own
+    paths: int = 1000
+    paths_policy: int = 100
+    n_jobs: int = 2
+    extra: tuple[str, ...] = field(default_factory=tuple)
+
+    @classmethod
+    def quick(cls, out: Path) -> Settings:
+        return cls(out=out, seeds=2, episodes=200, paths=100, paths_policy=10)
+
+
+def _log(msg: str) -> None:
+    print(f"[systems] {msg}", file=sys.stderr, flush=True)
+
+
+def train_command(s: Settings) -> list[str]:
+    """One multirun over the systems' experiments (the joblib launcher, ``n_jobs`` at once)."""
+    cmd = [sys.executable, "-m", "pirl_cli", "train", "-m",
+           f"+experiment={','.join(s.systems)}", f"num_seeds={s.seeds}", f"seed={s.seed}",
+           "hydra/launcher=joblib", f"hydra.launcher.n_jobs={s.n_jobs}", "progress=false",
+           f"hydra.sweep.dir={s.out / 'runs'}", *s.extra, "--json"]
+    if s.episodes is not None:
+        cmd.insert(-1, f"episodes={s.episodes}")
+    return cmd
+
+
+def _evaluate(ckpt: str, paths: int, paths_policy: int) -> dict:
+    torch.set_num_threads(1)
+    from .evaluate import evaluate_checkpoint
+
+    return evaluate_checkpoint(ckpt, paths=paths, paths_policy=paths_policy)
+
+
+def run(s: Settings) -> dict:
+    from joblib import Parallel, delayed
+
+    from .critic import Critic
+    from .reference import exact_solution
+
+    t0 = time.perf_counter()
+    s.out.mkdir(parents=True, exist_ok=True)
+    cmd = train_command(s)
+    _log(" ".join(cmd[2:]))
+    p = subprocess.run(cmd, capture_output=True, text=True)
+    if p.returncode != 0:
+        raise RuntimeError(f"training failed (exit {p.returncode}): "
+                           f"{p.stderr.strip().splitlines()[-1:]}")
+    runs = json.loads(p.stdout)["runs"]
+    bad = [r for r in runs if "error" in r]
+    if bad:
+        raise RuntimeError(f"{len(bad)} runs failed, first: {bad[0]['error']}")
+    t_train = time.perf_counter() - t0
+    by_system = {r["system"]: r for r in runs}
+    # exact solutions first, one at a time (cached), so that evaluations do not race
+    for r in runs:
+        c = Critic.load(r["checkpoint"])
+        if c.system.state_dim <= 3:
+            _log(f"exact solution for {c.system.name}")
+            exact_solution(c.system, round(float(c.cfg.tau) / c.system.dt))
+    names = [n for n in s.systems if n in by_system] + sorted(set(by_system) - set(s.systems))
+    evals = Parallel(n_jobs=s.n_jobs, batch_size=1)(
+        delayed(_evaluate)(by_system[n]["checkpoint"], s.paths, s.paths_policy) for n in names)
+    evals = dict(zip(names, evals, strict=True))
+    t_eval = time.perf_counter() - t0 - t_train
+    rows = [row(n, by_system[n], evals[n]) for n in names]
+    figs = [f for n in names for f in pictures(s.out, by_system[n], evals[n])]
+    wall = time.perf_counter() - t0
+    report = write_report(s, rows, figs, wall, t_train, t_eval)
+    return {"out": str(s.out), "report": str(report), "rows": rows, "wall_s": wall}
+
+
+def row(name: str, run: dict, ev: dict) -> dict:
+    """One line of the report: accuracy against the ground truth and the policy's gap."""
+    ms = ev.get("members") or [ev]
+    ens = ev.get("ensemble", {})
+    ps = ev["policy_set"]["name"]
+    r = {"system": name, "problem": ev["problem"], "exact": ev["exact"] == "dp",
+         "members": len(ms), "seeds": [m["seed"] for m in ms], "wall_s": run["wall_s"],
+         "episodes": run["episodes"], "policy_set": ps}
+    for key, src in (("mse_critic_vs_exact", "mse_critic_vs_exact"),
+                     ("mse_critic_vs_mc", "mse_critic_vs_mc"),
+                     ("gap", f"optimality_gap_{ps}"),
+                     ("policy", f"policy_mc_mean_{ps}"),
+                     ("advantage", f"advantage_over_baseline_{ps}")):
+        vals = [m[src] for m in ms if src in m]
+        if vals:
+            r[key] = vals
+            if src in ens:
+                r[f"ensemble_{key}"] = ens[src]
+    if "baseline" in ev:
+        r["baseline"] = ev["baseline"][f"policy_mc_mean_{ps}"]
+    if r["exact"]:
+        r["met"] = (r.get("ensemble_mse_critic_vs_exact", np.inf) <= TARGETS["mse_critic_vs_exact"]
+                    and abs(r.get("ensemble_gap", np.inf)) <= TARGETS["gap"])
+    elif "ensemble_advantage" in r:
+        r["met"] = r["ensemble_advantage"] >= 0
+    return r
+
+
+def pictures(out: Path, run: dict, ev: dict) -> list[str]:
+    """Critic (ensemble mean), truth (exact) and their difference on the critic set."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    src = ev.get("ensemble") or ev
+    crit = src["critic_grid"]
+    if "axes" not in crit or "exact_grid" not in src:
+        return []
+    axes = crit["axes"]
+    c, e = np.asarray(crit["values"]), np.asarray(src["exact_grid"]["values"])
+    name = ev["system"]
+    path = out / f"{name}_critic_truth_error.png"
+    if len(axes) == 1:
+        fig, ax = plt.subplots(1, 2, figsize=(10, 3.6))
+        ax[0].plot(axes[0], e, "k-", label="exact Psi* (DP)")
+        ax[0].plot(axes[0], c, "C0--", label="critic (ensemble mean)")
+        ax[0].legend(fontsize=8)
+        ax[1].plot(axes[0], c - e, "C3")
+        ax[1].axhline(0, color="grey", lw=0.5)
+        ax[1].set_title("critic - exact")
+    elif len(axes) == 2:
+        fig, ax = plt.subplots(1, 3, figsize=(15, 4), constrained_layout=True)
+        ext = [axes[0][0], axes[0][-1], axes[1][0], axes[1][-1]]
+        for a, g, t in ((ax[0], c, "critic (ensemble mean)"), (ax[1], e, "exact Psi* (DP)")):
+            im = a.imshow(g.T, origin="lower", extent=ext, vmin=0, vmax=1, aspect="auto")
+            a.set_title(t)
+        fig.colorbar(im, ax=ax[:2].tolist(), shrink=0.8)
+        d = c - e
+        lim = float(np.abs(d).max()) or 1.0
+        im2 = ax[2].imshow(d.T, origin="lower", extent=ext, vmin=-lim, vmax=lim, cmap="RdBu",
+                           aspect="auto")
+        ax[2].set_title("critic - exact")
+        fig.colorbar(im2, ax=ax[2], shrink=0.8)
+    else:
+        return []
+    fig.suptitle(f"{name}: tau={ev['tau']}, set {ev['critic_set']['name']}")
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    fig.savefig(tmp, dpi=100)
+    plt.close(fig)
+    os.replace(tmp, path)
+    return [str(path)]
+
+
+def _cell(r: dict, key: str, fmt: str = "{:.4g}") -> str:
+    if key not in r:
+        return "—"
+    ens = r.get(f"ensemble_{key}")
+    base = mean_std(r[key]) + f" (median {describe(r[key])['median']:.3g})"
+    return base + (f"; ensemble {fmt.format(ens)}" if ens is not None else "")
+
+
+def write_report(s: Settings, rows: list[dict], figs: list[str], wall, t_train, t_eval) -> Path:
+    lines = ["# pirl: the systems library against its ground truth", "",
+             f"Wall time: **{wall / 60:.1f} min** (training {t_train / 60:.1f} min, evaluation "
+             f"{t_eval / 60:.1f} min) on {platform.machine()} with {os.cpu_count()} cores, "
+             f"torch {torch.__version__}. Each system: `pirl train +experiment=NAME` (its "
+             f"documented default) with {s.seeds} seeds from {s.seed} (held out: the defaults "
+             f"were tuned on seeds 0-15), `pirl evaluate` with {s.paths} Monte Carlo paths per "
+             f"state of the critic set and {s.paths_policy} on the policy set. Over seeds: mean "
+             f"± std (ddof = 1), the median, and the ensemble (the members' mean critic; the "
+             f"greedy policy of their mean Q).", "",
+             "Targets: with DP ground truth, the ensemble critic's MSE vs the exact solution <= "
+             f"{TARGETS['mse_critic_vs_exact']} and the ensemble policy within {TARGETS['gap']} "
+             "of Psi*'s mean on the policy set; on cart-pole (no DP) the learned policy's Monte "
+             "Carlo safety at least the baseline controller's.", "",
+             "| system | problem | truth | MSE critic vs truth | policy gap to Psi* (policy "
+             "set) | policy vs baseline | episodes | wall s | target met |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    verdict = {True: "yes", False: "NO"}
+    for r in rows:
+        truth = "exact DP" if r["exact"] else "Monte Carlo, baseline"
+        adv = _cell(r, "advantage")
+        if "baseline" in r:
+            adv += f" (baseline {r['baseline']:.4f})"
+        lines.append(f"| {r['system']} | {r['problem']} | {truth} | "
+                     f"{_cell(r, 'mse_critic_vs_exact')} | {_cell(r, 'gap')} | {adv} | "
+                     f"{r['episodes']} | {r['wall_s']:.0f} | {verdict.get(r.get('met'), '—')} |")
+    lines += ["", "## Pictures", ""] + [f"![{Path(f).stem}]({Path(f).name})" for f in figs]
+    path = s.out / "REPORT.md"
+    tmp = s.out / ".REPORT.md.tmp"
+    tmp.write_text("\n".join(lines) + "\n")
+    os.replace(tmp, path)
+    return path
