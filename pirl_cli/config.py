@@ -49,6 +49,13 @@ class AlgorithmConfig:
     boundary_lateral: float = 0.5
     boundary_actions: str = "greedy"
     double_q: bool = False
+    family: str = "dqn"  # dqn (DQN-PIRL, finite actions) | td3 (TD3-PIRL, the control box)
+    actor_lr: float = 1e-3  # td3: the actor's learning rate (the same cosine schedule)
+    policy_delay: int = 2  # td3: critic updates per actor and target update
+    explore_noise: float = 0.2  # td3: exploration std, a fraction of the box's half-width
+    target_noise: float = 0.2  # td3: target-policy smoothing std (fraction of half-width)
+    target_noise_clip: float = 0.5  # td3: its clip (fraction of half-width)
+    value: str = "min"  # td3: the value Q(s, pi(s)) of the twins' min or mean
 
 
 @dataclass
@@ -244,6 +251,19 @@ def validate_train(cfg: DictConfig) -> dict:
           "need a fraction in [0, 1] of S_B on the lateral boundary")
     _need(a.boundary_actions in ("greedy", "all"), "algorithm.boundary_actions",
           a.boundary_actions, "use greedy (the paper: Q(s, a*) only) or all (every action)")
+    _need(a.family in ("dqn", "td3"), "algorithm.family", a.family,
+          "use dqn (finite actions) or td3 (an actor over the control box)")
+    if a.family == "td3":
+        _need(a.reward == "sparse", "algorithm.reward", a.reward, "td3 uses the sparse reward")
+        _need(not a.double_q, "algorithm.double_q", a.double_q,
+              "td3 has its own clipped double-Q target; drop double_q")
+        _need(a.actor_lr > 0, "algorithm.actor_lr", a.actor_lr, "the learning rate must be > 0")
+        _need(a.policy_delay >= 1, "algorithm.policy_delay", a.policy_delay,
+              "need a positive integer")
+        for key in ("explore_noise", "target_noise", "target_noise_clip"):
+            _need(a[key] >= 0, f"algorithm.{key}", a[key],
+                  "need >= 0 (a fraction of the box's half-width)")
+        _need(a.value in ("min", "mean"), "algorithm.value", a.value, "use min or mean")
     _need(a.learning_starts <= a.replay_capacity, "algorithm.learning_starts",
           a.learning_starts, f"must be <= algorithm.replay_capacity={a.replay_capacity}")
     _need(0 <= a.eps_min <= a.eps_start <= 1, "algorithm.eps_start", a.eps_start,

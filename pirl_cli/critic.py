@@ -1,4 +1,17 @@
-"""A trained critic loaded from a checkpoint: ``Q([h, x], a)`` per member, its value and policy.
+"""A trained critic loaded from a checkpoint: per member its value estimate and greedy policy,
+and the ensemble of the K members, for either algorithm family.
+
+- DQN-PIRL (:class:`DQNCritic`): ``Q([h, x], a)`` over the finite action set; the value is
+  ``max_a Q``, the policy greedy; the ensemble's policy is greedy on the members' mean ``Q``.
+- TD3-PIRL (:class:`TD3Critic`): twin critics ``Q_i([h, x, a])`` and an actor ``pi``; the value
+  is ``Q([h, x], pi([h, x]))`` (the minimum of the twins, or their mean:
+  ``algorithm.value``), the policy the actor; the ensemble's policy takes, among the members'
+  controls ``pi_k(s)``, the one with the highest mean value over the members (greedy on the
+  mean Q over those candidates).
+
+The common interface: ``value(h, x) [K, B]``, ``actions(h, x) [K, B, m]``, the ensemble's
+``ensemble_actions(h, x) [B, m]`` and ``ensemble_q_value(h, x) [B]`` (the members' mean Q at
+those controls), ``policy(k)`` / ``policy("ensemble")``.
 
 Depends on storage, config, systems and model only (not on the trainer), so evaluation,
 Monte Carlo and comparison can read checkpoints without pulling in training code.
@@ -14,8 +27,8 @@ from omegaconf import DictConfig
 
 from .config import ConfigError, build_system
 from .errors import one_line
-from .model import EnsembleMLP, theta_from_weights
-from .montecarlo import greedy_policy
+from .model import EnsembleMLP, padded_outputs, theta_from_weights
+from .montecarlo import Policy
 from .storage import (
     CHECKPOINT_FORMAT,
     READABLE_VERSIONS,
@@ -27,17 +40,31 @@ from .storage import (
 from .systems.base import System
 
 
-class Critic:
-    """The K members' Q-networks of one checkpoint."""
+def _inputs(h, x: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    x = x.to(dtype)
+    h = torch.as_tensor(h, dtype=dtype).expand(x.shape[0])
+    return torch.cat((h[:, None], x), dim=-1)
 
-    def __init__(self, cfg: DictConfig, system: System, model: EnsembleMLP, seeds: list[int],
+
+class Critic:
+    """The K members of one checkpoint (use :meth:`load`)."""
+
+    def __init__(self, cfg: DictConfig, system: System, seeds: list[int],
                  episodes: np.ndarray, path: Path):
-        self.cfg, self.system, self.model = cfg, system, model
+        self.cfg, self.system = cfg, system
         self.seeds, self.episodes, self.path = seeds, episodes, path
 
     @property
     def K(self) -> int:
-        return self.model.K
+        return len(self.seeds)
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return getattr(torch, str(self.cfg.dtype))
+
+    @property
+    def family(self) -> str:
+        return str(self.cfg.algorithm.get("family", "dqn"))
 
     @classmethod
     def load(cls, path: str | Path) -> Critic:
@@ -49,6 +76,7 @@ class Critic:
             try:
                 seeds = [int(s) for s in np.asarray(f.attrs["seeds"]).ravel()]
                 weights = read_tree(f["weights"])
+                actor = read_tree(f["actor"]) if "actor" in f else None
                 episodes = np.asarray(f["episodes"][()])
             except (KeyError, ValueError, TypeError) as exc:
                 raise StorageError(f"{path}: checkpoint is incomplete ({exc})") from None
@@ -56,54 +84,176 @@ class Critic:
             system = build_system(cfg.system)
         except ConfigError as exc:
             raise StorageError(f"{path}: {exc}") from None
+        family = str(cfg.algorithm.get("family", "dqn")) if "algorithm" in cfg else "dqn"
         try:
-            gens = [torch.Generator().manual_seed(0) for _ in seeds]
-            model = EnsembleMLP(1 + system.state_dim, list(cfg.network.hidden),
-                                system.num_actions, str(cfg.network.activation), gens,
-                                dtype=getattr(torch, str(cfg.dtype)))
-            theta = theta_from_weights(weights, model)
             if episodes.shape != (len(seeds),):
                 raise ValueError(f"episodes has shape {episodes.shape} for {len(seeds)} seeds")
+            if family == "td3":
+                if actor is None:
+                    raise KeyError("actor")
+                return TD3Critic(cfg, system, seeds, episodes, path, weights, actor)
+            return DQNCritic(cfg, system, seeds, episodes, path, weights)
         except (KeyError, ValueError, TypeError, AttributeError, RuntimeError) as exc:
             raise StorageError(f"{path}: weights do not match the saved network/system config "
                                f"({one_line(exc)})") from None
-        with torch.no_grad():
-            model.theta.copy_(theta)
-        model.requires_grad_(False)
-        return cls(cfg, system, model, seeds, episodes, path)
 
-    def q(self, h: torch.Tensor | float, x: torch.Tensor, member: int | None = None
-          ) -> torch.Tensor:
+    # the interface (see the module docstring)
+    def value(self, h, x: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+    def actions(self, h, x: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+    def ensemble_actions(self, h, x: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+    def ensemble_q_value(self, h, x: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+    def policy(self, member: int | str) -> Policy:
+        """Member ``k``'s policy, or the ensemble's (``"ensemble"``), as
+        ``(n_remaining [B], x [B, n]) -> u [B, m]``."""
+        dt, dtype = self.system.dt, self.dtype
+
+        def pol(n_remaining: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+            h = n_remaining.to(dtype) * dt  # as the trainer computes the network input
+            with torch.no_grad():
+                if member == "ensemble":
+                    return self._ensemble_actions_h(h, x).to(x.dtype)
+                return self._actions_h(h, x, member).to(x.dtype)
+
+        return pol
+
+    def _actions_h(self, h: torch.Tensor, x: torch.Tensor, member: int) -> torch.Tensor:
+        raise NotImplementedError
+
+    def _ensemble_actions_h(self, h: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+
+def _model(cfg, in_dim: int, out_dim: int, members: int) -> EnsembleMLP:
+    gens = [torch.Generator().manual_seed(0) for _ in range(members)]
+    m = EnsembleMLP(in_dim, list(cfg.network.hidden), out_dim, str(cfg.network.activation),
+                    gens, dtype=getattr(torch, str(cfg.dtype)))
+    m.requires_grad_(False)
+    return m
+
+
+class DQNCritic(Critic):
+    """``Q([h, x], .)`` over the finite action set, per member."""
+
+    def __init__(self, cfg, system, seeds, episodes, path, weights: dict):
+        super().__init__(cfg, system, seeds, episodes, path)
+        self.model = _model(cfg, 1 + system.state_dim, system.num_actions, len(seeds))
+        with torch.no_grad():
+            self.model.theta.copy_(theta_from_weights(weights, self.model))
+
+    def q(self, h, x: torch.Tensor, member: int | None = None) -> torch.Tensor:
         """``Q([h, x], .)``: ``x [B, n]`` -> ``[K, B, A]`` (or ``[B, A]`` for one member)."""
-        x = x.to(self.model.theta.dtype)
-        h = torch.as_tensor(h, dtype=x.dtype).expand(x.shape[0])
-        s = torch.cat((h[:, None], x), dim=-1)
+        s = _inputs(h, x, self.model.theta.dtype)
         if member is None:
             return self.model(s.unsqueeze(0).expand(self.K, -1, -1))
-        theta = self.model.theta[member:member + 1]
-        return self.model(s.unsqueeze(0), theta)[0]
+        return self.model(s.unsqueeze(0), self.model.theta[member:member + 1])[0]
 
-    def value(self, tau: float, x: torch.Tensor) -> torch.Tensor:
-        """The critic's safety-probability estimate ``max_a Q([tau, x], a)``: ``[K, B]``."""
-        return self.q(tau, x).max(dim=-1).values
-
-    def policy(self, member: int | str):
-        """The greedy policy of one member, or with ``member="ensemble"`` the greedy policy of
-        the members' mean ``Q`` (:meth:`ensemble_q`), as
-        ``(n_remaining [B], x [B, n]) -> u [B, m]``."""
-        dt = self.system.dt
-        ensemble = member == "ensemble"
-        theta = self.model.theta if ensemble else self.model.theta[member:member + 1]
-
-        def q_fn(n_remaining: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-            x = x.to(theta.dtype)
-            s = torch.cat(((n_remaining.to(x.dtype) * dt)[:, None], x), dim=-1)
-            q = self.model(s.unsqueeze(0).expand(theta.shape[0], -1, -1), theta)
-            return q.mean(0) if ensemble else q[0]
-
-        return greedy_policy(self.system, q_fn)
-
-    def ensemble_q(self, h: torch.Tensor | float, x: torch.Tensor) -> torch.Tensor:
-        """The members' mean ``Q([h, x], .)``: ``[B, A]`` (its greedy action is the ensemble
-        policy's)."""
+    def ensemble_q(self, h, x: torch.Tensor) -> torch.Tensor:
+        """The members' mean ``Q([h, x], .)``: ``[B, A]``."""
         return self.q(h, x).mean(0)
+
+    def value(self, h, x):
+        return self.q(h, x).max(dim=-1).values
+
+    def actions(self, h, x):
+        return self.system.actions.to(self.model.theta.dtype)[self.q(h, x).argmax(-1)]
+
+    def ensemble_actions(self, h, x):
+        return self.system.actions.to(self.model.theta.dtype)[self.ensemble_q(h, x).argmax(-1)]
+
+    def ensemble_q_value(self, h, x):
+        return self.ensemble_q(h, x).max(-1).values
+
+    def _q_h(self, h: torch.Tensor, x: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
+        dtype = self.model.theta.dtype
+        s = torch.cat((h.to(dtype)[:, None], x.to(dtype)), dim=-1)
+        return self.model(s.unsqueeze(0).expand(theta.shape[0], -1, -1), theta)
+
+    def _actions_h(self, h, x, member):
+        q = self._q_h(h, x, self.model.theta[member:member + 1])[0]
+        return self.system.actions.to(q.dtype)[q.argmax(-1)]  # ties: the lowest index
+
+    def _ensemble_actions_h(self, h, x):
+        q = self._q_h(h, x, self.model.theta).mean(0)
+        return self.system.actions.to(q.dtype)[q.argmax(-1)]
+
+
+class TD3Critic(Critic):
+    """Twin critics ``Q_i([h, x, a])`` and an actor ``pi([h, x])`` per member."""
+
+    def __init__(self, cfg, system, seeds, episodes, path, weights: dict, actor: dict):
+        super().__init__(cfg, system, seeds, episodes, path)
+        K, n, m = len(seeds), system.state_dim, system.control_dim
+        self.critic = _model(cfg, 1 + n + m, padded_outputs(1), 2 * K)
+        self.actor = _model(cfg, 1 + n, padded_outputs(m), K)
+        self.m = m
+        flat = {}
+        for i in range(self.critic.num_layers):
+            W = torch.as_tensor(np.asarray(weights[f"layer{i}"]["W"]))
+            b = torch.as_tensor(np.asarray(weights[f"layer{i}"]["b"]))
+            if W.ndim < 2 or W.shape[:2] != (K, 2):
+                raise ValueError(f"critic layer{i} has shape {tuple(W.shape)}, expected "
+                                 f"[{K}, 2, ...] (member, twin)")
+            flat[f"layer{i}"] = {"W": W.transpose(0, 1).reshape(2 * K, *W.shape[2:]),
+                                 "b": b.transpose(0, 1).reshape(2 * K, *b.shape[2:])}
+        with torch.no_grad():
+            self.critic.theta.copy_(theta_from_weights(flat, self.critic))
+            self.actor.theta.copy_(theta_from_weights(actor, self.actor))
+        box = system.control_box.to(self.actor.theta.dtype)
+        self.centre, self.half = (box[:, 1] + box[:, 0]) / 2, (box[:, 1] - box[:, 0]) / 2
+        self.value_of = str(cfg.algorithm.get("value", "min"))
+
+    def _pi(self, s: torch.Tensor) -> torch.Tensor:
+        """``[K, B, m]`` for ``s [B, 1 + n]``."""
+        z = self.actor(s.unsqueeze(0).expand(self.K, -1, -1))[..., :self.m]
+        return self.centre + self.half * torch.tanh(z)
+
+    def _q(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        """Every member's value of controls ``a [K, B, m]`` at ``s [B, 1 + n]``: ``[K, B]``."""
+        inp = torch.cat((s.unsqueeze(0).expand(self.K, -1, -1), a), -1)
+        q = self.critic(torch.cat((inp, inp)))[..., 0].view(2, self.K, -1)
+        return q.min(0).values if self.value_of == "min" else q.mean(0)
+
+    def value(self, h, x):
+        s = _inputs(h, x, self.actor.theta.dtype)
+        return self._q(s, self._pi(s))
+
+    def actions(self, h, x):
+        return self._pi(_inputs(h, x, self.actor.theta.dtype))
+
+    def _candidates(self, s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The members' controls at ``s`` and the members' mean value of each: ``[K, B, m]``,
+        ``[K, B]`` (candidate ``c``, state ``b``)."""
+        pis = self._pi(s)  # [K(candidate), B, m]
+        vals = torch.stack([self._q(s, pis[c].expand(self.K, -1, -1)).mean(0)
+                            for c in range(self.K)])
+        return pis, vals
+
+    def ensemble_actions(self, h, x):
+        s = _inputs(h, x, self.actor.theta.dtype)
+        pis, vals = self._candidates(s)
+        return pis.gather(0, vals.argmax(0)[None, :, None].expand(1, -1, pis.shape[-1]))[0]
+
+    def ensemble_q_value(self, h, x):
+        return self._candidates(_inputs(h, x, self.actor.theta.dtype))[1].max(0).values
+
+    def _s(self, h, x):
+        dtype = self.actor.theta.dtype
+        return torch.cat((h.to(dtype)[:, None], x.to(dtype)), dim=-1)
+
+    def _actions_h(self, h, x, member):
+        s = self._s(h, x)
+        z = self.actor(s.unsqueeze(0), self.actor.theta[member:member + 1])[0][..., :self.m]
+        return self.centre + self.half * torch.tanh(z)
+
+    def _ensemble_actions_h(self, h, x):
+        s = self._s(h, x)
+        pis, vals = self._candidates(s)
+        return pis.gather(0, vals.argmax(0)[None, :, None].expand(1, -1, pis.shape[-1]))[0]

@@ -126,9 +126,9 @@ class _Context:
             else None
 
 
-def _assess(ctx: _Context, policy, critic: np.ndarray, greedy: np.ndarray, key: tuple) -> dict:
-    """The numbers of one estimator: its critic on the critic set ``[S]``, its greedy action
-    indices there and its greedy policy, against Monte Carlo of that policy and ``Psi*``.
+def _assess(ctx: _Context, policy, critic: np.ndarray, actions: np.ndarray, key: tuple) -> dict:
+    """The numbers of one estimator: its critic on the critic set ``[S]``, its policy's
+    controls there ``[S, m]`` and the policy, against Monte Carlo of that policy and ``Psi*``.
 
     ``key`` names the estimator's random streams (:func:`pirl_cli.rng.derived_generator`): the
     Monte Carlo on each set and the regret paths each get their own, so a member's numbers
@@ -136,9 +136,9 @@ def _assess(ctx: _Context, policy, critic: np.ndarray, greedy: np.ndarray, key: 
     (``[S]``); :func:`_to_json` turns them into the set's layout.
     """
     system, cs, ps = ctx.system, ctx.cs, ctx.ps
+    # the control map: [S] for one input, [m, S] (one map per input) for several
     m = {"critic_grid": critic, "critic_mean": float(critic.mean()),
-         "greedy_action_grid": system.actions[torch.as_tensor(greedy), 0].numpy()
-         if system.control_dim == 1 else greedy}
+         "greedy_action_grid": actions[:, 0] if actions.shape[1] == 1 else actions.T}
     if ctx.exact_c is not None:
         m["exact_grid"] = ctx.exact_c
         m["exact_mean"] = float(ctx.exact_c.mean())
@@ -240,15 +240,15 @@ def evaluate_checkpoint(checkpoint: str | Path, tau: float | None = None, paths:
     ctx = _Context(system, n_steps, cs, ps, sol, paths, paths_policy, integrator, mc,
                    regret_paths)
     with torch.no_grad():
-        q = critic.q(tau, cs.starts)  # [K, S, A]
-    value = q.max(dim=-1).values.double().numpy()
+        value = critic.value(tau, cs.starts).double().numpy()  # [K, S]
+        actions = critic.actions(tau, cs.starts).double().numpy()  # [K, S, m]
     members = []
     for k in range(critic.K):
         m = {"member": k, "seed": critic.seeds[k], "episodes": int(critic.episodes[k])}
-        m.update(_assess(ctx, critic.policy(k), value[k], q[k].argmax(-1).numpy(),
+        m.update(_assess(ctx, critic.policy(k), value[k], actions[k],
                          ("mc", seed, "member", critic.seeds[k])))
         members.append(m)
-    ensemble = _ensemble(critic, ctx, tau, q, value, seed, members) if critic.K > 1 else None
+    ensemble = _ensemble(critic, ctx, tau, value, seed, members) if critic.K > 1 else None
     baseline = _baseline(ctx, seed, [*members, *([ensemble] if ensemble else [])])
     result = {
         "checkpoint": str(checkpoint),
@@ -306,17 +306,20 @@ def _to_json(m: dict, cs: EvalSet) -> dict:
             for k, v in m.items()}
 
 
-def _ensemble(critic, ctx: _Context, tau, q, value, seed, members) -> dict:
+def _ensemble(critic, ctx: _Context, tau, value, seed, members) -> dict:
     """The ensemble as one estimator: the members' mean critic with its spread, and the greedy
     policy of the members' mean Q, assessed exactly like a member (:func:`_assess`)."""
-    mean_q = q.mean(0)
+    starts = ctx.cs.starts
+    with torch.no_grad():
+        acts = critic.ensemble_actions(tau, starts).double().numpy()
+        q_mean = critic.ensemble_q_value(tau, starts).double().numpy()
     e = {"members": critic.K, "seeds": list(critic.seeds)}
-    e.update(_assess(ctx, critic.policy("ensemble"), value.mean(0), mean_q.argmax(-1).numpy(),
+    e.update(_assess(ctx, critic.policy("ensemble"), value.mean(0), acts,
                      ("mc", seed, "ensemble", *critic.seeds)))
     e["critic_std_grid"] = value.std(0, ddof=1)
     e["critic_min_grid"] = value.min(0)
     e["critic_max_grid"] = value.max(0)
-    e["critic_max_mean_q_grid"] = mean_q.max(-1).values.double().numpy()
+    e["critic_max_mean_q_grid"] = q_mean
     if ctx.sol is not None:
         e["band_coverage"] = float(np.mean((ctx.exact_c >= value.min(0))
                                            & (ctx.exact_c <= value.max(0))))
@@ -441,7 +444,7 @@ def print_evaluation(result: dict) -> None:
                       f"; policy {ps} mean +- {m0[f'policy_mc_mean_{ps}_se']:.1e}")
     if ens is not None and "calibration" in ens:
         c = ens["calibration"]
-        console.print(f"ensemble band: Psi* inside the members' [min, max] at "
+        console.print(f"ensemble band: Psi* inside the members' \\[min, max] at "
                       f"{c['band_coverage']:.0%} of {ps} (nominal {c['band_nominal']:.0%}); "
                       f"mean +- t s/sqrt(K) at 90%: {c['coverage'][c['levels'].index(0.9)]:.0%}")
     console.print(f"exact: {result['exact']}; written: {result['evaluation_file']}")

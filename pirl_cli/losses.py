@@ -127,14 +127,17 @@ def loss_terms(
     return {"data": data, "pde": pde, "boundary": boundary}
 
 
-def residual_inputs(ws, system: System, s_P: torch.Tensor, a_P: torch.Tensor) -> None:
-    """Write ``f~(s, a*) = [-1; f]`` and the columns of ``sigma~(s, a*) = [0; sigma]`` into the
-    workspace's tangent rows (their ``h`` components are the constants -1 and 0)."""
-    lb = _loss_buffers(ws, system, s_P.dtype)
-    x = s_P[..., 1:]
-    u = lb.actions[a_P]  # the action *value* goes into the drift, not its index
-    ws.v[..., 1:] = system.drift(x, u)
-    ws.dirs[..., 1:] = system.diffusion(x, u).transpose(-1, -2)
+def residual_inputs(ws, system: System, s_P: torch.Tensor, u_P: torch.Tensor) -> None:
+    """Write ``f~(s, a*) = [-1; f; 0]`` and the columns of ``sigma~(s, a*) = [0; sigma; 0]``
+    into the workspace's tangent rows, for the controls ``u_P [K, n_P, m]`` (values, not
+    indices). The ``h`` components are the constants -1 and 0; an input that is not a state
+    coordinate (the action of an actor-critic's ``Q([h, x, a])``) has tangent 0: the PDE is
+    in ``s = [h, x]`` with ``a* `` held constant."""
+    _loss_buffers(ws, system, s_P.dtype)  # sets the constant components once
+    n = system.state_dim
+    x = s_P[..., 1:1 + n]
+    ws.v[..., 1:1 + n] = system.drift(x, u_P)
+    ws.dirs[..., 1:1 + n] = system.diffusion(x, u_P).transpose(-1, -2)
 
 
 class _LossBuffers:
@@ -172,7 +175,7 @@ def fused_terms_and_grad(
     s_D: torch.Tensor, a_D: torch.Tensor, y_D: torch.Tensor,
     s_P: torch.Tensor | None, a_P: torch.Tensor | None,
     a_B: torch.Tensor | None, target_B: torch.Tensor,
-    lam: float, mu: float,
+    lam: float, mu: float, u_P: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The hand-differentiated hot path of :func:`loss_terms` (same mathematics).
 
@@ -182,6 +185,9 @@ def fused_terms_and_grad(
     terms and ``total = data + lam pde + mu boundary`` per member, and
     ``d total_k / d theta_k`` (both buffers of the workspace, overwritten by the next call).
     ``a_B=None`` imposes the boundary condition on every action, as in :func:`loss_terms`.
+    ``u_P`` (an actor-critic's ``a* = pi(s_P)``, values ``[K, n_P, m]``) replaces the greedy
+    indices ``a_P`` as the control of the residual; ``a_P`` then only selects the output
+    (a single-output critic: zeros).
     """
     dtype = s_D.dtype
     lb = _loss_buffers(ws, system, dtype)
@@ -194,7 +200,7 @@ def fused_terms_and_grad(
         lb.lam, lb.mu = torch.tensor(lam, dtype=dtype), torch.tensor(mu, dtype=dtype)
     ws.s_D.copy_(s_D)
     if nP:
-        residual_inputs(ws, system, s_P, a_P)
+        residual_inputs(ws, system, s_P, lb.actions[a_P] if u_P is None else u_P)
     q_D_all, wp_all = ws.jet(theta)
     rD, rP, rB = lb.parts
     rD_u, rP_u, rB_u = lb.parts_u

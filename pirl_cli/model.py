@@ -56,6 +56,17 @@ class Activation:
         return d1, self.d2(z, y, d1)
 
 
+# A network with one output (an actor-critic's Q([h, x, a]), an actor of one control input) gets
+# a spare output that no loss reads (so its weights never move): a batched matrix product with a
+# single output column takes a kernel whose rounding depends on the batch size, i.e. on the
+# number of members, and a member must not depend on K (pirl_cli.td3).
+MIN_OUTPUTS = 2
+
+
+def padded_outputs(n: int) -> int:
+    """The output width of a network with ``n`` outputs that are read (see MIN_OUTPUTS)."""
+    return max(int(n), MIN_OUTPUTS)
+
 ACTIVATIONS: dict[str, Activation] = {
     # tanh' = 1 - y^2, tanh'' = -2 y tanh', tanh''' = tanh' (4 - 6 tanh')
     "tanh": Activation(torch.tanh, lambda z, y: 1.0 - y * y, lambda z, y, d1: -2.0 * y * d1,

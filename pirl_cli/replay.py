@@ -9,16 +9,20 @@ class EnsembleReplay:
     """K independent ring buffers of transitions ``(s, a, r, s', done)``.
 
     ``s`` and ``s'`` are stored as network inputs ``[h, x]`` (``h = n dt`` from the integer step
-    count). Member ``k`` samples uniformly, with replacement, from its own filled part only.
+    count); ``a`` as an action index (a finite action set, ``action_dim=None``) or as the control
+    value ``[action_dim]`` (continuous actions). Member ``k`` samples uniformly, with
+    replacement, from its own filled part only.
     """
 
     FIELDS = ("s", "a", "r", "s2", "done")
 
-    def __init__(self, K: int, capacity: int, in_dim: int, dtype: torch.dtype):
+    def __init__(self, K: int, capacity: int, in_dim: int, dtype: torch.dtype,
+                 action_dim: int | None = None):
         self.K, self.capacity = K, capacity
         self.s = torch.zeros(K, capacity, in_dim, dtype=dtype)
         self.s2 = torch.zeros(K, capacity, in_dim, dtype=dtype)
-        self.a = torch.zeros(K, capacity, dtype=torch.long)
+        self.a = (torch.zeros(K, capacity, dtype=torch.long) if action_dim is None
+                  else torch.zeros(K, capacity, action_dim, dtype=dtype))
         self.r = torch.zeros(K, capacity, dtype=dtype)
         self.done = torch.zeros(K, capacity, dtype=torch.bool)
         self.ptr = torch.zeros(K, dtype=torch.long)

@@ -44,7 +44,16 @@ from .storage import METRIC_COLUMNS, arrays_to_records, common_episodes, records
 
 __all__ = ["METRIC_COLUMNS", "NonFiniteLoss", "Trainer", "load_checkpoint", "train"]
 
-Trainer = DQNTrainer  # the algorithm of every shipped config
+Trainer = DQNTrainer  # DQN-PIRL (the default family); TD3Trainer for algorithm.family=td3
+
+
+def trainer_class(cfg: DictConfig):
+    """The ensemble run of the config's algorithm family."""
+    if cfg.algorithm.get("family", "dqn") == "td3":
+        from .td3 import TD3Trainer
+
+        return TD3Trainer
+    return DQNTrainer
 
 
 def _mean(a: np.ndarray) -> float:
@@ -136,7 +145,7 @@ def prepare(cfg: DictConfig, overrides: list[str] | None = None
         cfg = merge_resume(cfg, ckpt_cfg, overrides or [])
     derived = validate_train(cfg)
     torch.set_num_threads(int(cfg.threads))
-    trainer = Trainer(cfg, derived)
+    trainer = trainer_class(cfg)(cfg, derived)
     if ckpt_tree is not None:
         try:
             trainer.load(ckpt_tree)

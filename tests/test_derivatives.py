@@ -126,7 +126,7 @@ def test_workspace_forward_matches_torch_func(act):
                           atol=1e-12)
     from pirl_cli.losses import residual_inputs
 
-    residual_inputs(ws, system, bt["s_P"], bt["a_P"])
+    residual_inputs(ws, system, bt["s_P"], system.actions.to(DT)[bt["a_P"]])
     ws.s_D.copy_(bt["s_D"])
     q_D, wp = ws.jet(theta)
     u = system.actions[bt["a_P"]]

@@ -1,0 +1,17 @@
+# TD3-PIRL (issue 13): an actor over the system's control box, twin critics Q([h, x, a]) with
+# the PDE residual (a* = pi(s) held constant) and the boundary conditions on actions drawn from
+# the box; target-policy smoothing, clipped double-Q targets, delayed actor updates. The rest
+# (learning rates and their cosine decay, replay, batches, the epsilon-uniform exploration
+# schedule, lam, mu, 128 PDE points) as the tuned DQN-PIRL default `pirl`.
+defaults:
+  - pirl
+  - _self_
+name: td3_pirl
+family: td3
+actor_lr: 1.0e-3
+policy_delay: 2
+explore_noise: 0.2      # Gaussian exploration std, a fraction of the box's half-width
+target_noise: 0.2       # target-policy smoothing std (fraction of the half-width) ...
+target_noise_clip: 0.5  # ... and its clip
+value: min              # the value estimate Q(s, pi(s)): min of the twins, or mean
+boundary_actions: all   # (TD3 always imposes the boundary conditions on sampled actions)

@@ -1,0 +1,196 @@
+"""TD3-PIRL (issue 13): the critics' PDE residual and its gradient from the fused workspace with
+inputs [h, x, a] (tangents zero on a) against autograd and torch.func; a member equals its
+standalone run; exact resume; the actor stays in the control box; evaluation of the actor."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from conftest import make_cfg
+from test_derivatives import TwistedNoise
+from torch.func import hessian, jacfwd
+
+from pirl_cli.config import validate_train
+from pirl_cli.critic import Critic, TD3Critic
+from pirl_cli.losses import fused_terms_and_grad
+from pirl_cli.model import EnsembleMLP
+from pirl_cli.td3 import TD3Trainer, squash
+from pirl_cli.trainer import train
+
+pytestmark = pytest.mark.filterwarnings("ignore:.*torch.jit.script.*:DeprecationWarning")
+DT = torch.float64
+
+
+def _critic(K=2, seed=0, hidden=(7, 6)) -> EnsembleMLP:
+    gens = [torch.Generator().manual_seed(seed + k) for k in range(K)]
+    net = EnsembleMLP(4, list(hidden), 1, "tanh", gens, dtype=DT)  # [h, x1, x2, a] -> Q
+    with torch.no_grad():
+        net.theta.mul_(2.0)
+    return net
+
+
+def _batch(K, nD, nP, nB, seed=3):
+    g = torch.Generator().manual_seed(seed)
+    r = lambda *s: torch.rand(*s, generator=g, dtype=DT) * 2 - 1  # noqa: E731
+    return dict(s_D=r(K, nD, 4), y_D=r(K, nD), s_P=r(K, nP, 3), u_P=r(K, nP, 1),
+                s_B=r(K, nB, 4), target_B=(r(K, nB) > 0).to(DT))
+
+
+def _reference(net, system, bt, lam, mu):
+    """Autograd, per member: Q([s, a]) with the PDE residual in s only (a = a* a constant),
+    ``W_P = dQ/ds f~ + 1/2 sum_j sigma~_j^T d2Q/ds2 sigma~_j`` by torch.func."""
+    K = net.K
+    total = torch.zeros((), dtype=DT)
+    terms = []
+    for k in range(K):
+        th = net.theta[k:k + 1]
+
+        def q(inp, th=th):  # [d] -> scalar
+            return net(inp.view(1, 1, -1), th).view(())
+
+        qD = torch.stack([q(s) for s in bt["s_D"][k]])
+        data = ((qD - bt["y_D"][k]) ** 2).mean()
+        qB = torch.stack([q(s) for s in bt["s_B"][k]])
+        bound = ((qB - bt["target_B"][k]) ** 2).mean()
+        res = []
+        for s, u in zip(bt["s_P"][k], bt["u_P"][k], strict=True):
+            f = lambda sx, u=u: q(torch.cat((sx, u)))  # noqa: E731  (the action held fixed)
+            J, H = jacfwd(f)(s), hessian(f)(s)
+            x = s[1:][None]
+            v = torch.cat((-torch.ones(1, dtype=DT), system.drift(x, u[None])[0]))
+            sig = torch.cat((torch.zeros(1, system.noise_dim, dtype=DT),
+                             system.diffusion(x, u[None])[0]), 0)  # [d, w]
+            res.append(J @ v + 0.5 * torch.einsum("dj,de,ej->", sig, H, sig))
+        pde = (torch.stack(res) ** 2).mean()
+        terms.append(torch.stack((data, pde, bound)))
+        total = total + data + lam * pde + mu * bound
+    (grad,) = torch.autograd.grad(total, net.theta)
+    return torch.stack(terms), grad
+
+
+def _fused(net, system, bt, lam, mu):
+    K, nD, nP, nB = net.K, bt["s_D"].shape[1], bt["s_P"].shape[1], bt["s_B"].shape[1]
+    ws = net.workspace(nB, nP, nD, system.noise_dim, True)
+    ws.s_BP.copy_(torch.cat((bt["s_B"], torch.cat((bt["s_P"], bt["u_P"]), -1)), 1))
+    theta = net.theta.detach()
+    ws.greedy(theta)
+    return fused_terms_and_grad(
+        ws, system, theta, ws.zg[-1][:, :nB], s_D=bt["s_D"],
+        a_D=torch.zeros(K, nD, dtype=torch.long), y_D=bt["y_D"],
+        s_P=ws.acts[0][:, ws.p0:ws.p1], a_P=torch.zeros(K, nP, dtype=torch.long), a_B=None,
+        target_B=bt["target_B"], lam=lam, mu=mu, u_P=bt["u_P"])
+
+
+def test_critic_residual_and_gradient_match_autograd():
+    """The general diffusion (state- and action-dependent, 2 x 3) of the DQN's derivative
+    tests, with the action an input of the critic."""
+    net, system = _critic(), TwistedNoise()
+    bt = _batch(2, 3, 4, 3)
+    lam, mu = 0.7, 1.3
+    terms, grad = _fused(net, system, bt, lam, mu)
+    ref_terms, ref_grad = _reference(net, system, bt, lam, mu)
+    assert torch.allclose(terms[:, :3], ref_terms.detach(), atol=1e-12, rtol=1e-10)
+    assert ref_terms[:, 1].min() > 1e-4  # the residual is not trivially zero
+    scale = ref_grad.abs().max()
+    assert torch.allclose(grad, ref_grad, atol=1e-10 * scale, rtol=0)
+
+
+def test_tangents_on_the_action_input_are_zero():
+    """A critic that depends on the action only: the PDE residual is then dQ/dh * (-1) = 0 for
+    every point, whatever the drift: the action input gets no tangent."""
+    system = TwistedNoise()
+    net = _critic(K=1, hidden=(5,))
+    with torch.no_grad():  # zero the first layer's weights on h and x
+        W, _ = net.layers()[0]
+        W[:, :3, :] = 0.0
+    bt = _batch(1, 2, 5, 2)
+    terms, _ = _fused(net, system, bt, 1.0, 1.0)
+    assert float(terms[0, 1]) < 1e-28
+
+
+BASE = ("algorithm=td3_pirl", "progress=false", "checkpoint_every=1000",
+        "algorithm.learning_starts=32", "algorithm.eps_decay=2e-2", "algorithm.eps_min=0.05",
+        "algorithm.lr_final=1e-5", "algorithm.lr_decay_episodes=20", "tau_D=1.0")
+
+
+def _run(*overrides, episodes=30):
+    cfg = make_cfg(*BASE, *overrides)
+    tr = TD3Trainer(cfg, validate_train(cfg))
+    while int(tr.episodes_done.min()) < episodes:
+        tr.step(episodes)
+    return tr
+
+
+def _same(a, b):
+    return len(a) == len(b) and all(x == y or (math.isnan(x) and math.isnan(y))
+                                    for ra, rb in zip(a, b, strict=True)
+                                    for x, y in zip(ra, rb, strict=True))
+
+
+def test_member_equals_standalone_run_bit_for_bit():
+    ens = _run("num_seeds=3", "seed=4")
+    assert int(ens.updates.min()) > 0
+    for k in (0, 2):
+        solo = _run("num_seeds=1", f"seed={4 + k}")
+        assert _same(ens.records[k], solo.records[0])
+        st_e, st_s = ens.state(), solo.state()
+        for grp in ("weights", "actor"):
+            for name, leaf in st_e[grp].items():
+                for wb in ("W", "b"):
+                    assert torch.equal(leaf[wb][k], st_s[grp][name][wb][0]), (grp, name, wb)
+        assert torch.equal(st_e["target"]["theta"][k], st_s["target"]["theta"][0])
+        assert torch.equal(st_e["target"]["phi"][k], st_s["target"]["phi"][0])
+        assert torch.equal(st_e["optim_actor"]["m"][k], st_s["optim_actor"]["m"][0])
+
+
+def test_resume_continues_exactly(tmp_path):
+    def tables(run):
+        import h5py
+
+        with h5py.File(run / "metrics.h5") as f:
+            return {c: f["episodes"][c][()] for c in f["episodes"]}
+
+    base = [*BASE, "num_seeds=2", "seed=1"]
+    train(make_cfg(*base, "episodes=24"), tmp_path / "straight")
+    train(make_cfg(*base, "episodes=12", "snapshots=[6]"), tmp_path / "first")
+    ov = [f"resume={tmp_path / 'first' / 'checkpoint.h5'}", "episodes=24"]
+    train(make_cfg(*ov), tmp_path / "resumed", overrides=ov)
+    a, b = tables(tmp_path / "straight"), tables(tmp_path / "resumed")
+    for c in a:
+        np.testing.assert_array_equal(a[c], b[c], err_msg=c)
+    import h5py
+
+    with h5py.File(tmp_path / "first" / "checkpoint_ep6.h5") as f:
+        assert f["episodes"][()].tolist() == [6, 6]
+        assert f["weights/layer0/W"].shape[:2] == (2, 2)  # [member, twin, ...]
+
+
+def test_actor_controls_stay_in_the_box_and_evaluate_simulates_the_actor(tmp_path):
+    train(make_cfg(*BASE, "num_seeds=2", "episodes=12"), tmp_path / "r")
+    critic = Critic.load(tmp_path / "r" / "checkpoint.h5")
+    assert isinstance(critic, TD3Critic) and critic.K == 2
+    x = torch.rand(300, 2, dtype=DT) * 6 - 3
+    for member in (0, 1, "ensemble"):
+        u = critic.policy(member)(torch.full((300,), 7), x)
+        assert u.shape == (300, 1) and float(u.abs().max()) <= 1.0
+    # the value is Q(s, pi(s)) of the twins' minimum; the ensemble picks among members' pi
+    v = critic.value(0.7, x[:5])
+    a = critic.actions(0.7, x[:5])
+    s = torch.cat((torch.full((5, 1), 0.7, dtype=DT), x[:5]), -1).float()
+    assert torch.allclose(v, critic._q(s, a.float()))
+    ens = critic.ensemble_actions(0.7, x[:5])
+    assert all(any(torch.allclose(ens[b], a[k, b]) for k in range(2)) for b in range(5))
+    from pirl_cli.evaluate import evaluate_checkpoint
+
+    res = evaluate_checkpoint(tmp_path / "r" / "checkpoint.h5", paths=20, paths_policy=2,
+                              exact=False)
+    assert "ensemble" in res and len(res["members"]) == 2
+
+
+def test_squash_maps_onto_the_box():
+    z = torch.tensor([[-50.0, 0.0, 50.0]]).T
+    u = squash(z, torch.tensor([0.5]), torch.tensor([1.5]))
+    assert torch.allclose(u[:, 0], torch.tensor([-1.0, 0.5, 2.0]))
