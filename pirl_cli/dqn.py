@@ -29,7 +29,7 @@ from .losses import fused_terms_and_grad, td_target
 from .model import EnsembleMLP, theta_from_weights
 from .optim import MaskedAdam
 from .replay import EnsembleReplay
-from .rng import MemberStreams, normals
+from .rng import ChunkTables, MemberStreams, normals
 
 
 class DQNTrainer(EnsembleRun):
@@ -90,17 +90,14 @@ class DQNTrainer(EnsembleRun):
 
     # ------------------------------------------------------------------------------------
     def _hot(self) -> _HotState:
-        """Buffers of the hot path, built on first use (and rebuilt if replaced); the
-        per-chunk inputs of members whose chunk of uniforms is new (a refill or a resume)."""
+        """Buffers of the hot path, built on first use; the per-chunk inputs of members whose
+        chunk of uniforms is new (a refill or a resume)."""
         hs = getattr(self, "_hot_state", None)
-        if hs is None or hs.theta_src is not self.theta:
+        if hs is None:
             hs = self._hot_state = _HotState(self)
-            self.streams.take_fresh()
-            hs.prepare(self, range(self.K))
+            hs.refresh(self.streams, everyone=True)
         else:
-            fresh = self.streams.take_fresh()
-            if fresh:
-                hs.prepare(self, fresh)
+            hs.refresh(self.streams)
         return hs
 
     def step(self, episodes: int) -> None:
@@ -262,22 +259,15 @@ def _forward(model: EnsembleMLP, layers: list, s: torch.Tensor) -> torch.Tensor:
     return a
 
 
-class _HotState:
+class _HotState(ChunkTables):
     """What the hot path keeps between steps: the network workspace, layer views of the
     (in-place updated) parameters, and each member's chunk of uniforms turned into per-step
-    inputs.
-
-    The stream rows come in chunks (:class:`pirl_cli.rng.MemberStreams`); everything in a row that
-    does not depend on the state (reset states and whether they are safe, exploration uniforms,
-    random actions, the noise increment, the collocation and boundary points) is computed once
-    per chunk, per member (so a member's numbers do not depend on K), with exactly the per-row
-    formulas, into ``[K, chunk, ...]`` tables. Members step through their chunks in lock step
-    until one is frozen or a resume loads members at different positions; :meth:`row` and
-    :meth:`at` then gather each member's own row.
-    """
+    inputs (:class:`pirl_cli.rng.ChunkTables`: reset states and whether they are absorbing,
+    exploration uniforms, random actions, the noise increment, the collocation and boundary
+    points)."""
 
     def __init__(self, tr: DQNTrainer):
-        self.theta_src = tr.theta
+        super().__init__(tr.K, lambda b: _chunk_inputs(tr, b))
         self.theta = tr.theta.detach()  # shares storage: sees the optimiser's in-place steps
         self.ws = ws = tr.model.workspace(tr.nB, tr.nP, tr.nD, tr.system.noise_dim, tr.with_pde)
         self.s_env_h, self.s_env_x = ws.s_env[:, 0], ws.s_env[:, 1:]
@@ -285,24 +275,14 @@ class _HotState:
         self.s_P = ws.acts[0][:, ws.p0:ws.p1] if ws.nc else None
         # views of the online parameters (shared storage: they see the optimiser's steps)
         self.online_layers = tr.model.layers(self.theta)
-        self.rows = torch.arange(tr.K)
-        self._tables: dict[str, torch.Tensor] | None = None
+        self.replay_slice = tr.slices["replay"]
         self._hat_src, self._hat_layers = None, None
         self._ready_src = None
         self.known_any = (None, False)
 
-    def row(self, pos: list[int]) -> int | torch.Tensor:
-        """The current row of every member: one int when they agree, else ``[K]``."""
-        p0 = pos[0]
-        if all(p == p0 for p in pos):
-            return p0 - 1
-        return torch.tensor(pos, dtype=torch.long) - 1
-
-    def at(self, table: torch.Tensor, j: int | torch.Tensor) -> torch.Tensor:
-        """``table[k, j_k]`` for every member ``k`` of a ``[K, chunk, ...]`` table."""
-        if isinstance(j, int):
-            return table[:, j]
-        return table[self.rows, j]
+    def prepare(self, streams: MemberStreams, members) -> None:
+        super().prepare(streams, members)
+        self.replay_u = streams.buf[:, :, self.replay_slice]  # a view: follows refills
 
     def any_true(self, mask: torch.Tensor) -> bool:
         """``bool(mask.any())``, known without an op when ``mask`` was set by the last step."""
@@ -326,23 +306,6 @@ class _HotState:
             self._hat_src = tr.theta_hat
             self._hat_layers = tr.model.layers(tr.theta_hat.detach())
         return self._hat_layers
-
-    def prepare(self, tr: DQNTrainer, members) -> None:
-        """Recompute the per-step inputs of ``members`` from their chunks of uniforms."""
-        buf = tr.streams.buf  # [K, C, row]
-        for k in members:
-            rows = _chunk_inputs(tr, buf[k])
-            if self._tables is None:
-                self._tables = {key: torch.zeros((tr.K, *v.shape), dtype=v.dtype)
-                                for key, v in rows.items()}
-            for key, v in rows.items():
-                self._tables[key][k] = v
-        t = self._tables
-        self.x0, self.explore_u = t["x0"], t["explore_u"]
-        self.x0_absorbed, self.x0_value = t["x0_absorbed"], t["x0_value"]
-        self.a_rand, self.xi, self.s_BP, self.target_B = (t["a_rand"], t["xi"], t["s_BP"],
-                                                          t["target_B"])
-        self.replay_u = buf[:, :, tr.slices["replay"]]  # a view: follows in-place refills
 
 
 def _chunk_inputs(tr: DQNTrainer, b: torch.Tensor) -> dict[str, torch.Tensor]:

@@ -100,3 +100,49 @@ def derived_generator(*keys: int | str) -> torch.Generator:
     norm = tuple(k if isinstance(k, str) else int(k) for k in keys)  # np.int64 -> int
     digest = hashlib.sha256(repr(norm).encode()).digest()
     return torch.Generator().manual_seed(int.from_bytes(digest[:8], "little"))
+
+
+class ChunkTables:
+    """What a trainer precomputes from each member's chunk of uniforms: ``[K, chunk, ...]``
+    tables, one per named input (start states, exploration draws, noise increments,
+    collocation and boundary points...), built member by member by ``build(chunk [C, row]) ->
+    {name: [C, ...]}`` with exactly the per-row formulas (so a member's numbers do not depend on
+    K), and rebuilt for the members whose chunk is new (:meth:`MemberStreams.take_fresh`).
+
+    Members step through their chunks in lock step until one is frozen or a resume loads them
+    at different positions; :meth:`row` and :meth:`at` then gather each member's own row.
+    """
+
+    def __init__(self, K: int, build):
+        self.K, self.build = K, build
+        self.rows = torch.arange(K)
+        self.tables: dict[str, torch.Tensor] = {}
+
+    def prepare(self, streams: MemberStreams, members) -> None:
+        """Rebuild the tables of ``members``; each table is also an attribute."""
+        for k in members:
+            for key, v in self.build(streams.buf[k]).items():
+                if key not in self.tables:
+                    self.tables[key] = torch.zeros((self.K, *v.shape), dtype=v.dtype)
+                    setattr(self, key, self.tables[key])
+                self.tables[key][k] = v
+
+    def refresh(self, streams: MemberStreams, everyone: bool = False) -> None:
+        """Rebuild the members whose chunk changed (all of them with ``everyone``)."""
+        fresh = streams.take_fresh()
+        if everyone or fresh:
+            self.prepare(streams, range(self.K) if everyone else fresh)
+
+    @staticmethod
+    def row(pos: list[int]) -> int | torch.Tensor:
+        """The current row of every member: one int when they agree, else ``[K]``."""
+        p0 = pos[0]
+        if all(p == p0 for p in pos):
+            return p0 - 1
+        return torch.tensor(pos, dtype=torch.long) - 1
+
+    def at(self, table: torch.Tensor, j: int | torch.Tensor) -> torch.Tensor:
+        """``table[k, j_k]`` for every member ``k`` of a ``[K, chunk, ...]`` table."""
+        if isinstance(j, int):
+            return table[:, j]
+        return table[self.rows, j]

@@ -46,7 +46,7 @@ from .losses import fused_terms_and_grad
 from .model import EnsembleMLP, padded_outputs, theta_from_weights
 from .optim import MaskedAdam
 from .replay import EnsembleReplay
-from .rng import MemberStreams, normals
+from .rng import ChunkTables, MemberStreams, normals
 
 VALUES = ("min", "mean")
 
@@ -145,12 +145,9 @@ class TD3Trainer(EnsembleRun):
         hs = getattr(self, "_hot_state", None)
         if hs is None:
             hs = self._hot_state = _TD3Hot(self)
-            self.streams.take_fresh()
-            hs.prepare(self, range(self.K))
+            hs.refresh(self.streams, everyone=True)
         else:
-            fresh = self.streams.take_fresh()
-            if fresh:
-                hs.prepare(self, fresh)
+            hs.refresh(self.streams)
         return hs
 
     def step(self, episodes: int) -> None:
@@ -307,43 +304,23 @@ class TD3Trainer(EnsembleRun):
         self.load_counters(c)
 
 
-class _TD3Hot:
-    """Per-chunk inputs of every member (as :class:`pirl_cli.dqn._HotState`) and the critics'
+class _TD3Hot(ChunkTables):
+    """Per-chunk inputs of every member (:class:`pirl_cli.rng.ChunkTables`) and the critics'
     workspace."""
 
     def __init__(self, tr: TD3Trainer):
+        super().__init__(tr.K, lambda b: _chunk_inputs(tr, b))
         self.theta = tr.theta.detach()
         self.ws = tr.critic.workspace(tr.nB, tr.nP, tr.nD, tr.system.noise_dim, tr.with_pde)
-        self.rows = torch.arange(tr.K)
         K2 = 2 * tr.K
         self.zero_D = torch.zeros(K2, tr.nD, dtype=torch.long)
         self.zero_P = torch.zeros(K2, tr.nP, dtype=torch.long)
         self.zero_B = torch.zeros(K2, tr.nB, dtype=torch.long)  # the Q column: index 0
-        self._tables: dict[str, torch.Tensor] | None = None
+        self.replay_slice = tr.slices["replay"]
 
-    def row(self, pos: list[int]) -> int | torch.Tensor:
-        p0 = pos[0]
-        if all(p == p0 for p in pos):
-            return p0 - 1
-        return torch.tensor(pos, dtype=torch.long) - 1
-
-    def at(self, table: torch.Tensor, j: int | torch.Tensor) -> torch.Tensor:
-        if isinstance(j, int):
-            return table[:, j]
-        return table[self.rows, j]
-
-    def prepare(self, tr: TD3Trainer, members) -> None:
-        buf = tr.streams.buf
-        for k in members:
-            rows = _chunk_inputs(tr, buf[k])
-            if self._tables is None:
-                self._tables = {key: torch.zeros((tr.K, *v.shape), dtype=v.dtype)
-                                for key, v in rows.items()}
-            for key, v in rows.items():
-                self._tables[key][k] = v
-        for key, v in self._tables.items():
-            setattr(self, key, v)
-        self.replay_u = buf[:, :, tr.slices["replay"]]
+    def prepare(self, streams, members) -> None:
+        super().prepare(streams, members)
+        self.replay_u = streams.buf[:, :, self.replay_slice]
 
 
 def _box_normals(b: torch.Tensor, C: int, *shape: int) -> torch.Tensor:

@@ -1,0 +1,618 @@
+"""Benchmark of the TD3-PIRL update (issue 13, "Speed"): naive autograd baseline vs ours.
+
+    .venv/bin/python benchmarks/bench_td3.py [--quick] [--threads N] [--systems a,b,c] [--profile]
+
+For every system (default: the paper's ``beard``; ``system=<name>``, ``algorithm=td3_pirl``
+with its sizes: 64 data / 128 PDE / 64 boundary points) it times
+
+- ``naive``: one run of the same TD3-PIRL update written the straightforward way:
+  ``torch.nn.Sequential`` actor ``1 + n -> hidden -> m`` (squashed into the control box,
+  ``u = c + r tanh(z)``) and twin critics ``1 + n + m -> hidden -> 1`` (tanh), target copies
+  of all three, ``torch.optim.Adam`` for the critics and for the actor, a replay memory, one
+  environment step per update (epsilon-uniform, else Gaussian exploration around the actor,
+  clipped to the box); the TD target with target-policy smoothing and clipped double Q
+  (``y = r + (1 - done) min_i Qhat_i(s', clip(pi_hat(s') + clip(eps), box))``); per critic the
+  data term, the PDE residual ``-dQ/dh + dQ/dx . f(x, a*) + 1/2 sum_j sigma_j^T Hess_x Q sigma_j``
+  at ``S_P`` with ``a* = pi(s)`` detached, by autograd double backward w.r.t. the state part
+  ``[h, x]`` of the critic's input (one Hessian-vector product per noise column ``sigma_j`` of
+  ``sigma(x, a*)``, ``create_graph=True``), and the boundary conditions at ``S_B`` on actions
+  drawn uniformly from the box; one Adam step of both critics on ``sum_i (L_D + lam L_P +
+  mu L_B)(Q_i)``; every ``policy_delay``-th update one Adam step of the actor on
+  ``-mean Q_1(s, pi(s))`` (``loss.backward()``, as the reference TD3 code) and the soft
+  update (``eta``) of the three target networks;
+- ``ours_K1``, ``ours_K8``: :meth:`pirl_cli.td3.TD3Trainer.step` (environment step + update of
+  K members at once), reported per update per seed (step time / K), after ``learning_starts``
+  (every timed step updates) and a warm-up.
+
+On the way it checks, per system, that
+
+- our path is the fused one: every ``TD3Trainer.step`` makes one update per member through
+  :func:`pirl_cli.losses.fused_terms_and_grad` (one call) and never calls the reference
+  implementations (``loss_terms``, ``pde_residual``, ``EnsembleMLP.jet``);
+- the naive update and ours compute the same mathematics on one update of our trainer (K = 1):
+  its sampled batch (replay sample, ``S_P``, ``S_B`` with their box actions, target noise) and
+  its weights before the step are fed to the naive update's own functions, which must give the
+  same ``a* = pi(S_P)``, TD targets, critic loss terms (data, PDE, boundary of each twin) and
+  critic gradients, and (on a step where the actor is due) the same actor gradient; in float64
+  (tight) and float32 (the training dtype; loose).
+
+A slow path or a disagreement is printed loudly (``!!!``) and makes the exit status 1.
+
+Timings are *interleaved*: round-robin blocks of steps over every contender of every system,
+repeated, so load from other processes hits all alike; medians over blocks (minima printed
+too). Prints ``name = value`` lines, then a Markdown table and whether the issue's target
+(ours at K = 8 at least 5x faster per seed than naive) is met. ``--profile`` adds a
+``torch.profiler`` / ``cProfile`` breakdown of our step at K = 8.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import cProfile
+import io
+import pstats
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+from hydra import compose, initialize_config_module
+from torch import nn
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+import pirl_cli.losses as losses_mod  # noqa: E402
+import pirl_cli.td3 as td3_mod  # noqa: E402
+from pirl_cli import problem  # noqa: E402
+from pirl_cli.config import validate_train  # noqa: E402
+from pirl_cli.model import ACTIVATIONS, EnsembleMLP  # noqa: E402
+from pirl_cli.td3 import TD3Trainer  # noqa: E402
+
+SYSTEMS = ["beard"]
+# td3_pirl's default sizes (those of the tuned DQN-PIRL default: 64 data / 128 PDE / 64
+# boundary), spelled out so that the numbers stay comparable across default changes
+SIZES = ["algorithm=td3_pirl", "algorithm.batch_data=64", "algorithm.batch_pde=128",
+         "algorithm.batch_boundary=64"]
+TARGET = 5.0  # the issue's target: ours at K = 8 at least 5x faster per seed
+PROBLEMS: list[str] = []  # every loud message, for the summary and the exit status
+
+
+def out(name: str, value) -> None:
+    if isinstance(value, float):
+        value = f"{value:.4g}"
+    print(f"{name} = {value}", flush=True)
+
+
+def loud(msg: str) -> None:
+    PROBLEMS.append(msg)
+    print(f"!!! {msg}", flush=True)
+
+
+def compose_cfg(system: str, *overrides: str):
+    with initialize_config_module("pirl_cli.conf", version_base="1.3"):
+        return compose("config", overrides=[f"system={system}", *SIZES, *overrides])
+
+
+# --- the naive baseline -----------------------------------------------------------------------
+class _Fn(nn.Module):
+    def __init__(self, fn):
+        super().__init__()
+        self.fn = fn
+
+    def forward(self, x):
+        return self.fn(x)
+
+
+def _mlp(widths: list[int], activation: str, dtype: torch.dtype) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for i, (fi, fo) in enumerate(zip(widths[:-1], widths[1:], strict=True)):
+        layers.append(nn.Linear(fi, fo, dtype=dtype))
+        if i < len(widths) - 2:
+            layers.append(nn.Tanh() if activation == "tanh" else _Fn(ACTIVATIONS[activation].phi))
+    return nn.Sequential(*layers)
+
+
+class NaiveTD3:
+    """One TD3-PIRL run of any system, written the straightforward way (module docstring)."""
+
+    def __init__(self, cfg, seed: int = 0):
+        d = validate_train(cfg)
+        self.system = s = d["system"]
+        a = cfg.algorithm
+        self.n_x, self.w, self.m = s.state_dim, s.noise_dim, s.control_dim
+        self.s_dim = 1 + s.state_dim
+        self.lam, self.mu, self.tau, self.N_D = float(d["lam"]), float(cfg.mu), \
+            float(cfg.tau), d["n_tau_D"]
+        self.eta, self.eps, self.eps_decay, self.eps_min = float(a.eta), float(a.eps_start), \
+            float(a.eps_decay), float(a.eps_min)
+        self.nD, self.nP, self.nB = int(a.batch_data), int(a.batch_pde), int(a.batch_boundary)
+        self.eps_B, self.lateral = float(a.boundary_eps), float(a.boundary_lateral)
+        self.learning_starts = int(a.learning_starts)
+        self.policy_delay = int(a.policy_delay)
+        self.explore_noise = float(a.explore_noise)
+        self.target_noise, self.target_clip = float(a.target_noise), float(a.target_noise_clip)
+        self.dtype = dtype = getattr(torch, cfg.dtype)
+        self.gen = torch.Generator().manual_seed(seed)
+        torch.manual_seed(seed)
+        hidden = [int(h) for h in cfg.network.hidden]
+        act = cfg.network.activation
+        self.q1 = _mlp([self.s_dim + self.m, *hidden, 1], act, dtype)
+        self.q2 = _mlp([self.s_dim + self.m, *hidden, 1], act, dtype)
+        self.actor = _mlp([self.s_dim, *hidden, self.m], act, dtype)
+        self.q1_t, self.q2_t = copy.deepcopy(self.q1), copy.deepcopy(self.q2)
+        self.actor_t = copy.deepcopy(self.actor)
+        self.opt = torch.optim.Adam([*self.q1.parameters(), *self.q2.parameters()], lr=a.lr)
+        self.opt_actor = torch.optim.Adam(self.actor.parameters(), lr=a.actor_lr)
+        box = s.control_box.to(dtype)
+        self.lo, self.hi = box[:, 0], box[:, 1]
+        self.centre, self.half = (self.hi + self.lo) / 2, (self.hi - self.lo) / 2
+        cap = int(a.replay_capacity)
+        self.buf = {"s": torch.zeros(cap, self.s_dim, dtype=dtype),
+                    "a": torch.zeros(cap, self.m, dtype=dtype),
+                    "r": torch.zeros(cap, dtype=dtype),
+                    "s2": torch.zeros(cap, self.s_dim, dtype=dtype),
+                    "done": torch.zeros(cap, dtype=torch.bool)}
+        self.cap, self.size, self.ptr = cap, 0, 0
+        self.updates = 0
+        self.n, self.x, self.start = None, None, None
+
+    def _u(self, *shape):
+        return torch.rand(*shape, generator=self.gen, dtype=self.dtype)
+
+    def _randn(self, *shape):
+        return torch.randn(*shape, generator=self.gen, dtype=self.dtype)
+
+    def pi(self, actor: nn.Module, s: torch.Tensor) -> torch.Tensor:
+        return self.centre + self.half * torch.tanh(actor(s))
+
+    def step(self) -> None:
+        s = self.system
+        if self.n is None:  # reset; a start already absorbing is one terminal transition
+            self.n, self.x = self.N_D, s.omega_D.from_unit(self._u(self.n_x))
+            self.start = problem.start_status(s, self.x)
+        s_cur = torch.cat((torch.tensor([self.n * s.dt], dtype=self.dtype), self.x))
+        with torch.no_grad():
+            u_pi = self.pi(self.actor, s_cur)
+        if float(self._u(1)) < self.eps:
+            a = self.lo + (self.hi - self.lo) * self._u(self.m)
+        else:
+            a = torch.clamp(u_pi + self.explore_noise * self.half * self._randn(self.m),
+                            min=self.lo, max=self.hi)
+        xi = self._randn(self.w)
+        success, _, x2, done = problem.transition(s, torch.tensor(self.n), self.x, a, xi,
+                                                  start=self.start)
+        done = bool(done)
+        s_next = torch.cat((torch.tensor([(self.n - 1) * s.dt], dtype=self.dtype), x2))
+        i = self.ptr
+        self.buf["s"][i], self.buf["a"][i], self.buf["r"][i] = s_cur, a, float(success)
+        self.buf["s2"][i], self.buf["done"][i] = s_next, done
+        self.ptr, self.size = (i + 1) % self.cap, min(self.size + 1, self.cap)
+        self.n, self.x, self.start = (None, None, None) if done else (self.n - 1, x2, None)
+        self.eps = max(self.eps_min, self.eps * (1 - self.eps_decay))
+        if self.size >= self.learning_starts:
+            self.update()
+
+    # the pieces of the update (also called by the agreement check) ---------------------------
+    def td_target(self, r, s2, done, xi) -> torch.Tensor:
+        """Target-policy smoothing (``xi`` standard normal ``[nD, m]``) and clipped double Q."""
+        with torch.no_grad():
+            c = self.target_clip * self.half
+            eps = torch.clamp(self.target_noise * self.half * xi, min=-c, max=c)
+            a2 = torch.clamp(self.pi(self.actor_t, s2) + eps, min=self.lo, max=self.hi)
+            inp = torch.cat((s2, a2), -1)
+            q2 = torch.min(self.q1_t(inp), self.q2_t(inp)).squeeze(-1)
+            return torch.where(done, r, r + q2)
+
+    def critic_terms(self, q: nn.Module, s_D, a_D, y_D, s_P, u_P, s_B, a_B, t_B):
+        """``(L_D, L_P, L_B)`` of critic ``q``: the PDE residual in ``s = [h, x]`` by autograd
+        double backward with ``a* = u_P`` a constant, one Hessian-vector product per noise
+        column."""
+        s = self.system
+        q_D = q(torch.cat((s_D, a_D), -1)).squeeze(-1)
+        loss_D = ((q_D - y_D) ** 2).mean()
+        sP = s_P.detach().clone().requires_grad_(True)
+        u = u_P.detach()
+        qP = q(torch.cat((sP, u), -1)).squeeze(-1)
+        (g,) = torch.autograd.grad(qP.sum(), sP, create_graph=True)
+        x = sP[:, 1:].detach()
+        sig = s.diffusion(x, u)  # [B, n, w]: columns are the noise directions
+        trace = torch.zeros_like(qP)
+        for j in range(self.w):
+            col = sig[:, :, j]
+            (hv,) = torch.autograd.grad((g[:, 1:] * col).sum(), sP, create_graph=True)
+            trace = trace + (hv[:, 1:] * col).sum(-1)  # sigma_j^T Hess_x Q sigma_j
+        w_p = -g[:, 0] + (g[:, 1:] * s.drift(x, u)).sum(-1) + 0.5 * trace
+        loss_P = (w_p**2).mean()
+        q_B = q(torch.cat((s_B, a_B), -1)).squeeze(-1)
+        loss_B = ((q_B - t_B) ** 2).mean()
+        return loss_D, loss_P, loss_B
+
+    def actor_loss(self, s_D) -> torch.Tensor:
+        return -self.q1(torch.cat((s_D, self.pi(self.actor, s_D)), -1)).mean()
+
+    def sample_PB(self):
+        s = self.system
+        s_P = problem.pde_points(s, self.tau, self._u(self.nP, self.s_dim))
+        s_B, t_B = problem.boundary_points(s, self.tau, self._u(self.nB, 2 + self.n_x),
+                                           self.eps_B, self.lateral)
+        a_B = self.lo + (self.hi - self.lo) * self._u(self.nB, self.m)
+        return s_P, s_B, a_B, t_B
+
+    def update(self) -> None:
+        idx = torch.randint(0, self.size, (self.nD,), generator=self.gen)
+        b = {k: v[idx] for k, v in self.buf.items()}
+        y = self.td_target(b["r"], b["s2"], b["done"], self._randn(self.nD, self.m))
+        s_P, s_B, a_B, t_B = self.sample_PB()
+        with torch.no_grad():
+            u_P = self.pi(self.actor, s_P)
+        loss = 0.0
+        for q in (self.q1, self.q2):
+            lD, lP, lB = self.critic_terms(q, b["s"], b["a"], y, s_P, u_P, s_B, a_B, t_B)
+            loss = loss + lD + self.lam * lP + self.mu * lB
+        self.opt.zero_grad()
+        loss.backward()
+        self.opt.step()
+        self.updates += 1
+        if self.updates % self.policy_delay == 0:
+            self.opt_actor.zero_grad()
+            self.actor_loss(b["s"]).backward()
+            self.opt_actor.step()
+            with torch.no_grad():
+                for net, tgt in ((self.q1, self.q1_t), (self.q2, self.q2_t),
+                                 (self.actor, self.actor_t)):
+                    for p, pt in zip(net.parameters(), tgt.parameters(), strict=True):
+                        pt.lerp_(p, self.eta)
+
+
+# --- ours -------------------------------------------------------------------------------------
+def ours(name: str, K: int, *overrides: str) -> TD3Trainer:
+    cfg = compose_cfg(name, f"num_seeds={K}", *overrides)
+    tr = TD3Trainer(cfg, validate_train(cfg))
+    for _ in range(int(cfg.algorithm.learning_starts) + 20):  # every later step updates
+        tr.step(10**9)
+    return tr
+
+
+class Sentinels:
+    """Counting call-through wrappers: ``fused`` (``pirl_cli.td3``'s name, on the hot path) and
+    the reference implementations that training must never call."""
+
+    REFERENCE = ("loss_terms", "pde_residual", "EnsembleMLP.jet")
+
+    def __init__(self):
+        self.calls = {k: 0 for k in (*self.REFERENCE, "fused")}
+        self.orig_fused = td3_mod.fused_terms_and_grad
+        self.installed = False
+
+    def _wrap(self, key, fn):
+        def wrapper(*args, **kwargs):
+            self.calls[key] += 1
+            return fn(*args, **kwargs)
+        return wrapper
+
+    def install_reference(self) -> None:
+        if self.installed:
+            return
+        self.installed = True
+        for key in ("loss_terms", "pde_residual"):
+            orig = getattr(losses_mod, key)
+            w = self._wrap(key, orig)
+            for mod in [m for n, m in sys.modules.items() if n.startswith("pirl_cli")]:
+                if getattr(mod, key, None) is orig:
+                    setattr(mod, key, w)
+        EnsembleMLP.jet = self._wrap("EnsembleMLP.jet", EnsembleMLP.jet)
+
+    def reference_calls(self) -> int:
+        return sum(self.calls[k] for k in self.REFERENCE)
+
+
+SENT = Sentinels()
+
+
+def check_fused_path(name: str, tr: TD3Trainer, steps: int = 30) -> bool:
+    """``TD3Trainer.step`` updates every member once per step, by one fused call."""
+    K = tr.K
+    ws = tr._hot().ws
+    ok = True
+    if not (tr.with_pde and ws.nc == tr.nP and ws.w == tr.system.noise_dim):
+        loud(f"{name} K={K}: the workspace is not the full PDE one: "
+             f"with_pde={tr.with_pde} nc={ws.nc} w={ws.w}")
+        ok = False
+    c0, u0 = dict(SENT.calls), tr.updates.clone()
+    td3_mod.fused_terms_and_grad = SENT._wrap("fused", SENT.orig_fused)
+    try:
+        for _ in range(steps):
+            tr.step(10**9)
+    finally:
+        td3_mod.fused_terms_and_grad = SENT.orig_fused
+    d = {k: SENT.calls[k] - c0[k] for k in SENT.calls}
+    n_upd = tr.updates - u0
+    out(f"{name}_K{K}_fused_calls_in_{steps}_steps", d["fused"])
+    if d["fused"] != steps or bool((n_upd != steps).any()):
+        loud(f"{name} K={K}: {steps} steps made {n_upd.tolist()} updates per member and "
+             f"{d['fused']} fused calls (expected {steps} each)")
+        ok = False
+    bad = {k: d[k] for k in SENT.REFERENCE if d[k]}
+    if bad:
+        loud(f"{name} K={K}: SLOW PATH: TD3Trainer.step called the reference {bad}")
+        ok = False
+    return ok
+
+
+# --- the agreement check ----------------------------------------------------------------------
+def _rel(a: torch.Tensor, b: torch.Tensor) -> float:
+    a, b = a.double(), b.double()
+    return float((a - b).abs().max() / b.abs().max().clamp(min=1e-30))
+
+
+def _load(net: nn.Sequential, model: EnsembleMLP, theta_row: torch.Tensor, cols: int) -> None:
+    """Our member's weights (row ``theta_row [P]``) into ``net``; the last layer's first
+    ``cols`` outputs (the spare output column of a one-output network is dropped)."""
+    lin = [m for m in net if isinstance(m, nn.Linear)]
+    layers = model.layers(theta_row.detach()[None])
+    with torch.no_grad():
+        for i, (m, (W, b)) in enumerate(zip(lin, layers, strict=True)):
+            c = cols if i == len(lin) - 1 else W.shape[-1]
+            m.weight.copy_(W[0, :, :c].T)
+            m.bias.copy_(b[0, 0, :c])
+
+
+def _ours_layout(model: EnsembleMLP, flat_row: torch.Tensor, cols: int) -> torch.Tensor:
+    """Our gradient row ``[P]`` restricted to the naive network's parameters, in the order of
+    :func:`_naive_grad`."""
+    layers = model.layers(flat_row[None])
+    parts = []
+    for i, (W, b) in enumerate(layers):
+        c = cols if i == len(layers) - 1 else W.shape[-1]
+        parts += [W[0, :, :c].reshape(-1), b[0, 0, :c]]
+    return torch.cat(parts)
+
+
+def _naive_grad(nets: list[nn.Sequential]) -> list[torch.Tensor]:
+    """Each network's ``.grad`` in the layout of :func:`_ours_layout` (``W [in, out]``)."""
+    res = []
+    for net in nets:
+        parts = []
+        for m in net:
+            if isinstance(m, nn.Linear):
+                parts += [m.weight.grad.T.reshape(-1), m.bias.grad]
+        res.append(torch.cat(parts))
+    return res
+
+
+def check_agreement(name: str, dtype: str) -> bool:
+    """One update of our trainer (K = 1) against the naive update's functions on the same
+    inputs and weights (module docstring)."""
+    tr = ours(name, 1, f"dtype={dtype}")
+    nv = NaiveTD3(compose_cfg(name, f"dtype={dtype}"))
+    K, m = tr.K, tr.m
+    while int(tr.updates[0] + 1) % tr.policy_delay:  # the checked update has an actor step
+        tr.step(10**9)
+    theta0, theta_hat0 = tr.theta.detach().clone(), tr.theta_hat.clone()
+    phi0, phi_hat0 = tr.phi.detach().clone(), tr.phi_hat.clone()
+    cap: dict = {}
+    orig_sample, orig_actor_step = tr.replay.sample, tr.opt_actor.step
+
+    def sample(u):
+        res = orig_sample(u)
+        cap["batch"] = [t.clone() for t in res]
+        return res
+
+    def fused(ws, system, theta, q_B, **kw):
+        cap["s_B"] = ws.s_BP[:, :tr.nB].clone()
+        cap["kw"] = {k: (v.clone() if isinstance(v, torch.Tensor) else v) for k, v in kw.items()}
+        terms, grad = SENT.orig_fused(ws, system, theta, q_B, **kw)
+        cap["terms"], cap["grad"] = terms.clone(), grad.clone()
+        return terms, grad
+
+    def actor_step(g, due):
+        cap["g_phi"] = g.clone()
+        return orig_actor_step(g, due)
+
+    tr.replay.sample, tr.opt_actor.step = sample, actor_step
+    td3_mod.fused_terms_and_grad = fused
+    try:
+        tr.step(10**9)
+    finally:
+        td3_mod.fused_terms_and_grad = SENT.orig_fused
+        del tr.replay.sample, tr.opt_actor.step
+    hs = tr._hot_state
+    xi = hs.at(hs.target_xi, hs.row(tr.streams.pos))[0]  # the row this step used
+    if not {"batch", "kw", "g_phi"} <= cap.keys():
+        loud(f"{name} {dtype}: the checked step did not update the critics and the actor "
+             f"({sorted(cap)})")
+        return False
+    # the naive networks with our weights before the step
+    crit, act = tr.critic, tr.actor
+    _load(nv.q1, crit, theta0[0], 1)
+    _load(nv.q2, crit, theta0[K], 1)
+    _load(nv.q1_t, crit, theta_hat0[0], 1)
+    _load(nv.q2_t, crit, theta_hat0[K], 1)
+    _load(nv.actor, act, phi0[0], m)
+    _load(nv.actor_t, act, phi_hat0[0], m)
+    s_D, a_D, r_D, s2_D, done_D = (t[0] for t in cap["batch"])
+    kw = cap["kw"]
+    n1 = tr.s_dim
+    s_B, a_B = cap["s_B"][0, :, :n1], cap["s_B"][0, :, n1:]
+    s_P = kw["s_P"][0, :, :n1]
+    u_P, y, t_B = kw["u_P"][0], kw["y_D"][0], kw["target_B"][0]
+    errs: dict[str, float] = {}
+    # inputs: the critics see [S_D, a_D] and the actor's a* at S_P
+    errs["inputs"] = _rel(kw["s_D"][0], torch.cat((s_D, a_D), -1))
+    with torch.no_grad():
+        errs["a_star"] = _rel(nv.pi(nv.actor, s_P), u_P)
+    errs["td_target"] = _rel(nv.td_target(r_D, s2_D, done_D, xi), y)
+    # the critics' loss terms and gradients (each twin)
+    lam, mu = tr.lam, tr.mu
+    nv.opt.zero_grad()
+    total = 0.0
+    naive_terms = []
+    for q in (nv.q1, nv.q2):
+        lD, lP, lB = nv.critic_terms(q, s_D, a_D, y, s_P, u_P, s_B, a_B, t_B)
+        naive_terms.append(torch.stack((lD, lP, lB)).detach())
+        total = total + lD + lam * lP + mu * lB
+    total.backward()
+    g_naive = _naive_grad([nv.q1, nv.q2])
+    for i, twin in enumerate(("Q1", "Q2")):
+        ours_t = cap["terms"][i * K, :3]
+        errs[f"{twin}_terms"] = max(_rel(naive_terms[i][c:c + 1], ours_t[c:c + 1])
+                                    for c in range(3))
+        errs[f"{twin}_grad"] = _rel(g_naive[i], _ours_layout(crit, cap["grad"][i * K], 1))
+    out(f"{name}_{dtype}_check_terms_Q1_data_pde_boundary",
+        " ".join(f"{v:.6g}" for v in cap["terms"][0, :3].tolist()))
+    # the actor: -mean Q_1(s, pi(s)) with the critic after its step (ours: tr.theta now)
+    _load(nv.q1, crit, tr.theta.detach()[0], 1)
+    nv.opt_actor.zero_grad()
+    nv.actor_loss(s_D).backward()
+    errs["actor_grad"] = _rel(_naive_grad([nv.actor])[0], _ours_layout(act, cap["g_phi"][0], m))
+    tol = {"float64": (1e-10, 1e-9), "float32": (1e-4, 1e-3)}[dtype]
+    ok = True
+    if not float(cap["terms"][0, 1]) > 0:
+        loud(f"{name} {dtype}: the PDE term of the check batch is "
+             f"{float(cap['terms'][0, 1])}: not exercised")
+        ok = False
+    if not float(cap["g_phi"].abs().max()) > 0:
+        loud(f"{name} {dtype}: the actor gradient of the check step is zero: not exercised")
+        ok = False
+    for key, e in errs.items():
+        t = tol[1] if key.endswith("grad") else tol[0]
+        out(f"{name}_{dtype}_check_{key}_naive_vs_ours_rel_err", e)
+        if not e <= t:
+            loud(f"{name} {dtype}: naive and ours DISAGREE on {key}: relative error {e:.3g} "
+                 f"(tol {t:g})")
+            ok = False
+    return ok
+
+
+# --- timing and profiling ---------------------------------------------------------------------
+def interleaved(contenders: dict, steps: dict, reps: int) -> dict[str, list[float]]:
+    """Seconds per call of each contender, ``reps`` round-robin blocks of ``steps[name]``."""
+    times: dict[str, list[float]] = {k: [] for k in contenders}
+    for _ in range(reps):
+        for name, fn in contenders.items():
+            t0 = time.perf_counter()
+            for _ in range(steps[name]):
+                fn()
+            times[name].append((time.perf_counter() - t0) / steps[name])
+    return times
+
+
+def profile(tr: TD3Trainer, steps: int = 200) -> None:
+    """Where our step's time goes: torch.profiler's operators, then cProfile's functions."""
+    from torch.profiler import ProfilerActivity
+    from torch.profiler import profile as tprofile
+
+    print(f"\n--- profile of TD3Trainer.step, K = {tr.K}, {steps} steps ---")
+    with tprofile(activities=[ProfilerActivity.CPU]) as prof:
+        for _ in range(steps):
+            tr.step(10**9)
+    print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=25))
+    pr = cProfile.Profile()
+    pr.enable()
+    for _ in range(steps):
+        tr.step(10**9)
+    pr.disable()
+    s = io.StringIO()
+    pstats.Stats(pr, stream=s).sort_stats("cumulative").print_stats(r"pirl_cli", 30)
+    print(s.getvalue())
+    s = io.StringIO()
+    pstats.Stats(pr, stream=s).sort_stats("tottime").print_stats(25)
+    print(s.getvalue())
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="fewer timing blocks (about a minute)")
+    ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
+    ap.add_argument("--systems", default=",".join(SYSTEMS),
+                    help=f"comma-separated systems (default: {','.join(SYSTEMS)})")
+    ap.add_argument("--profile", action="store_true",
+                    help="also profile our step at K = 8 on the first system")
+    opt = ap.parse_args()
+    names = [n.strip() for n in opt.systems.split(",") if n.strip()]
+    torch.set_num_threads(opt.threads)
+    t_start = time.perf_counter()
+    print(f"sizes = {' '.join(SIZES)}")
+    out("threads", torch.get_num_threads())
+    out("torch", torch.__version__)
+    reps = 9 if opt.quick else 15
+    n_steps = {"naive": 30, "ours_K1": 90, "ours_K8": 40} if opt.quick else \
+        {"naive": 60, "ours_K1": 180, "ours_K8": 80}
+    out("blocks", reps)
+    out("steps_per_block", " ".join(f"{k}:{v}" for k, v in n_steps.items()))
+    SENT.install_reference()
+
+    contenders, steps, dims, status, trainers_of = {}, {}, {}, {}, {}
+    for name in names:
+        cfg = compose_cfg(name)
+        naive = NaiveTD3(cfg)
+        for _ in range(int(cfg.algorithm.learning_starts) + 20):  # fill the memory a little
+            naive.step()
+        s = naive.system
+        dims[name] = (s.state_dim, s.noise_dim, s.control_dim)
+        out(f"{name}_dims_state_noise_control", "/".join(map(str, dims[name])))
+        out(f"{name}_problem", s.problem)
+        out(f"{name}_lam_mu", f"{naive.lam:g} {naive.mu:g}")
+        out(f"{name}_control_box", s.control_box.tolist())
+        trainers = trainers_of[name] = {K: ours(name, K) for K in (1, 8)}
+        ok = all([check_fused_path(name, trainers[K]) for K in (1, 8)])
+        for dtype in ("float64", "float32"):
+            ok = check_agreement(name, dtype) and ok
+        status[name] = "ok" if ok else "PROBLEM"
+        contenders[f"{name}/naive"] = naive.step
+        for K, tr in trainers.items():
+            contenders[f"{name}/ours_K{K}"] = (lambda t=tr: t.step(10**9))
+        for k in n_steps:
+            steps[f"{name}/{k}"] = n_steps[k]
+    calls_before = SENT.reference_calls()
+    for fn in contenders.values():  # warm-up
+        for _ in range(5):
+            fn()
+    t = interleaved(contenders, steps, reps)
+    if SENT.reference_calls() != calls_before:
+        loud(f"SLOW PATH while timing: reference calls {SENT.calls}")
+    med = {k: statistics.median(v) for k, v in t.items()}
+    Ks = {"naive": 1, "ours_K1": 1, "ours_K8": 8}
+    rows, met = [], {}
+    for name in names:
+        for k, K in Ks.items():
+            key = f"{name}/{k}"
+            out(f"{name}_{k}_ms_per_step", 1e3 * med[key])
+            out(f"{name}_{k}_ms_per_step_min", 1e3 * min(t[key]))
+            out(f"{name}_{k}_ms_per_update_per_seed", 1e3 * med[key] / K)
+        nv = med[f"{name}/naive"]
+        k1, k8 = med[f"{name}/ours_K1"], med[f"{name}/ours_K8"] / 8
+        out(f"{name}_ratio_naive_over_ours_K1", nv / k1)
+        out(f"{name}_ratio_naive_over_ours_K8_per_seed", nv / k8)
+        met[name] = nv / k8 >= TARGET
+        rows.append(f"| {name} | {'/'.join(map(str, dims[name]))} | {1e3 * nv:.3g} | "
+                    f"{1e3 * k1:.3g} ({nv / k1:.1f}x) | {1e3 * k8:.3g} ({nv / k8:.1f}x) | "
+                    f"{'met' if met[name] else 'MISSED'} | {status[name]} |")
+    out("reference_calls_by_training", SENT.reference_calls())
+    out("bench_total_s", time.perf_counter() - t_start)
+    print()
+    print(f"TD3-PIRL update, ms per update per seed, medians of {reps} interleaved blocks, "
+          f"{torch.get_num_threads()} thread(s), torch {torch.__version__}; ratio = naive / ours")
+    print()
+    print("| system | state/noise/control dims | naive ms per update | ours K=1 ms (ratio) | "
+          f"ours K=8 ms per seed (ratio) | {TARGET:g}x at K=8 | fused path and agreement |")
+    print("|---|---|---|---|---|---|---|")
+    print("\n".join(rows))
+    print()
+    for name in names:
+        print(f"{name}: the {TARGET:g}x target at K=8 is "
+              f"{'MET' if met[name] else 'NOT MET'}")
+    if opt.profile:
+        profile(trainers_of[names[0]][8])
+    if PROBLEMS:
+        print()
+        print(f"!!! {len(PROBLEMS)} PROBLEM(S):")
+        for p in PROBLEMS:
+            print(f"!!!   {p}")
+        raise SystemExit(1)
+
+
+if __name__ == "__main__":
+    main()
