@@ -9,6 +9,9 @@ checkpoint: null    # policy=checkpoint: path of a checkpoint.h5
 member: null        # policy=checkpoint: null = every member, an index, or ensemble (greedy on
                     # the members' mean Q)
 u: 0.0              # policy=constant: the control value
+control_levels: null  # policy=optimal: the DP over a grid of this many values per control input
+                    # over system.control_box (as pirl solve control_levels=L); null: the
+                    # system's actions
 grid: null          # an evaluation set of the system (null: its policy set; beard: paper100
                     # or eval10) | custom (box + resolution)
 box: null           # grid=custom: one [lo, hi] (or a fixed number) per coordinate

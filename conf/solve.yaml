@@ -14,9 +14,14 @@ resolution: null    # grid points per axis; null = the default (s/12 across face
                     # open axes, within 2^20 nodes in 3-D: dubins [109, 109, 88])
 box: null           # DP grid box; null = the default (safe set, widened where unbounded; a
                     # reach grid cut where the reach probability is below 1e-10)
+control_levels: null  # null: maximise over the system's actions; an int L >= 2: over a grid of
+                    # L values per control input over system.control_box (linspace(lo, hi, L);
+                    # L^m controls for m inputs): the continuous-control optimum up to that grid
+                    # (the greedy policy then takes its controls from it)
 convergence: false  # also report grid refinement (half spacing, wide box, fine quadrature:
-                    # 3 more solves, the half spacing one 2^d times the work) and a Monte Carlo
-                    # cross-check of the DP-greedy policy
+                    # 3 more solves, the half spacing one 2^d times the work; with
+                    # control_levels also fine_controls: 2L-1 levels, nesting the grid) and a
+                    # Monte Carlo cross-check of the DP-greedy policy
 mc_paths: 10000     # paths per test state of the Monte Carlo cross-check
 cache: true         # reuse solutions cached under cache_dir
 cache_dir: null     # null: $PIRL_CACHE_DIR, else outputs/.cache/dp

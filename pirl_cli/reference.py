@@ -42,11 +42,18 @@ def _threads(cfg: DictConfig) -> None:
 
 def exact_solution(system, n_steps: int, integrator: str = "euler",
                    cache: str | Path | None = None, use_cache: bool = True,
-                   progress=None) -> dp.DPSolution:
-    """``Psi*`` of the discrete-time chain by DP, cached by its settings."""
+                   progress=None, control_levels: int | None = None) -> dp.DPSolution:
+    """``Psi*`` of the discrete-time chain by DP, cached by its settings; ``control_levels=L``:
+    over a grid of ``L`` values per control input over the control box (``pirl solve
+    control_levels=L``; the solution's system and greedy policy then carry that grid)."""
     if integrator not in dp.INTEGRATORS:
         raise ConfigError(f"integrator={integrator!r} is invalid: use one of "
                           f"{', '.join(dp.INTEGRATORS)}")
+    if control_levels is not None:
+        try:
+            system = dp.with_control_grid(system, control_levels)
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from None
     if use_cache:
         return dp.solve_cached(system, n_steps, cache_dir=cache_dir(cache), integrator=integrator,
                                progress=progress)
@@ -87,6 +94,10 @@ def policies_from_cfg(cfg: DictConfig, overrides: list[str], generator: torch.Ge
     mean Q), each with its own stream; the other policies share ``generator``."""
     if cfg.policy not in POLICIES:
         raise ConfigError(f"policy={cfg.policy!r} is invalid: use one of {', '.join(POLICIES)}")
+    levels = cfg.get("control_levels")
+    if levels is not None and cfg.policy != "optimal":
+        raise ConfigError(f"control_levels={levels!r} applies to policy=optimal only (the DP "
+                          f"over a control grid); drop it for policy={cfg.policy}")
     if cfg.policy == "checkpoint":
         from .critic import Critic
 
@@ -125,8 +136,15 @@ def policies_from_cfg(cfg: DictConfig, overrides: list[str], generator: torch.Ge
     if cfg.policy == "random":
         return system, [("random", montecarlo.random_policy(system, generator), generator)]
     n = whole_steps(float(cfg.tau), system.dt, "tau")
+    if levels is not None:  # the DP (and its greedy policy) over the control grid
+        try:
+            system = dp.with_control_grid(system, levels)
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from None
     sol = exact_solution(system, n, str(cfg.integrator))
-    return system, [("optimal (DP greedy)", sol.policy(), generator)]
+    label = "optimal (DP greedy)" if levels is None else \
+        f"optimal (DP greedy, {levels} control levels)"
+    return system, [(label, sol.policy(), generator)]
 
 
 def run_montecarlo(cfg: DictConfig, run_dir: str | Path, overrides: list[str]) -> dict:

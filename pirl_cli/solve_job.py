@@ -8,6 +8,15 @@ in ``sets``), a figure of the policy set where it is a 1-D grid (a line) or a 2-
 ``convergence=true`` the convergence report (half spacing, wider box, finer quadrature, on the
 evaluation sets) and a Monte Carlo cross-check of the DP-greedy policy at a few states of the
 system (:func:`cross_check_points`). Larger systems are refused (:func:`validate_solve`).
+
+``control_levels=L`` maximises over a grid of ``L`` values per control input over
+``system.control_box`` (``L^m`` controls) instead of the system's action set, so ``Psi*`` is the
+continuous-control optimum up to that grid. The system is wrapped, not rebuilt
+(:func:`pirl_cli.dp.with_control_grid`: the same object with its ``actions`` replaced and
+``describe()`` recording ``control_grid``, which keys the cache and is saved in
+``solution.h5``), so it works alike for every system, whether or not its constructor takes
+``actions``/``action_levels``. The greedy policy of such a solution takes its controls from the
+grid; the convergence report adds ``fine_controls`` (``2 L - 1`` levels, nesting the first grid).
 """
 
 from __future__ import annotations
@@ -31,8 +40,9 @@ def validate_solve(cfg: DictConfig, system=None):
     """Check a ``pirl solve`` config before anything runs; returns the system.
 
     One-line :class:`ConfigError` for a system with more than 3 state coordinates (no grid DP:
-    Monte Carlo is its ground truth), a bad integrator or a horizon that is not a whole number
-    of steps.
+    Monte Carlo is its ground truth), a bad integrator, a horizon that is not a whole number
+    of steps or a bad ``control_levels``; with ``control_levels`` set the returned system has the
+    control grid as its actions (:func:`pirl_cli.dp.with_control_grid`).
     """
     system = build_system(cfg.system) if system is None else system
     if system.state_dim > MAX_STATE_DIM:
@@ -46,6 +56,12 @@ def validate_solve(cfg: DictConfig, system=None):
     if not float(cfg.tau) > 0:
         raise ConfigError(f"tau={cfg.tau!r} is invalid: the outlook horizon must be > 0")
     whole_steps(float(cfg.tau), system.dt, "tau")
+    levels = cfg.get("control_levels")
+    if levels is not None:
+        try:
+            system = dp.with_control_grid(system, levels)
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from None
     return system
 
 
@@ -138,7 +154,9 @@ def run_solve(cfg: DictConfig, run_dir: str | Path) -> dict:
     dp.save_solution(run_dir / "solution.h5", sol)
     result = {"run_dir": str(run_dir), "file": str(run_dir / "solution.h5"),
               "system": system.name, "problem": system.problem, "tau": float(cfg.tau),
-              "n_steps": n_steps, "integrator": str(cfg.integrator), "settings": sol.settings,
+              "n_steps": n_steps, "integrator": str(cfg.integrator),
+              "control_levels": getattr(system, "control_levels", None),
+              "controls": dp.controls_of(system), "settings": sol.settings,
               "solve_s": solve_s}
     sets = dp.report_sets(system)
     result["sets"] = {}
@@ -152,10 +170,12 @@ def run_solve(cfg: DictConfig, run_dir: str | Path) -> dict:
             from .plots import plot_on_set
 
             label = "reach-avoid probability" if system.reach else "safety probability"
+            lv = getattr(system, "control_levels", None)
+            ctl = f", {lv} control levels" if lv is not None else ""
             path = plot_on_set(run_dir / "solution.png", es, sol.value(n_steps, es.starts),
                                system=system, label=label,
                                title=f"exact Psi*(tau={cfg.tau}) on {es.name}, "
-                                     f"{cfg.integrator}")
+                                     f"{cfg.integrator}{ctl}")
             if path is not None:
                 result["figures"] = [str(path)]
     if system.has_closed_form:

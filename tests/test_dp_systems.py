@@ -371,6 +371,27 @@ def test_dubins_reach_small_grid():
 
 
 # ------------------------------------------------------------------------------------------
+# control-dependent noise (interval's control_noise): the exact scheme per noise level
+# ------------------------------------------------------------------------------------------
+def test_action_noise_exact_scheme_per_level():
+    """With sigma depending on the action only, each action's one-step q-value is that of the
+    constant-noise system at its own noise level (same grid)."""
+    c = 0.5
+    s = _system("interval", control_noise=c, actions=[-1.0, 0.0, 1.0])
+    sol = dp.solve(s, 1)
+    st = sol.settings
+    assert st["scheme"] == "exact" and st["action_noise"]["groups"] == [0, 1, 0]
+    x = torch.linspace(-0.99, 0.99, 41, dtype=torch.float64)[:, None]
+    q = sol.q_values(1, x)
+    for k, sig in ((0, 0.8 * np.sqrt(1 + c)), (1, 0.8)):
+        ref = _system("interval", sigma=float(sig), actions=[-1.0, 0.0, 1.0])
+        rq = dp.solve(ref, 1, resolution=st["resolution"], box=st["box"]).q_values(1, x)
+        cols = [0, 2] if k == 0 else [1]
+        assert torch.allclose(q[:, cols], rq[:, cols], atol=1e-12, rtol=0)
+    assert torch.allclose(q, sol.q_values(1, x, exact=True), atol=2e-5, rtol=0)
+
+
+# ------------------------------------------------------------------------------------------
 # limits
 # ------------------------------------------------------------------------------------------
 def test_four_dimensions_refused():

@@ -1,7 +1,10 @@
 """Exact maximal safety (or reach-avoid) probability of the discrete-time chain by backward DP
 (DESIGN sections 5 and 9.1).
 
-For a system with state dimension <= 3 and a finite action set, :func:`solve` computes
+For a system with state dimension <= 3 and a finite action set (its ``actions``, or with
+:func:`with_control_grid` a grid of ``L`` values per input over its control box: the
+continuous-control optimum up to that grid, ``pirl solve control_levels=L``), :func:`solve`
+computes
 
     safety:       V_0 = 1[x in C],  V_{n+1}(x) = 1[x in C] max_a E[V_n(x')]
     reach-avoid:  V_0 = 1[x in T],  V_{n+1}(x) = 1[x in T] + 1[x in C \\ T] max_a E[V_n(x')]
@@ -16,12 +19,12 @@ coordinates wrapped into ``[-pi, pi)``, with the mean
   once. (Monte Carlo's ``rk4`` re-evaluates a feedback policy at every RK stage, so for a
   feedback policy the two chains differ slightly within a step.)
 
-Modules: :mod:`.sets` (the safe set's bounding box, a half-space target, curved parts as
-dual-cell fractions), :mod:`.grid` (axes and their ends, default box and resolution,
-interpolation), :mod:`.chain` (the step's mean and noise structure), :mod:`.gaussian` (the
-exact smoothing and Gauss--Hermite), :mod:`.solver` (settings and the recursion),
-:mod:`.solution` (:class:`DPSolution`), :mod:`.storage` (HDF5 and the cache),
-:mod:`.convergence` (the refinement report).
+Modules: :mod:`.controls` (control grids over the box), :mod:`.sets` (the safe set's bounding
+box, a half-space target, curved parts as dual-cell fractions), :mod:`.grid` (axes and their
+ends, default box and resolution, interpolation), :mod:`.chain` (the step's mean and noise
+structure), :mod:`.gaussian` (the exact smoothing and Gauss--Hermite), :mod:`.solver` (settings
+and the recursion), :mod:`.solution` (:class:`DPSolution`), :mod:`.storage` (HDF5 and the
+cache), :mod:`.convergence` (the refinement report).
 
 Representation
 --------------
@@ -79,6 +82,13 @@ exactly by the linear interpolant and the indicator. The remaining discretisatio
 linear interpolation error of ``g_n`` between nodes (``O(h^2)``) and, for curved sets, their
 representation (``O(h^2)``, see above), both measured by :func:`convergence_report`.
 
+Control-dependent noise (``sigma(x, a) = sigma(a)`` diagonal-like, constant in ``x``: interval's
+and planar's ``control_noise``): still the exact scheme, one smoothing per distinct noise level
+``s_a`` (``E[V_n(x')] = (V_n * N(0, diag(s_a^2)))(m(x, a))``, :func:`~.solver.action_groups`),
+the levels saved in ``settings["action_noise"]`` and the default grid and ``noise_std`` set by
+the smallest level per axis. (Before, such a system fell back to Gauss--Hermite, whose error at
+``dC`` was ~4e-2 in the mean on interval.)
+
 Scheme ``"gauss-hermite"`` (any ``sigma``)
 ------------------------------------------
 ``E[V_n(x')] ~ sum_k w_k V_n(m + sqrt(dt) sigma(x, a) z_k)`` with a tensor Gauss--Hermite rule of
@@ -91,6 +101,7 @@ a noise scale of ``dC``.
 from __future__ import annotations
 
 from .chain import INTEGRATORS
+from .controls import control_grid, controls_of, with_control_grid
 from .convergence import convergence_report, report_sets
 from .gaussian import hat_expectations, periodic_hat_expectations
 from .grid import default_box, default_resolution
@@ -100,8 +111,9 @@ from .solver import SCHEME_VERSION, SCHEMES, reach_truncation, resolve, solve
 from .storage import load_solution, save_solution, settings_key, solve_cached
 
 __all__ = [
-    "INTEGRATORS", "SCHEMES", "SCHEME_VERSION", "DPSolution", "Policy", "convergence_report",
-    "default_box", "default_resolution", "fractions", "hat_expectations", "load_solution",
-    "periodic_hat_expectations", "reach_truncation", "report_sets", "resolve", "safe_box",
-    "save_solution", "settings_key", "solve", "solve_cached", "target_face",
+    "INTEGRATORS", "SCHEMES", "SCHEME_VERSION", "DPSolution", "Policy", "control_grid",
+    "controls_of", "convergence_report", "default_box", "default_resolution", "fractions",
+    "hat_expectations", "load_solution", "periodic_hat_expectations", "reach_truncation",
+    "report_sets", "resolve", "safe_box", "save_solution", "settings_key", "solve",
+    "solve_cached", "target_face", "with_control_grid",
 ]

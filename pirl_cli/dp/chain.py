@@ -53,6 +53,30 @@ def noise_std(system, nodes: torch.Tensor, tol: float = 0.0) -> list[float] | No
     return [float(v) * math.sqrt(system.dt) for v in s0.abs().sum(1)]
 
 
+def action_noise_std(system, nodes: torch.Tensor, tol: float = 0.0
+                     ) -> list[list[float]] | None:
+    """Per action: the per-axis noise std if ``sqrt(dt) sigma(x, a)`` depends on the action only
+    (constant over the states) and is diagonal-like for every action, else ``None``.
+
+    This is the case of a control-dependent noise level such as interval's ``control_noise``
+    (``sigma(u) = sigma sqrt(1 + c u^2)``): the exact scheme then smooths once per distinct
+    noise level (:func:`~.solver.action_groups`).
+    """
+    A = system.num_actions
+    P = nodes.shape[0]
+    xs = nodes.repeat_interleave(A, 0)
+    us = system.actions.repeat(P, 1)
+    sig = system.diffusion(xs, us).to(torch.float64)
+    sig = sig.reshape(P, A, *sig.shape[-2:])
+    s0 = sig[0]  # [A, d, w]
+    if not bool(((sig - s0).abs() <= tol).all()):
+        return None
+    nz = s0 != 0
+    if bool((nz.sum(2) > 1).any()) or bool((nz.sum(1) > 1).any()):
+        return None
+    return [[float(v) * math.sqrt(system.dt) for v in s0[a].abs().sum(1)] for a in range(A)]
+
+
 def noise_scale(system, nodes: torch.Tensor) -> list[float]:
     """Per-axis noise scale of one step for any ``sigma``: the largest row norm of
     ``sqrt(dt) sigma`` seen (for bounds), and the smallest (for grid spacing) -- as

@@ -11,7 +11,7 @@ from .gaussian import MAX_Z
 from .grid import OPEN
 from .solution import DPSolution
 
-VARIANTS = ("half_spacing", "wide_box", "fine_quadrature")
+VARIANTS = ("half_spacing", "wide_box", "fine_quadrature", "fine_controls")
 
 
 def report_sets(system) -> dict:
@@ -81,9 +81,11 @@ def convergence_report(
     Variants: ``"half_spacing"`` (``2 n - 1`` nodes per axis, ``2 K`` on a periodic one),
     ``"wide_box"`` (each open side of the box pushed out by a quarter of its width, same
     spacing; absent when there is none), ``"fine_quadrature"`` (``zfactor`` doubled, the z
-    table's cap raised to let it, or ``gh_order`` doubled). For each, per evaluation set: max
-    and mean absolute change of ``V_N``, the mean and its change; ``max_abs_change`` over all
-    sets.
+    table's cap raised to let it, or ``gh_order`` doubled), ``"fine_controls"`` (only for a
+    system whose actions are a control grid of ``L`` levels per input,
+    :func:`~.controls.with_control_grid`: ``2 L - 1`` levels, which nest the first grid, same
+    state grid and quadrature). For each, per evaluation set: max and mean absolute change of
+    ``V_N``, the mean and its change; ``max_abs_change`` over all sets.
     """
     from . import solver
 
@@ -115,9 +117,21 @@ def convergence_report(
         else:
             kw["gh_order"] = 2 * st["gh_order"]
         plan["fine_quadrature"] = dict(resolution=st["resolution"], box=st["box"], **kw)
+    levels = getattr(system, "control_levels", None)
+    if "fine_controls" in variants and levels is not None:
+        kw = {"zfactor": st["zfactor"]} if st["scheme"] == "exact" else \
+            {"gh_order": st["gh_order"]}
+        plan["fine_controls"] = dict(resolution=st["resolution"], box=st["box"], **kw,
+                                     _levels=2 * int(levels) - 1)
     for name, v in plan.items():
+        v = dict(v)
+        sys_v = system
+        if "_levels" in v:
+            from .controls import with_control_grid
+
+            sys_v = with_control_grid(system, v.pop("_levels"))
         extra = {**kwargs, **v}
-        sol = solver.solve(system, n_steps, integrator=integrator, scheme=st["scheme"], **extra)
+        sol = solver.solve(sys_v, n_steps, integrator=integrator, scheme=st["scheme"], **extra)
         changes = compare(base, sol, sets)
         report[name] = {
             "resolution": sol.settings["resolution"],
@@ -126,7 +140,10 @@ def convergence_report(
             "max_abs_change": max(c["max_abs_change"] for c in changes.values()),
             **changes,
         }
-        if "zfactor" in v or "gh_order" in v:
+        if sys_v is not system:
+            report[name]["control_levels"] = sys_v.control_levels
+            report[name]["controls"] = sys_v.num_actions
+        elif "zfactor" in v or "gh_order" in v:
             report[name]["zfactor"] = sol.settings["zfactor"]
             report[name]["gh_order"] = sol.settings["gh_order"]
         del sol

@@ -47,6 +47,7 @@ class DPSolution:
     _ax: list[Axis] = field(default_factory=list, repr=False)
     _frac: object = field(default=None, repr=False)  # None: unknown; False: no curved part
     _smoothed: OrderedDict = field(default_factory=OrderedDict, repr=False)
+    _grp: list = field(default_factory=list, repr=False)  # exact scheme: (actions, axes)
 
     @property
     def n_steps(self) -> int:
@@ -67,6 +68,14 @@ class DPSolution:
 
             self._ax = build_axes(self.settings, self.axes)
         return self._ax
+
+    def _groups(self) -> list:
+        """The exact scheme's smoothings, one per noise level (:func:`~.solver.action_groups`)."""
+        if not self._grp:
+            from .solver import action_groups
+
+            self._grp = action_groups(self.settings, self.axes, self._axes())
+        return self._grp
 
     def _fractions(self):
         if self._frac is None:
@@ -97,13 +106,15 @@ class DPSolution:
             raise ValueError("this DP solution has no system; load_solution(path, system=...)")
         return self.system
 
-    def _smooth(self, n: int) -> torch.Tensor:
-        """``S_n`` on the z grid (exact scheme), cached (the most recent ones)."""
-        if n in self._smoothed:
-            self._smoothed.move_to_end(n)
-            return self._smoothed[n]
-        S = smooth_table(self._table(n), self._axes())
-        self._smoothed[n] = S
+    def _smooth(self, n: int, group: int = 0) -> torch.Tensor:
+        """``S_n`` on the z grid (exact scheme) of noise level ``group`` (:meth:`_groups`),
+        cached (the most recent ones)."""
+        key = (n, group)
+        if key in self._smoothed:
+            self._smoothed.move_to_end(key)
+            return self._smoothed[key]
+        S = smooth_table(self._table(n), self._groups()[group][1])
+        self._smoothed[key] = S
         while len(self._smoothed) > 1 and \
                 sum(t.numel() for t in self._smoothed.values()) > _SMOOTH_CACHE:
             self._smoothed.popitem(last=False)
@@ -167,10 +178,12 @@ class DPSolution:
             means = step_means(system, xc, s["integrator"], s["substeps"])  # [b, A, d]
             if s["scheme"] == "gauss-hermite":
                 q = gh_expect(system, table, axes, xc, means, s["gh_order"])
-            elif exact:
-                q = direct_expect(table, axes, means)
-            else:
-                q = eval_smoothed(self._smooth(n - 1), axes, means)
+            else:  # exact scheme: per noise level (one when sigma is constant)
+                q = torch.empty(means.shape[:2], dtype=torch.float64)
+                for k, (idx, gax) in enumerate(self._groups()):
+                    mk = means[:, idx]
+                    q[:, idx] = direct_expect(table, gax, mk) if exact else \
+                        eval_smoothed(self._smooth(n - 1, k), gax, mk)
             out[c0:c0 + xc.shape[0]] = q
         return out.to(dt)
 

@@ -9,7 +9,7 @@ from collections.abc import Callable, Sequence
 import numpy as np
 import torch
 
-from .chain import INTEGRATORS, noise_scale, noise_std, step_means
+from .chain import INTEGRATORS, action_noise_std, noise_scale, noise_std, step_means
 from .gaussian import MAX_Z, build_smoothing, eval_smoothed, gh_expect, smooth_table, z_grid
 from .grid import (
     FACE,
@@ -185,10 +185,16 @@ def resolve(system, n_steps: int, integrator: str = "euler", resolution=None, bo
         *[torch.linspace(lo, hi, 7, dtype=torch.float64) for lo, hi in gbox], indexing="ij"
     ), -1).reshape(-1, d)
     std = noise_std(system, probe)
+    astd = None  # per action: a noise level that depends on the action only (control_noise)
+    if std is None and scheme in ("auto", "exact"):
+        astd = action_noise_std(system, probe)
+        if astd is not None:  # the smallest level per axis sets the default grid and z grid
+            std = [min((a[i] for a in astd if a[i] > 0), default=0.0) for i in range(d)]
     if scheme == "auto":
         scheme = "exact" if std is not None else "gauss-hermite"
     elif scheme == "exact" and std is None:
-        raise ValueError("scheme 'exact' needs a constant diagonal sigma; use 'gauss-hermite'")
+        raise ValueError("scheme 'exact' needs a diagonal sigma that is constant in the state "
+                         "(it may depend on the action); use 'gauss-hermite'")
     smax, smin = noise_scale(system, probe)
     truncation = None
     if tf is not None and box is None:  # cut the unbounded side opposite the target face
@@ -240,6 +246,8 @@ def resolve(system, n_steps: int, integrator: str = "euler", resolution=None, bo
         st["problem"] = system.problem
     if periodic:
         st["periodic"] = periodic
+    if astd is not None and scheme == "exact":
+        st["action_noise"] = _action_noise(astd, gbox, float(zfactor), pflags)
     if tf is not None:
         st["target_face"] = tf
     if truncation is not None:
@@ -256,6 +264,35 @@ def resolve(system, n_steps: int, integrator: str = "euler", resolution=None, bo
     if curved or system.reach or periodic:
         st["sets_version"] = SETS_VERSION
     return st
+
+
+def _action_noise(astd: list[list[float]], gbox, zfactor: float, pflags) -> dict:
+    """``settings["action_noise"]``: the distinct per-axis noise std of the actions (``std``),
+    each action's index into them (``groups``) and a z grid per level at the base ``zfactor``
+    (not lowered again: the base z grid, of the smallest std, is the largest)."""
+    levels: list[list[float]] = []
+    groups = []
+    for a in astd:
+        if a not in levels:
+            levels.append(a)
+        groups.append(levels.index(a))
+    zgs = [z_grid(gbox, lv, zfactor, pflags, 2**62)[0] for lv in levels]
+    return {"std": levels, "groups": groups, "z_grids": zgs}
+
+
+def action_groups(st: dict, axes_np: list[np.ndarray], axes: list[Axis] | None = None
+                  ) -> list[tuple[slice | torch.Tensor, list[Axis]]]:
+    """The smoothings of the exact scheme as ``[(actions, axes), ...]``: one for all actions
+    (``slice(None)``, ``axes``) when ``sigma`` is constant, else one per distinct noise level of
+    ``settings["action_noise"]`` (the indices of its actions and axes with its std and z grid:
+    ``E[V(m(x, a) + s_a xi)] = (V * N(0, s_a^2))(m(x, a))``, exact for each level)."""
+    an = st.get("action_noise")
+    if an is None:
+        return [(slice(None), axes if axes is not None else build_axes(st, axes_np))]
+    groups = torch.as_tensor(an["groups"], dtype=torch.long)
+    return [((groups == g).nonzero().reshape(-1),
+             build_axes({**st, "noise_std": lv, "z_grid": zg}, axes_np))
+            for g, (lv, zg) in enumerate(zip(an["std"], an["z_grids"], strict=True))]
 
 
 def solve(
@@ -297,6 +334,7 @@ def solve(
                  gh_order, max_z)
     axes_np = grid_axes(st)
     axes = build_axes(st, axes_np)
+    groups = action_groups(st, axes_np, axes) if st["scheme"] == "exact" else None
     frac = fractions(system, axes, st["curved"]["subsamples"]) if "curved" in st else None
     d = len(axes)
     grid_shape = tuple(ax.n for ax in axes)
@@ -313,23 +351,24 @@ def solve(
     # V_0: 1[C] (safety: the continuation value 1) or 1[T] (reach: 0 outside T)
     g = (torch.zeros if system.reach else torch.ones)(grid_shape, dtype=torch.float64)
     V[0] = g.numpy()
-    if st["scheme"] == "exact":
-        per_chunk = max(_CHUNK // A, 1)
-    else:  # Gauss--Hermite: A * gh_order^w evaluation points per node
-        per_chunk = max(2**20 // (A * st["gh_order"] ** system.noise_dim), 1)
+    # Gauss--Hermite: A * gh_order^w evaluation points per node
+    per_chunk = max(2**20 // (A * (st["gh_order"] or 1) ** system.noise_dim), 1)
     sharp = st.get("sharpen", False)
     for n in range(1, N + 1):
         table = augment(node_table(g, frac, axes, sharp), axes, ghost=st["scheme"] != "exact")
-        if st["scheme"] == "exact":
-            S = smooth_table(table, axes)
         q = torch.empty(nodes.shape[0], A, dtype=torch.float64)
-        for c0 in range(0, nodes.shape[0], per_chunk):
-            mc = means[c0:c0 + per_chunk]
-            if st["scheme"] == "exact":
-                q[c0:c0 + per_chunk] = eval_smoothed(S, axes, mc)
-            else:
+        if st["scheme"] == "exact":  # one exact smoothing per noise level (one if constant)
+            for idx, gax in groups:
+                S = smooth_table(table, gax)
+                na = A if isinstance(idx, slice) else int(idx.numel())
+                per = max(_CHUNK // na, 1)
+                for c0 in range(0, nodes.shape[0], per):
+                    q[c0:c0 + per, idx] = eval_smoothed(S, gax, means[c0:c0 + per][:, idx])
+                del S
+        else:
+            for c0 in range(0, nodes.shape[0], per_chunk):
                 q[c0:c0 + per_chunk] = gh_expect(system, table, axes, nodes[c0:c0 + per_chunk],
-                                                 mc, st["gh_order"])
+                                                 means[c0:c0 + per_chunk], st["gh_order"])
         best, arg = q.max(-1)
         g = best.clamp(0.0, 1.0).reshape(grid_shape)
         V[n] = g.numpy()
@@ -338,7 +377,7 @@ def solve(
             progress(n, N)
     st["solve_seconds"] = time.perf_counter() - t0
     return DPSolution(axes=axes_np, V=V, greedy=greedy, settings=st, system=system, _ax=axes,
-                      _frac=frac if frac is not None else False)
+                      _frac=frac if frac is not None else False, _grp=groups or [])
 
 
 def sharpen(g: torch.Tensor, axes: list[Axis]) -> torch.Tensor:

@@ -32,11 +32,16 @@ def save_solution(path: str | os.PathLike, sol: DPSolution) -> Path:
         f.attrs["doc"] = ("V[n]: node values of the continuation value g_n, n = 0..N, whose "
                           "interpolant gives V_n = 1[T] + 1[C minus T] I[g_n] (limit from inside "
                           "C on nodes on dC, from outside T on a target face); greedy[n-1]: "
-                          "greedy action index with n steps to go; axis_i: grid nodes")
+                          "greedy action index (a row of actions) with n steps to go; actions: "
+                          "the controls maximised over [A, m] (settings.system.control_grid "
+                          "when they are a grid over the control box); axis_i: grid nodes")
         f.create_dataset("V", data=sol.V, compression="gzip", track_times=False)
         f.create_dataset("greedy", data=sol.greedy, compression="gzip", track_times=False)
         for i, a in enumerate(sol.axes):
             f.create_dataset(f"axis_{i}", data=np.asarray(a), track_times=False)
+        if sol.system is not None:
+            f.create_dataset("actions", data=sol.system.actions.double().numpy(),
+                             track_times=False)
     return path
 
 
