@@ -9,7 +9,7 @@ STAMP := $(VENV)/.installed
 RAY_VENV := $(VENV)/ray
 RAY_STAMP := $(RAY_VENV)/.installed
 
-.PHONY: install run test test-all test-ray lint bench reproduce reproduce-quick clean
+.PHONY: install run test test-all test-ray lint bench reproduce reproduce-quick systems clean
 
 install: $(STAMP)
 
@@ -54,6 +54,10 @@ reproduce: install
 
 reproduce-quick: install
 	$(BIN)/pirl reproduce quick=true
+
+# every shipped system with its documented default against its ground truth
+systems: install
+	$(BIN)/pirl systems
 
 clean:
 	rm -rf $(VENV) build *.egg-info

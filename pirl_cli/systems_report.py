@@ -43,13 +43,19 @@ class Settings:
     seed: int = HELDOUT_SEED
     episodes: int | None = None  # None: each experiment's own
     paths: int = 1000
-    paths_policy: int = 100
+    paths_policy: int | None = None  # None: enough for a standard error <= 5e-4 on each set
     n_jobs: int = 2
     extra: tuple[str, ...] = field(default_factory=tuple)
 
     @classmethod
     def quick(cls, out: Path) -> Settings:
         return cls(out=out, seeds=2, episodes=200, paths=100, paths_policy=10)
+
+
+def policy_paths(size: int, se: float = 5e-4) -> int:
+    """Paths per state so that the mean over ``size`` states has a Monte Carlo standard error of
+    at most ``se`` (``p (1 - p) <= 1/4``): at least 100, the paper's protocol."""
+    return max(100, int(np.ceil(0.25 / (size * se * se))))
 
 
 def _log(msg: str) -> None:
@@ -67,10 +73,14 @@ def train_command(s: Settings) -> list[str]:
     return cmd
 
 
-def _evaluate(ckpt: str, paths: int, paths_policy: int) -> dict:
+def _evaluate(ckpt: str, paths: int, paths_policy: int | None) -> dict:
     torch.set_num_threads(1)
+    from .critic import Critic
     from .evaluate import evaluate_checkpoint
 
+    if paths_policy is None:
+        system = Critic.load(ckpt).system
+        paths_policy = policy_paths(system.eval_set(system.eval_names()[1]).size)
     return evaluate_checkpoint(ckpt, paths=paths, paths_policy=paths_policy)
 
 
@@ -199,11 +209,15 @@ def write_report(s: Settings, rows: list[dict], figs: list[str], wall, t_train, 
              f"Wall time: **{wall / 60:.1f} min** (training {t_train / 60:.1f} min, evaluation "
              f"{t_eval / 60:.1f} min) on {platform.machine()} with {os.cpu_count()} cores, "
              f"torch {torch.__version__}. Each system: `pirl train +experiment=NAME` (its "
-             f"documented default) with {s.seeds} seeds from {s.seed} (held out: the defaults "
-             f"were tuned on seeds 0-15), `pirl evaluate` with {s.paths} Monte Carlo paths per "
-             f"state of the critic set and {s.paths_policy} on the policy set. Over seeds: mean "
-             f"± std (ddof = 1), the median, and the ensemble (the members' mean critic; the "
-             f"greedy policy of their mean Q).", "",
+             f"documented default) with {s.seeds} seeds from {s.seed}"
+             + (" (held out: the defaults were tuned on seeds 0-15)" if s.seed >= 16 else "")
+             + f", `pirl evaluate` with {s.paths} Monte Carlo paths per state of the critic set "
+             f"and, on the policy set, "
+             + (f"{s.paths_policy}" if s.paths_policy else "enough for a standard error of "
+                "at most 5e-4 of its mean (at least 100)")
+             + ". Over seeds: mean "
+             "± std (ddof = 1), the median, and the ensemble (the members' mean critic; the "
+             "greedy policy of their mean Q).", "",
              "Targets: with DP ground truth, the ensemble critic's MSE vs the exact solution <= "
              f"{TARGETS['mse_critic_vs_exact']} and the ensemble policy within {TARGETS['gap']} "
              "of Psi*'s mean on the policy set; on cart-pole (no DP) the learned policy's Monte "
