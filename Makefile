@@ -9,7 +9,7 @@ STAMP := $(VENV)/.installed
 RAY_VENV := $(VENV)/ray
 RAY_STAMP := $(RAY_VENV)/.installed
 
-.PHONY: install run test test-all test-ray lint bench reproduce reproduce-quick systems clean
+.PHONY: install run test test-all test-ray lint bench reproduce reproduce-quick systems controls clean
 
 install: $(STAMP)
 
@@ -58,6 +58,12 @@ reproduce-quick: install
 # every shipped system with its documented default against its ground truth
 systems: install
 	$(BIN)/pirl systems
+
+# TD3-PIRL against DQN-PIRL (issue 13): beard, interval with control-dependent noise, planar,
+# the same budget, every run against the DP over 11 control levels per input
+controls: install
+	$(BIN)/pirl systems systems=beard,interval_noisy,planar algorithms=pirl,td3_pirl \
+		control_levels=11 out=docs/systems/controls
 
 clean:
 	rm -rf $(VENV) build *.egg-info

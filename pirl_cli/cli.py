@@ -279,10 +279,12 @@ def systems(
     held-out seeds from 2000), evaluated against the exact DP (state dimension <= 3), its
     closed form where one exists, or Monte Carlo against the baseline controller (cart-pole).
     Writes REPORT.md and pictures into out (default docs/systems). Keys: quick, out, systems
-    (comma-separated), seeds, seed, episodes, paths, paths_policy, n_jobs; any other KEY=VALUE
-    is a Hydra override for every training run.
+    (comma-separated experiments), seeds, seed, episodes, paths, paths_policy, n_jobs,
+    algorithms (comma-separated: each experiment trained by each, the same budget), control_levels
+    (the exact reference over a control grid for every run); any other KEY=VALUE is a Hydra
+    override for every training run. `make controls` compares the algorithms (issue 13).
     """
-    from .systems_report import SYSTEMS, Settings
+    from .systems_report import EXPERIMENTS, Settings
     from .systems_report import run as run_systems
 
     ints = ("seeds", "seed", "episodes", "paths", "paths_policy", "n_jobs")
@@ -296,9 +298,19 @@ def systems(
         s = Settings.quick(out) if quick else Settings(out=out)
         if "systems" in settings:
             s.systems = tuple(x for x in settings.pop("systems").split(",") if x)
-            unknown = [x for x in s.systems if x not in SYSTEMS]
+            unknown = [x for x in s.systems if x not in EXPERIMENTS]
             if unknown:
-                raise ValueError(f"unknown system {unknown[0]!r}; shipped: {', '.join(SYSTEMS)}")
+                raise ValueError(f"unknown system {unknown[0]!r}; shipped: "
+                                 f"{', '.join(EXPERIMENTS)}")
+        if "algorithms" in settings:
+            s.algorithms = tuple(x for x in settings.pop("algorithms").split(",") if x)
+        if "control_levels" in settings:
+            val = settings.pop("control_levels")
+            if val not in ("null", "None", ""):
+                if not val.isdigit() or int(val) < 2:
+                    raise ValueError(f"control_levels={val!r} is invalid: need an integer >= 2 "
+                                     f"(values per control input), or null")
+                s.control_levels = int(val)
         for key in [k for k in settings if k in ints]:
             val = settings.pop(key)
             try:
@@ -310,7 +322,9 @@ def systems(
         s.extra = tuple(f"{k}={v}" for k, v in settings.items())
         from . import tasks
 
-        tasks.prevalidate("train", ["-m", f"+experiment={','.join(s.systems)}", *s.extra])
+        tasks.prevalidate("train", ["-m", f"+experiment={','.join(s.systems)}", *s.extra,
+                                    *([f"algorithm={','.join(s.algorithms)}"]
+                                      if s.algorithms else [])])
         result = run_systems(s)
     except UserError as exc:
         fail(f"pirl systems: {exc}")

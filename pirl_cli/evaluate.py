@@ -49,7 +49,10 @@ from .storage import atomic_h5, stamp
 EVAL_FORMAT = "pirl-evaluation"
 SETTINGS = {"tau": None, "paths": 1000, "paths_policy": 100, "seed": 0,
             "integrator": "euler", "mc": True, "exact": True, "cache_dir": None,
-            "regret_paths": 0, "critic_set": None, "policy_set": None}
+            "regret_paths": 0, "critic_set": None, "policy_set": None, "control_levels": None}
+# the exact reference of a TD3 checkpoint (control_levels=null): the DP over this many values per
+# control input over the control box, its continuous-control optimum up to that grid
+TD3_CONTROL_LEVELS = 11
 ALIASES = {"paths_paper100": "paths_policy"}  # the paper's name on beard
 GRID_KEYS = ("critic_grid", "greedy_action_grid", "policy_mc_grid", "policy_mc_se_grid",
              "exact_grid")
@@ -85,7 +88,7 @@ def parse_settings(args: list[str]) -> dict:
             raise ConfigError(f"{key}={val!r} cannot be parsed") from None
     casts = {"tau": float, "paths": int, "paths_policy": int, "seed": int,
              "integrator": str, "mc": bool, "exact": bool, "cache_dir": str,
-             "regret_paths": int, "critic_set": str, "policy_set": str}
+             "regret_paths": int, "critic_set": str, "policy_set": str, "control_levels": int}
     for key, cast in casts.items():
         if out[key] is None:
             continue
@@ -98,6 +101,9 @@ def parse_settings(args: list[str]) -> dict:
     for key in ("paths", "paths_policy"):
         if out[key] < 1:
             raise ConfigError(f"{key}={out[key]} is invalid: need at least 1 path per start")
+    if out["control_levels"] is not None and out["control_levels"] < 2:
+        raise ConfigError(f"control_levels={out['control_levels']} is invalid: need an integer "
+                          f">= 2 (values per control input over the control box), or null")
     if out["regret_paths"] < 0:
         raise ConfigError(f"regret_paths={out['regret_paths']} is invalid: need 0 (off) or "
                           f"the number of paths per start of the regret decomposition")
@@ -204,14 +210,20 @@ def evaluate_checkpoint(checkpoint: str | Path, tau: float | None = None, paths:
                         paths_policy: int = 100, seed: int = 0, integrator: str = "euler",
                         mc: bool = True, exact: bool = True, cache_dir: str | None = None,
                         regret_paths: int = 0, critic_set: str | None = None,
-                        policy_set: str | None = None, paths_paper100: int | None = None
-                        ) -> dict:
+                        policy_set: str | None = None, paths_paper100: int | None = None,
+                        control_levels: int | None = None) -> dict:
     """Evaluate every member of ``checkpoint`` and, for ``K > 1``, the ensemble; write
     ``evaluation.h5`` (and ``calibration.png``) beside it; return the results.
 
     ``regret_paths > 0`` adds the regret decomposition of each greedy policy on the policy set
     (:mod:`pirl_cli.regret`; Euler and an exact solution needed): where, in steps to go, the
     policy's gap to ``Psi*`` arises. ``paths_paper100`` is the old name of ``paths_policy``.
+
+    The exact reference ``Psi*`` is the DP over the system's actions, or over a grid of
+    ``control_levels`` values per input over its control box (``pirl solve control_levels=L``);
+    ``None``: the system's actions for a DQN checkpoint, :data:`TD3_CONTROL_LEVELS` for a TD3
+    one (whose actor chooses from the whole box, so the finite set's optimum is not its bound).
+    Set it on a DQN checkpoint to measure its loss to the continuous optimum.
     """
     if paths_paper100 is not None:
         paths_policy = paths_paper100
@@ -228,13 +240,17 @@ def evaluate_checkpoint(checkpoint: str | Path, tau: float | None = None, paths:
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
     sol = None
+    if control_levels is None and critic.family == "td3":
+        control_levels = TD3_CONTROL_LEVELS
     if exact and system.state_dim <= 3:
         try:
-            sol = exact_solution(system, n_steps, integrator, cache_dir)
+            sol = exact_solution(system, n_steps, integrator, cache_dir,
+                                 control_levels=control_levels)
         except (ValueError, NotImplementedError) as exc:  # e.g. a safe set DP cannot grid
             exact_note = f"no exact solution: {exc}"
         else:
-            exact_note = "dp"
+            exact_note = "dp" if control_levels is None else \
+                f"dp over {control_levels} control levels per input"
     else:
         exact_note = "not requested" if not exact else "state dimension > 3"
     ctx = _Context(system, n_steps, cs, ps, sol, paths, paths_policy, integrator, mc,
@@ -262,6 +278,7 @@ def evaluate_checkpoint(checkpoint: str | Path, tau: float | None = None, paths:
         "critic_set": cs.describe(),
         "policy_set": ps.describe(),
         "exact": exact_note,
+        "control_levels": control_levels,
         "seed": seed,
     }
     if baseline is not None:
@@ -341,6 +358,8 @@ def _write_evaluation(out: Path, critic, result: dict, members: list[dict],
         for key in ("checkpoint", "tau", "integrator", "paths", "paths_policy", "exact",
                     "seed", "problem"):
             f.attrs[key] = result[key]
+        f.attrs["control_levels"] = -1 if result["control_levels"] is None else \
+            int(result["control_levels"])  # -1: the system's actions
         f.attrs["critic_set"], f.attrs["policy_set"] = cs.name, ps.name
         for s in (cs, ps):
             g = f.require_group(f"sets/{s.name}")

@@ -73,8 +73,9 @@ def plot_safety_map(
         x = torch.from_numpy(np.stack([p1.ravel(), p2.ravel()], axis=1))
         u = torch.zeros(x.shape[0], system.control_dim, dtype=x.dtype)
         f = system.drift(x, u).detach().numpy()
-        ax.quiver(p1, p2, f[:, 0].reshape(p1.shape), f[:, 1].reshape(p1.shape), color="red",
-                  angles="xy", pivot="mid", width=0.004)
+        if np.abs(f).max() > 0:  # an identically zero field (planar's at u = 0) has no arrows
+            ax.quiver(p1, p2, f[:, 0].reshape(p1.shape), f[:, 1].reshape(p1.shape),
+                      color="red", angles="xy", pivot="mid", width=0.004)
     ax.set_xlim(x1.min(), x1.max())
     ax.set_ylim(x2.min(), x2.max())
     ax.set_xlabel("$x_1$")

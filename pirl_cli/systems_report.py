@@ -30,7 +30,11 @@ import torch
 
 from .stats import describe, mean_std
 
-SYSTEMS = ("interval", "reach1d", "pendulum", "dubins", "dubins_reach", "cartpole")
+SYSTEMS = ("interval", "reach1d", "pendulum", "dubins", "dubins_reach", "cartpole", "planar")
+# issue 13's comparison of the algorithms (make controls): beard (bang-bang optimum), interval
+# with control-dependent noise (interior optimum), planar (a 2-D control)
+CONTROLS = ("beard", "interval_noisy", "planar")
+EXPERIMENTS = (*SYSTEMS, *(c for c in CONTROLS if c not in SYSTEMS))
 HELDOUT_SEED = 2000
 TARGETS = {"mse_critic_vs_exact": 0.005, "gap": 0.005}
 
@@ -46,6 +50,8 @@ class Settings:
     paths_policy: int | None = None  # None: enough for a standard error <= 5e-4 on each set
     n_jobs: int = 2
     extra: tuple[str, ...] = field(default_factory=tuple)
+    algorithms: tuple[str, ...] = ()  # () = each experiment's own; else a sweep over them
+    control_levels: int | None = None  # the exact reference: pirl evaluate control_levels=L
 
     @classmethod
     def quick(cls, out: Path) -> Settings:
@@ -68,12 +74,38 @@ def train_command(s: Settings) -> list[str]:
            f"+experiment={','.join(s.systems)}", f"num_seeds={s.seeds}", f"seed={s.seed}",
            "hydra/launcher=joblib", f"hydra.launcher.n_jobs={s.n_jobs}", "progress=false",
            f"hydra.sweep.dir={s.out / 'runs'}", *s.extra, "--json"]
+    if s.algorithms:
+        cmd.insert(5, f"algorithm={','.join(s.algorithms)}")
     if s.episodes is not None:
         cmd.insert(-1, f"episodes={s.episodes}")
     return cmd
 
 
-def _evaluate(ckpt: str, paths: int, paths_policy: int | None) -> dict:
+def label(run: dict, s: Settings) -> tuple[str, str]:
+    """``(experiment, algorithm)`` of a run of the sweep, from its saved Hydra overrides."""
+    import yaml
+
+    ov = yaml.safe_load((Path(run["run_dir"]) / ".hydra" / "overrides.yaml").read_text()) or []
+    kv = dict(o.lstrip("+").split("=", 1) for o in ov if "=" in o)
+    return kv.get("experiment", run["system"]), kv.get("algorithm", "pirl")
+
+
+def _name(exp: str, alg: str, s: Settings) -> str:
+    return f"{exp} ({alg})" if len(s.algorithms) > 1 else exp
+
+
+def reference_levels(critic, s: Settings) -> int | None:
+    """The control grid of the exact reference, as :func:`pirl_cli.evaluate.evaluate_checkpoint`
+    picks it."""
+    from .evaluate import TD3_CONTROL_LEVELS
+
+    if s.control_levels is None and critic.family == "td3":
+        return TD3_CONTROL_LEVELS
+    return s.control_levels
+
+
+def _evaluate(ckpt: str, paths: int, paths_policy: int | None,
+              control_levels: int | None = None) -> dict:
     torch.set_num_threads(1)
     from .critic import Critic
     from .evaluate import evaluate_checkpoint
@@ -81,7 +113,8 @@ def _evaluate(ckpt: str, paths: int, paths_policy: int | None) -> dict:
     if paths_policy is None:
         system = Critic.load(ckpt).system
         paths_policy = policy_paths(system.eval_set(system.eval_names()[1]).size)
-    return evaluate_checkpoint(ckpt, paths=paths, paths_policy=paths_policy)
+    return evaluate_checkpoint(ckpt, paths=paths, paths_policy=paths_policy,
+                               control_levels=control_levels)
 
 
 def run(s: Settings) -> dict:
@@ -103,20 +136,27 @@ def run(s: Settings) -> dict:
     if bad:
         raise RuntimeError(f"{len(bad)} runs failed, first: {bad[0]['error']}")
     t_train = time.perf_counter() - t0
-    by_system = {r["system"]: r for r in runs}
+    keyed = {label(r, s): r for r in runs}
+    order = [(e, a) for e in s.systems for a in (s.algorithms or ("pirl",))]
+    keys = [k for k in order if k in keyed] + sorted(set(keyed) - set(order))
+    by_name = {_name(*k, s): keyed[k] for k in keys}
     # exact solutions first, one at a time (cached), so that evaluations do not race
     for r in runs:
         c = Critic.load(r["checkpoint"])
         if c.system.state_dim <= 3:
             _log(f"exact solution for {c.system.name}")
-            exact_solution(c.system, round(float(c.cfg.tau) / c.system.dt))
-    names = [n for n in s.systems if n in by_system] + sorted(set(by_system) - set(s.systems))
+            exact_solution(c.system, round(float(c.cfg.tau) / c.system.dt),
+                           control_levels=reference_levels(c, s))
+    names = list(by_name)
     evals = Parallel(n_jobs=s.n_jobs, batch_size=1)(
-        delayed(_evaluate)(by_system[n]["checkpoint"], s.paths, s.paths_policy) for n in names)
+        delayed(_evaluate)(by_name[n]["checkpoint"], s.paths, s.paths_policy, s.control_levels)
+        for n in names)
     evals = dict(zip(names, evals, strict=True))
     t_eval = time.perf_counter() - t0 - t_train
-    rows = [row(n, by_system[n], evals[n]) for n in names]
-    figs = [f for n in names for f in pictures(s.out, by_system[n], evals[n])]
+    rows = [row(n, by_name[n], evals[n]) for n in names]
+    for (exp, alg), r in zip(keys, rows, strict=True):
+        r["experiment"], r["algorithm"] = exp, alg
+    figs = [f for n in names for f in pictures(s.out, n, evals[n])]
     wall = time.perf_counter() - t0
     report = write_report(s, rows, figs, wall, t_train, t_eval)
     return {"out": str(s.out), "report": str(report), "rows": rows, "wall_s": wall}
@@ -127,7 +167,8 @@ def row(name: str, run: dict, ev: dict) -> dict:
     ms = ev.get("members") or [ev]
     ens = ev.get("ensemble", {})
     ps = ev["policy_set"]["name"]
-    r = {"system": name, "problem": ev["problem"], "exact": ev["exact"] == "dp",
+    r = {"system": name, "problem": ev["problem"], "exact": ev["exact"].startswith("dp"),
+         "reference": ev["exact"],
          "members": len(ms), "seeds": [m["seed"] for m in ms], "wall_s": run["wall_s"],
          "episodes": run["episodes"], "policy_set": ps}
     for key, src in (("mse_critic_vs_exact", "mse_critic_vs_exact"),
@@ -150,7 +191,7 @@ def row(name: str, run: dict, ev: dict) -> dict:
     return r
 
 
-def pictures(out: Path, run: dict, ev: dict) -> list[str]:
+def pictures(out: Path, name: str, ev: dict) -> list[str]:
     """Critic (ensemble mean), truth (exact) and their difference on the critic set."""
     import matplotlib
 
@@ -163,8 +204,8 @@ def pictures(out: Path, run: dict, ev: dict) -> list[str]:
         return []
     axes = crit["axes"]
     c, e = np.asarray(crit["values"]), np.asarray(src["exact_grid"]["values"])
-    name = ev["system"]
-    path = out / f"{name}_critic_truth_error.png"
+    stem = name.replace(" (", "_").replace(")", "")
+    path = out / f"{stem}_critic_truth_error.png"
     if len(axes) == 1:
         fig, ax = plt.subplots(1, 2, figsize=(10, 3.6))
         ax[0].plot(axes[0], e, "k-", label="exact Psi* (DP)")
@@ -222,12 +263,20 @@ def write_report(s: Settings, rows: list[dict], figs: list[str], wall, t_train, 
              f"{TARGETS['mse_critic_vs_exact']} and the ensemble policy within {TARGETS['gap']} "
              "of Psi*'s mean on the policy set; on cart-pole (no DP) the learned policy's Monte "
              "Carlo safety at least the baseline controller's.", "",
+             *(["Algorithms: " + ", ".join(f"`algorithm={a}`" for a in s.algorithms)
+                + " on each experiment, the same budget (episodes, seeds). Exact reference: "
+                + (f"the DP over {s.control_levels} control levels per input over the control "
+                   "box for every run (`pirl evaluate control_levels=...`), so a finite action "
+                   "set's loss to the continuous optimum counts in its gap."
+                   if s.control_levels else "each run's own (a DQN's actions, a TD3's box)."),
+                ""] if s.algorithms else []),
              "| system | problem | truth | MSE critic vs truth | policy gap to Psi* (policy "
              "set) | policy vs baseline | episodes | wall s | target met |",
              "|---|---|---|---|---|---|---|---|---|"]
     verdict = {True: "yes", False: "NO"}
     for r in rows:
-        truth = "exact DP" if r["exact"] else "Monte Carlo, baseline"
+        truth = r["reference"].replace("dp", "exact DP", 1) if r["exact"] else \
+            "Monte Carlo, baseline"
         adv = _cell(r, "advantage")
         if "baseline" in r:
             adv += f" (baseline {r['baseline']:.4f})"

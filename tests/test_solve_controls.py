@@ -297,3 +297,33 @@ def test_cli_montecarlo_optimal_with_control_levels(tmp_path, noisy):
                                  "control_levels=21", "plot=false",
                                  f"hydra.run.dir={tmp_path / 'n'}"])
     assert result.exit_code == 2 and "policy=optimal" in result.stderr
+
+
+def test_evaluate_references_the_control_grid(tmp_path, noisy):
+    """A TD3 checkpoint is measured against the DP over the control box (11 levels per input by
+    default, its continuous optimum); a DQN one against its actions unless control_levels is
+    set, which then charges it the finite action set's loss."""
+    from conftest import make_cfg
+
+    from pirl_cli.evaluate import TD3_CONTROL_LEVELS, evaluate_checkpoint
+    from pirl_cli.trainer import train
+
+    s, sols = noisy
+    tiny = ["system=interval", "system.control_noise=0.5", "tau=2.0", "episodes=4",
+            "algorithm.learning_starts=8", "progress=false"]
+    train(make_cfg(*tiny, "algorithm=td3_pirl"), tmp_path / "td3")
+    train(make_cfg(*tiny), tmp_path / "dqn")
+    cs = s.eval_set("grid19")
+    kw = dict(paths=4, paths_policy=2, cache_dir=str(tmp_path / "cache"))
+
+    td3 = evaluate_checkpoint(tmp_path / "td3" / "checkpoint.h5", **kw)
+    assert td3["control_levels"] == TD3_CONTROL_LEVELS == 11
+    assert td3["exact_mean"] == pytest.approx(sols[11].mean_on(cs), abs=1e-12)
+    dqn = evaluate_checkpoint(tmp_path / "dqn" / "checkpoint.h5", **kw)
+    assert dqn["control_levels"] is None
+    assert dqn["exact_mean"] == pytest.approx(sols[None].mean_on(cs), abs=1e-12)
+    fine = evaluate_checkpoint(tmp_path / "dqn" / "checkpoint.h5", control_levels=11, **kw)
+    assert fine["exact_mean"] == pytest.approx(sols[11].mean_on(cs), abs=1e-12)
+    assert fine["exact_mean"] > dqn["exact_mean"] + 1e-3
+    with h5py.File(tmp_path / "dqn" / "evaluation.h5") as f:
+        assert int(f.attrs["control_levels"]) == 11

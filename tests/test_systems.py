@@ -19,6 +19,7 @@ from hydra.utils import instantiate
 import pirl_cli.config  # noqa: F401  (registers the config schema that conf/config.yaml needs)
 from pirl_cli import analytic
 from pirl_cli.systems import CartPole, Dubins, Interval, Pendulum, Reach1D, System
+from pirl_cli.systems.planar import Planar
 
 torch.set_num_threads(1)
 
@@ -38,6 +39,8 @@ EXPECTED = {
                       "slice_psi0_fine": (81, 81), "sample1000": (1000,)}),
     "cartpole": (CartPole, 4, 2, 5, 0.02, "safety", (), ["x", "x_dot", "theta", "theta_dot"],
                  {"slice_theta": (21, 21), "slice_x": (21, 21), "sample1000": (1000,)}),
+    "planar": (Planar, 2, 2, 25, 0.1, "safety", (), ["x", "y"],
+               {"grid21": (21, 21), "grid81": (81, 81), "sample1000": (1000,)}),
 }
 NAMES = list(EXPECTED)
 
@@ -65,7 +68,8 @@ def test_yaml_instantiates_with_documented_sizes(systems, name):
     cls, n, w, A, dt, problem, periodic, names, sets = EXPECTED[name]
     s = systems[name]
     assert type(s) is cls and s.name == name
-    assert (s.state_dim, s.noise_dim, s.control_dim, s.num_actions) == (n, w, 1, A)
+    m = 2 if name == "planar" else 1
+    assert (s.state_dim, s.noise_dim, s.control_dim, s.num_actions) == (n, w, m, A)
     assert s.dt == dt and s.problem == problem and tuple(s.periodic) == periodic
     assert s.state_names == names
     assert s.omega_D.dim == n and s.omega_P.dim == n
@@ -169,19 +173,19 @@ def test_drift_diffusion_step_shapes(systems, name, lead):
                  + s.dt ** 0.5 * (sig @ xi.unsqueeze(-1)).squeeze(-1))
     assert x2.shape == (*lead, n)
     torch.testing.assert_close(x2, ref, rtol=0, atol=1e-12)
-    assert s.nominal(x).shape == (*lead, 1) and s.nominal(x).dtype == x.dtype
+    assert s.nominal(x).shape == (*lead, s.control_dim) and s.nominal(x).dtype == x.dtype
     assert s.nominal(x.float()).dtype == torch.float32
     assert s.signed_distance(x).shape == lead
     # one action row broadcast against a batch, and float32
     torch.testing.assert_close(s.drift(x.float(), s.actions[:1].float()),
-                               s.drift(x, s.actions[:1].expand(*lead, 1)).float())
+                               s.drift(x, s.actions[:1].expand(*lead, s.control_dim)).float())
 
 
 def test_drift_is_differentiable_in_x(systems):
     for s in systems.values():
         x = s.omega_P.from_unit(torch.rand(5, s.state_dim, dtype=torch.float64))
         x.requires_grad_(True)
-        f = s.drift(x, s.actions[:1].expand(5, 1))
+        f = s.drift(x, s.actions[:1].expand(5, s.control_dim))
         (g,) = torch.autograd.grad(f.sum(), x)
         assert torch.isfinite(g).all()
 
@@ -265,7 +269,8 @@ def test_dp_sees_box_safe_sets(systems):
 # ------------------------------------------------------------------- boundary samplers
 
 
-@pytest.mark.parametrize("name", ["interval", "pendulum", "dubins", "dubins_reach", "cartpole"])
+@pytest.mark.parametrize("name", ["interval", "pendulum", "dubins", "dubins_reach", "cartpole",
+                                  "planar"])
 def test_lateral_points_on_the_boundary(systems, name):
     s = systems[name]
     assert s.has_lateral

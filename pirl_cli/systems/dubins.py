@@ -25,6 +25,7 @@ from collections.abc import Mapping, Sequence
 
 import torch
 
+from .arena import Arena
 from .base import System
 from .interval import _floats
 
@@ -103,9 +104,7 @@ class Dubins(System):
                 raise ValueError(f"system.goal (center {gc}, radius {grad}) must lie inside C: "
                                  f"inside the box and clear of the obstacle")
             self.goal_center, self.goal_radius = gc, grad
-        # lengths of the pieces of dC: faces x = -L, x = +L, y = -L, y = +L, the obstacle circle
-        self._pieces = torch.tensor([2 * L] * 4 + [2 * math.pi * orad], dtype=torch.float64)
-        self._cum = torch.cumsum(self._pieces, 0) / self._pieces.sum()
+        self._arena = Arena(L, oc, orad)
 
     # --- physics ---------------------------------------------------------------------------
     def drift(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
@@ -118,12 +117,10 @@ class Dubins(System):
         return torch.tensor(self.sigma, dtype=torch.float64)
 
     def _obstacle_distance(self, x: torch.Tensor) -> torch.Tensor:
-        cx, cy = self.obstacle_center
-        return torch.hypot(x[..., 0] - cx, x[..., 1] - cy) - self.obstacle_radius
+        return self._arena.obstacle_distance(x)
 
     def signed_distance(self, x: torch.Tensor) -> torch.Tensor:
-        walls = torch.minimum(self.L - x[..., 0].abs(), self.L - x[..., 1].abs())
-        return torch.minimum(walls, self._obstacle_distance(x))
+        return self._arena.signed_distance(x)
 
     def target_distance(self, x: torch.Tensor) -> torch.Tensor:
         if self.goal_center is None:
@@ -173,22 +170,9 @@ class Dubins(System):
         """Points on ``dC`` from ``u [..., 4]``, uniform by arc length over the four faces and
         the obstacle circle: ``u[..., 0]`` picks the piece (by length), ``u[..., 1]`` places
         the point along it, ``u[..., 2]`` gives ``psi = -pi + 2 pi u``; ``u[..., 3]`` unused."""
-        L = self.L
-        piece = torch.searchsorted(self._cum.to(u), u[..., 0].contiguous(), right=True)
-        piece = piece.clamp(max=4)
-        s = u[..., 1]
-        along = -L + 2 * L * s
-        ang = 2 * math.pi * s
-        cx, cy = self.obstacle_center
-        r = self.obstacle_radius
-        side = torch.tensor([-L, L], dtype=u.dtype, device=u.device)
-        px = torch.where(piece < 2, side[piece.clamp(max=1)], along)
-        py = torch.where(piece < 2, along, side[(piece - 2).clamp(0, 1)])
-        circ = piece == 4
-        px = torch.where(circ, cx + r * torch.cos(ang), px)
-        py = torch.where(circ, cy + r * torch.sin(ang), py)
+        p = self._arena.boundary_points(u[..., 0], u[..., 1])
         psi = -math.pi + 2 * math.pi * u[..., 2]
-        return torch.stack((px, py, psi), dim=-1)
+        return torch.cat((p, psi[..., None]), dim=-1)
 
     def target_points(self, u: torch.Tensor) -> torch.Tensor:
         """Points on the goal circle from ``u [..., 4]``: ``u[..., 0]`` is the angle around the

@@ -1,0 +1,53 @@
+"""`pirl systems` end to end on a tiny budget (a subprocess, as a user runs it): the sweep over
+experiments and algorithms, one row per (experiment, algorithm), the exact reference named in
+each row, pictures and REPORT.md; bad settings are one line and exit 2."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from conftest import run_cli
+
+from pirl_cli.systems_report import Settings, policy_paths, train_command
+
+
+def test_train_command_sweeps_experiments_and_algorithms(tmp_path):
+    s = Settings(out=tmp_path, systems=("beard", "planar"), algorithms=("pirl", "td3_pirl"))
+    cmd = train_command(s)
+    assert "+experiment=beard,planar" in cmd and "algorithm=pirl,td3_pirl" in cmd
+    assert "algorithm=pirl,td3_pirl" not in train_command(Settings(out=tmp_path))
+
+
+def test_policy_paths_reach_the_standard_error():
+    for size in (19, 1000, 6561):
+        n = policy_paths(size)
+        assert n >= 100 and 0.5 / (size * n) ** 0.5 <= 5e-4 + 1e-12
+
+
+def test_systems_compares_algorithms_on_a_tiny_budget(tmp_path):
+    out = tmp_path / "report"
+    p = run_cli("systems", "systems=interval_noisy", "algorithms=pirl,td3_pirl", "seeds=2",
+                "episodes=6", "paths=10", "paths_policy=2", "n_jobs=1", "control_levels=5",
+                f"out={out}", "--json", timeout=600)
+    assert p.returncode == 0, p.stderr[-2000:]
+    doc = json.loads(p.stdout)
+    rows = doc["rows"]
+    assert [r["system"] for r in rows] == ["interval_noisy (pirl)", "interval_noisy (td3_pirl)"]
+    assert [r["algorithm"] for r in rows] == ["pirl", "td3_pirl"]
+    for r in rows:
+        assert r["experiment"] == "interval_noisy" and r["members"] == 2
+        assert r["reference"] == "dp over 5 control levels per input" and r["exact"]
+        assert len(r["gap"]) == 2 and "ensemble_gap" in r
+    text = (out / "REPORT.md").read_text()
+    assert "| interval_noisy (td3_pirl) |" in text and "exact DP over 5 control levels" in text
+    assert (out / "interval_noisy_td3_pirl_critic_truth_error.png").stat().st_size > 0
+
+
+@pytest.mark.parametrize("arg,needle", [("systems=nope", "unknown system 'nope'"),
+                                        ("control_levels=1", "control_levels='1' is invalid"),
+                                        ("seeds=0", "seeds='0' is invalid")])
+def test_systems_bad_settings_are_one_line(tmp_path, arg, needle):
+    p = run_cli("systems", arg, f"out={tmp_path}")
+    assert p.returncode == 2 and needle in p.stderr, p.stderr
+    assert len(p.stderr.strip().splitlines()) == 1
