@@ -260,3 +260,28 @@ def test_fuzz_mutated_checkpoints(tmp_path, valid_checkpoint, mutation):
     if mutation[1].startswith("weights") or mutation[1] in ("config", "format",
                                                               "format_version", "seeds"):
         assert result.exit_code == 2, mutation
+
+
+def test_td3_non_finite_loss_leaves_the_last_good_checkpoint(tmp_path):
+    """The same guard on TD3-PIRL (issue 13): the run stops naming the term and the member, and
+    every float array of the checkpoint on disk (critics, actor, targets, both optimisers) is
+    finite and from before the failing episode."""
+    cfg = make_cfg("algorithm=td3_pirl", "progress=false", "episodes=200", "mu=1e39",
+                   "tau_D=0.5", "checkpoint_every=1", "num_seeds=2")
+    with pytest.raises(NonFiniteLoss) as info:
+        train(cfg, tmp_path / "nan")
+    m = re.search(r"became non-finite in episode (\d+) of member (\d+)", str(info.value))
+    assert m, str(info.value)
+    episode, member = int(m.group(1)), int(m.group(2))
+    seen = []
+    with h5py.File(tmp_path / "nan" / "checkpoint.h5", "r") as f:
+        def check(name, obj):
+            # (metrics/ pads the shorter members' records with NaN by design)
+            if isinstance(obj, h5py.Dataset) and obj.dtype.kind == "f" and \
+                    not name.startswith("metrics/"):
+                assert np.all(np.isfinite(obj[()])), name
+                seen.append(name)
+        f.visititems(check)
+        assert int(f["episodes"][member]) < episode
+    assert any(n.startswith("actor") for n in seen) and any("optim" in n for n in seen)
+    Critic.load(tmp_path / "nan" / "checkpoint.h5")
