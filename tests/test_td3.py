@@ -176,11 +176,17 @@ def test_actor_controls_stay_in_the_box_and_evaluate_simulates_the_actor(tmp_pat
     for member in (0, 1, "ensemble"):
         u = critic.policy(member)(torch.full((300,), 7), x)
         assert u.shape == (300, 1) and float(u.abs().max()) <= 1.0
-    # the value is Q(s, pi(s)) of the twins' minimum; the ensemble picks among members' pi
+    # the value is Q(s, pi(s)) of the twins' mean (algorithm.value, the default) or minimum;
+    # the ensemble picks among members' pi
+    assert critic.value_of == "mean"
     v = critic.value(0.7, x[:5])
     a = critic.actions(0.7, x[:5])
     s = torch.cat((torch.full((5, 1), 0.7, dtype=DT), x[:5]), -1).float()
     assert torch.allclose(v, critic._q(s, a.float()))
+    critic.value_of = "min"
+    v_min = critic.value(0.7, x[:5])
+    assert bool((v_min <= v).all()) and not torch.equal(v_min, v)
+    critic.value_of = "mean"
     ens = critic.ensemble_actions(0.7, x[:5])
     assert all(any(torch.allclose(ens[b], a[k, b]) for k in range(2)) for b in range(5))
     from pirl_cli.evaluate import evaluate_checkpoint

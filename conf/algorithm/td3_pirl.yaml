@@ -13,5 +13,10 @@ policy_delay: 2
 explore_noise: 0.2      # Gaussian exploration std, a fraction of the box's half-width
 target_noise: 0.2       # target-policy smoothing std (fraction of the half-width) ...
 target_noise_clip: 0.5  # ... and its clip
-value: min              # the value estimate Q(s, pi(s)): min of the twins, or mean
+value: mean             # the value estimate Q(s, pi(s)): mean of the twins, or min. Measured
+                        # (8 seeds 2000-2007 each, tau = 2, vs the DP over 11 levels): the
+                        # members' median MSE 0.0116 / 0.0134 (mean / min) on beard, 0.0081 /
+                        # 0.0085 on interval_noisy, 0.435 / 0.447 on planar; both are biased
+                        # low, the mean less (-0.087 / -0.095 on beard). Evaluation only: the
+                        # TD targets always take the min (clipped double Q).
 boundary_actions: all   # (TD3 always imposes the boundary conditions on sampled actions)
