@@ -66,7 +66,10 @@ def test_invalid_values_name_their_key(override, key):
     assert str(err.value).startswith(key)
 
 
-SYSTEM_EXPERIMENTS = ("interval", "reach1d", "pendulum", "dubins", "dubins_reach", "cartpole")
+# a system's documented default (pirl systems): experiment -> its system
+SYSTEM_EXPERIMENTS = {"interval": "interval", "reach1d": "reach1d", "pendulum": "pendulum",
+                      "dubins": "dubins", "dubins_reach": "dubins_reach", "cartpole": "cartpole",
+                      "planar": "planar", "beard": "beard", "interval_noisy": "interval"}
 
 
 def _experiments() -> list[str]:
@@ -88,7 +91,7 @@ def test_every_experiment_config_composes_and_validates(name):
     assert full.num_seeds == 8  # 8 seeds, as one ensemble per setting
     params = full.hydra.sweeper.params or {}
     if name in SYSTEM_EXPERIMENTS:  # a system's documented default: one setting
-        assert full.system.name == name and not params
+        assert full.system.name == SYSTEM_EXPERIMENTS[name] and not params
         validate_train(make_cfg(f"+experiment={name}"))
         return
     assert params, f"experiment {name} sweeps nothing"
@@ -98,3 +101,9 @@ def test_every_experiment_config_composes_and_validates(name):
             cfg = make_cfg(f"+experiment={name}", f"{key}={v}")
             validate_train(cfg)
     assert str(full.hydra.launcher._target_).endswith("JoblibLauncher")
+
+
+def test_systems_report_experiments_are_the_documented_defaults():
+    from pirl_cli.systems_report import EXPERIMENTS
+
+    assert set(EXPERIMENTS) == set(SYSTEM_EXPERIMENTS)
