@@ -251,7 +251,8 @@ def write_report(s: Settings, rows: list[dict], figs: list[str], wall, t_train, 
              f"{t_eval / 60:.1f} min) on {platform.machine()} with {os.cpu_count()} cores, "
              f"torch {torch.__version__}. Each system: `pirl train +experiment=NAME` (its "
              f"documented default) with {s.seeds} seeds from {s.seed}"
-             + (" (held out: the defaults were tuned on seeds 0-15)" if s.seed >= 16 else "")
+             + (" (held out: whatever tuning the defaults had used seeds 0-15)"
+                if s.seed >= 16 else "")
              + f", `pirl evaluate` with {s.paths} Monte Carlo paths per state of the critic set "
              f"and, on the policy set, "
              + (f"{s.paths_policy}" if s.paths_policy else "enough for a standard error of "
