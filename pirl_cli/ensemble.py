@@ -70,6 +70,23 @@ class EnsembleRun:
         self.records: list[list[tuple]] = [[] for _ in range(K)]
         self.ended: list[int] = []  # members whose episode ended in the last step
 
+    def _init_from_config(self, cfg, derived: dict) -> list[torch.Generator]:
+        """The setup every algorithm shares: members' seeds ``seed + k``, the learning-rate
+        schedule, the system, ``lam``, ``mu``, ``N_D``, ``tau``, the dtype; returns one
+        generator per member seeded with its seed (the networks' initialisation draws)."""
+        a = cfg.algorithm
+        K = int(cfg.num_seeds)
+        EnsembleRun.__init__(self, K, [int(cfg.seed) + k for k in range(K)], a.lr, a.lr_final,
+                             a.lr_decay_episodes)
+        self.cfg = cfg
+        self.system = derived["system"]
+        self.lam = float(derived["lam"])
+        self.mu = float(cfg.mu)
+        self.N_D = derived["n_tau_D"]
+        self.tau = float(cfg.tau)
+        self.dtype = getattr(torch, cfg.dtype)
+        return [torch.Generator().manual_seed(s) for s in self.seeds]
+
     @property
     def global_step(self) -> int:
         """Steps of the run so far: those of the member that has taken the most."""

@@ -60,18 +60,8 @@ class TD3Trainer(EnsembleRun):
     """The state of a TD3-PIRL ensemble run and its step (see the module docstring)."""
 
     def __init__(self, cfg: DictConfig, derived: dict):
-        a = cfg.algorithm
-        K = int(cfg.num_seeds)
-        super().__init__(K, [int(cfg.seed) + k for k in range(K)], a.lr, a.lr_final,
-                         a.lr_decay_episodes)
-        self.cfg = cfg
-        self.system = system = derived["system"]
-        self.lam = float(derived["lam"])
-        self.mu = float(cfg.mu)
-        self.N_D = derived["n_tau_D"]
-        self.tau = float(cfg.tau)
-        self.dtype = dtype = getattr(torch, cfg.dtype)
-        gens = [torch.Generator().manual_seed(s) for s in self.seeds]
+        gens = self._init_from_config(cfg, derived)
+        a, K, system, dtype = cfg.algorithm, self.K, self.system, self.dtype
         n, w, m = system.state_dim, system.noise_dim, system.control_dim
         self.n, self.m = n, m
         self.s_dim, self.in_dim = 1 + n, 1 + n + m
