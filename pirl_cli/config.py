@@ -24,6 +24,7 @@ class ConfigError(Exception):
 class NetworkConfig:
     hidden: list[int] = field(default_factory=lambda: [32, 32, 32])
     activation: str = "tanh"
+    normalize_inputs: bool = False
 
 
 @dataclass

@@ -27,7 +27,7 @@ from omegaconf import DictConfig
 
 from .config import ConfigError, build_system
 from .errors import one_line
-from .model import EnsembleMLP, padded_outputs, theta_from_weights
+from .model import EnsembleMLP, padded_outputs, run_input_map, theta_from_weights
 from .montecarlo import Policy
 from .storage import (
     CHECKPOINT_FORMAT,
@@ -131,10 +131,12 @@ class Critic:
         raise NotImplementedError
 
 
-def _model(cfg, in_dim: int, out_dim: int, members: int) -> EnsembleMLP:
+def _model(cfg, system: System, in_dim: int, out_dim: int, members: int,
+           control: bool = False) -> EnsembleMLP:
     gens = [torch.Generator().manual_seed(0) for _ in range(members)]
     m = EnsembleMLP(in_dim, list(cfg.network.hidden), out_dim, str(cfg.network.activation),
-                    gens, dtype=getattr(torch, str(cfg.dtype)))
+                    gens, dtype=getattr(torch, str(cfg.dtype)),
+                    input_map=run_input_map(cfg, system, float(cfg.tau), control))
     m.requires_grad_(False)
     return m
 
@@ -144,7 +146,7 @@ class DQNCritic(Critic):
 
     def __init__(self, cfg, system, seeds, episodes, path, weights: dict):
         super().__init__(cfg, system, seeds, episodes, path)
-        self.model = _model(cfg, 1 + system.state_dim, system.num_actions, len(seeds))
+        self.model = _model(cfg, system, 1 + system.state_dim, system.num_actions, len(seeds))
         with torch.no_grad():
             self.model.theta.copy_(theta_from_weights(weights, self.model))
 
@@ -191,8 +193,8 @@ class TD3Critic(Critic):
     def __init__(self, cfg, system, seeds, episodes, path, weights: dict, actor: dict):
         super().__init__(cfg, system, seeds, episodes, path)
         K, n, m = len(seeds), system.state_dim, system.control_dim
-        self.critic = _model(cfg, 1 + n + m, padded_outputs(1), 2 * K)
-        self.actor = _model(cfg, 1 + n, padded_outputs(m), K)
+        self.critic = _model(cfg, system, 1 + n + m, padded_outputs(1), 2 * K, control=True)
+        self.actor = _model(cfg, system, 1 + n, padded_outputs(m), K)
         self.m = m
         flat = {}
         for i in range(self.critic.num_layers):

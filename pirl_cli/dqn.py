@@ -26,7 +26,7 @@ from omegaconf import DictConfig
 from . import problem
 from .ensemble import EnsembleRun
 from .losses import fused_terms_and_grad, td_target
-from .model import EnsembleMLP, theta_from_weights
+from .model import EnsembleMLP, run_input_map, theta_from_weights
 from .optim import MaskedAdam
 from .replay import EnsembleReplay
 from .rng import ChunkTables, MemberStreams, normals
@@ -41,7 +41,8 @@ class DQNTrainer(EnsembleRun):
         n, w = system.state_dim, system.noise_dim
         self.in_dim = 1 + n
         self.model = EnsembleMLP(self.in_dim, list(cfg.network.hidden), system.num_actions,
-                                 cfg.network.activation, gens, dtype=dtype)
+                                 cfg.network.activation, gens, dtype=dtype,
+                                 input_map=run_input_map(cfg, system, self.tau))
         self.theta = self.model.theta
         self.theta_hat = self.theta.detach().clone()
         self.opt = MaskedAdam(self.theta, lr=a.lr)
@@ -164,7 +165,7 @@ class DQNTrainer(EnsembleRun):
         ws = hs.ws
         s_D, a_D, r_D, s2_D, done_D = self.replay.sample(hs.at(hs.replay_u, j))
         # 6. TD target from the target network
-        q_online = (_forward(self.model, hs.online_layers, s2_D) if self.double_q
+        q_online = (_forward(self.model, hs.online_layers(self), s2_D) if self.double_q
                     else None)
         y_D = td_target(_forward(self.model, hs.target_layers(self), s2_D), r_D, done_D,
                         q_online)
@@ -264,7 +265,8 @@ class _HotState(ChunkTables):
         self.q_B = ws.zg[-1][:, :tr.nB]
         self.s_P = ws.acts[0][:, ws.p0:ws.p1] if ws.nc else None
         # views of the online parameters (shared storage: they see the optimiser's steps)
-        self.online_layers = tr.model.layers(self.theta)
+        self._online_layers = tr.model.layers(self.theta)
+        self.folded = tr.model.input_map is not None  # then layer 0 is recomputed every time
         self.replay_slice = tr.slices["replay"]
         self._hat_src, self._hat_layers = None, None
         self._ready_src = None
@@ -291,7 +293,17 @@ class _HotState(ChunkTables):
             return True
         return False
 
+    def online_layers(self, tr: DQNTrainer) -> list:
+        """What the online network applies (:meth:`EnsembleMLP.effective_layers`)."""
+        if self.folded:
+            return tr.model.effective_layers(self.theta)
+        return self._online_layers
+
     def target_layers(self, tr: DQNTrainer) -> list:
+        """What the target network applies (views cached while ``theta_hat`` is the same
+        tensor: the soft update is in place)."""
+        if self.folded:
+            return tr.model.effective_layers(tr.theta_hat.detach())
         if self._hat_src is not tr.theta_hat:  # load() replaces theta_hat
             self._hat_src = tr.theta_hat
             self._hat_layers = tr.model.layers(tr.theta_hat.detach())

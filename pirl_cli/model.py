@@ -27,6 +27,14 @@ Two implementations:
   ``tests/test_derivatives.py``.
 
 No output squashing: a sigmoid would flatten gradients near 0 and 1 (DESIGN 6).
+
+Input normalisation (``network.normalize_inputs``, :class:`InputMap`): the network sees
+``s' = (s - c) * r`` (``c`` the centre, ``r = 2 / width`` of the sampling box, so ``s'`` spans
+``[-1, 1]`` per coordinate). The map is folded into the first layer, ``W_0' = diag(r) W_0``,
+``b_0' = b_0 - c W_0'``, so every path (forward, the jet, the workspace) runs unchanged on raw
+``s`` and raw tangents: a tangent row has no bias, so it gets ``t W_0' = (t r) W_0``, exactly the
+chain rule of ``s -> s'``. The parameters stay ``(W_0, b_0)``; the workspace's reverse pass maps
+its gradients back: ``dL/dW_0 = diag(r) (dL/dW_0' - c^T dL/db_0')``, ``dL/db_0 = dL/db_0'``.
 """
 
 from __future__ import annotations
@@ -67,6 +75,39 @@ def padded_outputs(n: int) -> int:
     """The output width of a network with ``n`` outputs that are read (see MIN_OUTPUTS)."""
     return max(int(n), MIN_OUTPUTS)
 
+
+@dataclass(frozen=True)
+class InputMap:
+    """The affine input map ``s' = (s - shift) * scale`` (per input coordinate).
+
+    Why: the coordinates of a system's state can differ in range by orders of magnitude
+    (cart-pole: ``|theta| < 0.21`` against ``|x| < 2.4``), and a coordinate with a small range
+    barely moves a tanh unit at the default initialisation. Mapping every coordinate's sampling
+    range onto ``[-1, 1]`` is the standard remedy (the network then learns in those units).
+    """
+
+    shift: Tensor  # [d]
+    scale: Tensor  # [d]
+
+    @staticmethod
+    def from_bounds(lo: Sequence[float], hi: Sequence[float]) -> InputMap:
+        """The map of the box ``prod_i [lo_i, hi_i]`` onto ``[-1, 1]^d`` (a degenerate side
+        keeps scale 1)."""
+        lo_t = torch.as_tensor([float(v) for v in lo], dtype=torch.float64)
+        hi_t = torch.as_tensor([float(v) for v in hi], dtype=torch.float64)
+        width = hi_t - lo_t
+        scale = torch.where(width > 0, 2.0 / torch.where(width > 0, width, 1.0), 1.0)
+        return InputMap((lo_t + hi_t) / 2, scale)
+
+    def to(self, dtype: torch.dtype) -> InputMap:
+        return InputMap(self.shift.to(dtype), self.scale.to(dtype))
+
+    def fold(self, W: Tensor, b: Tensor) -> tuple[Tensor, Tensor]:
+        """``(W' = diag(scale) W, b' = b - shift W')`` for ``W [K, d, h]``, ``b [K, 1, h]``
+        (differentiable: autograd gives the parameters' gradients through it)."""
+        W_eff = W * self.scale[:, None]
+        return W_eff, b - torch.matmul(self.shift, W_eff).unsqueeze(1)
+
 ACTIVATIONS: dict[str, Activation] = {
     # tanh' = 1 - y^2, tanh'' = -2 y tanh', tanh''' = tanh' (4 - 6 tanh')
     "tanh": Activation(torch.tanh, lambda z, y: 1.0 - y * y, lambda z, y, d1: -2.0 * y * d1,
@@ -78,6 +119,17 @@ ACTIVATIONS: dict[str, Activation] = {
                            lambda z, y, d1: d1 * (1.0 - d1),
                            lambda z, y, d1, d2: d2 * (1.0 - 2.0 * d1)),
 }
+
+
+def run_input_map(cfg, system, tau: float, control: bool = False) -> InputMap | None:
+    """A run's input map: :func:`pirl_cli.problem.input_bounds` onto ``[-1, 1]`` when
+    ``network.normalize_inputs`` (absent from configs saved before it existed: off), else
+    None."""
+    if not bool(cfg.network.get("normalize_inputs", False)):
+        return None
+    from .problem import input_bounds
+
+    return InputMap.from_bounds(*input_bounds(system, tau, control))
 
 
 class EnsembleMLP(nn.Module):
@@ -94,6 +146,7 @@ class EnsembleMLP(nn.Module):
         out_dim: number of actions.
         activation: one of :data:`ACTIVATIONS`.
         generators: one ``torch.Generator`` per member, used for the initialisation.
+        input_map: the affine map folded into the first layer (None: inputs as they are).
     """
 
     def __init__(
@@ -104,8 +157,13 @@ class EnsembleMLP(nn.Module):
         activation: str,
         generators: Sequence[torch.Generator],
         dtype: torch.dtype = torch.float32,
+        input_map: InputMap | None = None,
     ):
         super().__init__()
+        if input_map is not None and tuple(input_map.shift.shape) != (int(in_dim),):
+            raise ValueError(f"the input map has {tuple(input_map.shift.shape)} coordinates, "
+                             f"the network {in_dim}")
+        self.input_map = None if input_map is None else input_map.to(dtype)
         if activation not in ACTIVATIONS:
             raise ValueError(
                 f"network.activation={activation!r} is unknown; choose from {sorted(ACTIVATIONS)}"
@@ -149,10 +207,18 @@ class EnsembleMLP(nn.Module):
             out.append((w, b))
         return out
 
+    def effective_layers(self, theta: Tensor | None = None) -> list[tuple[Tensor, Tensor]]:
+        """:meth:`layers` with the input map folded into the first (a computed pair, not a view,
+        when there is a map; plain views otherwise): what the network applies to raw inputs."""
+        layers = self.layers(theta)
+        if self.input_map is not None:
+            layers[0] = self.input_map.fold(*layers[0])
+        return layers
+
     def forward(self, s: Tensor, theta: Tensor | None = None) -> Tensor:
         """``Q(s, .)`` for ``s [K, B, in_dim]`` -> ``[K, B, out_dim]`` (``theta`` default: own)."""
         a = s
-        layers = self.layers(theta)
+        layers = self.effective_layers(theta)
         last = len(layers) - 1
         for i, (w, b) in enumerate(layers):
             a = torch.baddbmm(b, a, w)
@@ -185,7 +251,7 @@ class EnsembleMLP(nn.Module):
         P = E + B
         # rows: primal (E + B) | t_v (B) | t_j (B w) | S (B, from layer 1 on: its input is 0)
         rows = torch.cat((s_extra, s, v, dirs.reshape(K, B * w, d)), dim=1)
-        layers = self.layers()
+        layers = self.effective_layers()
         last = len(layers) - 1
         for i, (wt, b) in enumerate(layers):
             z = torch.bmm(rows, wt)
@@ -345,6 +411,14 @@ class JetWorkspace:
         self._two = torch.full((), 2.0, dtype=dtype)
         self._zero = torch.zeros((), dtype=dtype)
         self._layers_src, self._layers = None, None
+        imap = model.input_map
+        if imap is not None:  # the folded first layer, refreshed from theta on every pass
+            h1 = widths[1]
+            self._W0 = z(K, d, h1)
+            self._b0 = z(K, 1, h1)
+            self._scale_col = imap.scale.view(1, d, 1)
+            self._neg_shift_row = (-imap.shift).view(1, 1, d).expand(K, 1, d)
+            self._neg_shift_col = (-imap.shift).view(1, d, 1)
         self.a_greedy = torch.zeros(K, G, dtype=torch.long)
         self.a_B, self.a_P, self.a_env = (self.a_greedy[:, :p0], self.a_greedy[:, p0:p1],
                                           self.a_greedy[:, G - 1])
@@ -373,7 +447,13 @@ class JetWorkspace:
             views = self.model.layers(theta.detach())
             self._layers = [(W, b, W.transpose(1, 2)) for W, b in views]
             self._layers_src = theta
-
+            if self.model.input_map is not None:
+                self._raw0 = self._layers[0]
+                self._layers[0] = (self._W0, self._b0, self._W0.transpose(1, 2))
+        if self.model.input_map is not None:  # theta moves in place: fold it every time
+            W, b, _ = self._raw0
+            torch.mul(W, self._scale_col, out=self._W0)
+            torch.baddbmm(b, self._neg_shift_row, self._W0, out=self._b0)
         return self._layers
 
     # -- forward ----------------------------------------------------------------------------
@@ -497,6 +577,10 @@ class JetWorkspace:
             torch.sum(lv.gz_prim, dim=1, out=lv.gb)
             if i > 0:
                 torch.bmm(lv.gz, WT, out=self.gin[i])
+        if self.model.input_map is not None:
+            # back through the fold: dL/dW_0 = diag(scale) (dL/dW_0' - shift^T dL/db_0')
+            gW, gb = self.layer_views[0].gW, self.layer_views[0].gb
+            gW.addcmul_(self._neg_shift_col, gb.unsqueeze(1)).mul_(self._scale_col)
         return torch.cat(self._gflat, dim=1, out=self.grad)
 
 

@@ -78,6 +78,20 @@ def to_input(n: torch.Tensor, x: torch.Tensor, dt: float) -> torch.Tensor:
     return torch.cat(((n.to(x.dtype) * dt)[..., None], x), dim=-1)
 
 
+def input_bounds(system: System, tau: float, control: bool = False
+                 ) -> tuple[list[float], list[float]]:
+    """The box the network's inputs are sampled from: ``[0, tau] x Omega_P`` (``x`` the
+    control box for an actor-critic's ``Q([h, x, a])``), as ``(lo, hi)``; what
+    ``network.normalize_inputs`` maps onto ``[-1, 1]`` (:class:`pirl_cli.model.InputMap`)."""
+    lo = [0.0, *system.omega_P.lo.tolist()]
+    hi = [float(tau), *system.omega_P.hi.tolist()]
+    if control:
+        box = system.control_box
+        lo += box[:, 0].tolist()
+        hi += box[:, 1].tolist()
+    return lo, hi
+
+
 # --- collocation samplers (DESIGN 3: S_P and S_B) -----------------------------------------
 # Samplers take uniforms ``U[0,1)`` drawn by the caller from its own generator, so that every
 # member of an ensemble consumes exactly the draws a standalone run would.

@@ -43,7 +43,7 @@ from omegaconf import DictConfig
 from . import problem
 from .ensemble import EnsembleRun
 from .losses import fused_terms_and_grad
-from .model import EnsembleMLP, padded_outputs, theta_from_weights
+from .model import EnsembleMLP, padded_outputs, run_input_map, theta_from_weights
 from .optim import MaskedAdam
 from .replay import EnsembleReplay
 from .rng import ChunkTables, MemberStreams, normals
@@ -68,8 +68,10 @@ class TD3Trainer(EnsembleRun):
         hidden, act = list(cfg.network.hidden), cfg.network.activation
         # twin critics: [Q_1 of every member | Q_2 of every member]; then the actors
         self.critic = EnsembleMLP(self.in_dim, hidden, padded_outputs(1), act, gens + gens,
-                                  dtype=dtype)
-        self.actor = EnsembleMLP(self.s_dim, hidden, padded_outputs(m), act, gens, dtype=dtype)
+                                  dtype=dtype,
+                                  input_map=run_input_map(cfg, system, self.tau, True))
+        self.actor = EnsembleMLP(self.s_dim, hidden, padded_outputs(m), act, gens, dtype=dtype,
+                                 input_map=run_input_map(cfg, system, self.tau))
         self.theta = self.critic.theta  # [2K, P]
         self.phi = self.actor.theta  # [K, P_a]
         self.theta_hat = self.theta.detach().clone()
