@@ -57,6 +57,7 @@ class AlgorithmConfig:
     target_noise: float = 0.2  # td3: target-policy smoothing std (fraction of half-width)
     target_noise_clip: float = 0.5  # td3: its clip (fraction of half-width)
     value: str = "min"  # td3: the value Q(s, pi(s)) of the twins' min or mean
+    target_q: str = "min"  # td3: the TD target's Qhat(s', a') of the twins: min (TD3) or mean
 
 
 @dataclass
@@ -265,6 +266,8 @@ def validate_train(cfg: DictConfig) -> dict:
             _need(a[key] >= 0, f"algorithm.{key}", a[key],
                   "need >= 0 (a fraction of the box's half-width)")
         _need(a.value in ("min", "mean"), "algorithm.value", a.value, "use min or mean")
+        _need(a.target_q in ("min", "mean"), "algorithm.target_q", a.target_q,
+              "use min (clipped double Q) or mean")
     _need(a.learning_starts <= a.replay_capacity, "algorithm.learning_starts",
           a.learning_starts, f"must be <= algorithm.replay_capacity={a.replay_capacity}")
     _need(0 <= a.eps_min <= a.eps_start <= 1, "algorithm.eps_start", a.eps_start,

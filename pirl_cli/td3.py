@@ -14,7 +14,9 @@ still training (finished members are frozen, :mod:`pirl_cli.ensemble`):
 5. store ``(s, a, r, s', done)`` (``a`` the control value); sample ``S_D``;
 6. the TD target with target-policy smoothing and clipped double Q:
    ``a' = clip(pi_hat(s') + clip(eps, -c r, c r), box)``, ``eps ~ N(0, (target_noise r)^2)``,
-   ``y = r + (1 - done) min_i Qhat_i(s', a')`` (undiscounted);
+   ``y = r + (1 - done) min_i Qhat_i(s', a')`` (undiscounted; ``algorithm.target_q=mean``
+   takes the twins' mean instead: undiscounted, the min's downward bias adds up over the
+   ``N`` steps of an episode instead of fading with a discount);
 7. one Adam step of both critics on ``L = L_D + lam L_P + mu L_B``: ``L_P`` the PDE residual of
    each critic at ``S_P`` with ``a* = pi(s)`` held constant (tangents zero on the action input:
    the operator of the DQN variant, the 1/2 on the trace, the action value in the drift and
@@ -81,6 +83,7 @@ class TD3Trainer(EnsembleRun):
         self.opt_actor = MaskedAdam(self.phi, lr=self.actor_lr)
         self.eta = float(a.eta)
         self.policy_delay = int(a.policy_delay)
+        self.target_min = str(a.get("target_q", "min")) == "min"
         box = system.control_box.to(dtype)
         self.lo, self.hi = box[:, 0], box[:, 1]
         self.centre, self.half = (self.hi + self.lo) / 2, (self.hi - self.lo) / 2
@@ -199,7 +202,8 @@ class TD3Trainer(EnsembleRun):
                               min=-self.target_clip * self.half,
                               max=self.target_clip * self.half)
             a2 = torch.clamp(self.act(self.phi_hat, s2_D) + eps, min=self.lo, max=self.hi)
-            q2 = self.q_pair(self.theta_hat, s2_D, a2).min(0).values
+            q2_pair = self.q_pair(self.theta_hat, s2_D, a2)
+            q2 = q2_pair.min(0).values if self.target_min else q2_pair.mean(0)
             y = torch.where(done_D, r_D, r_D + q2)
         # 7. both critics: the fused PIRL update of the 2K-member ensemble
         ws = hs.ws

@@ -200,3 +200,16 @@ def test_squash_maps_onto_the_box():
     z = torch.tensor([[-50.0, 0.0, 50.0]]).T
     u = squash(z, torch.tensor([0.5]), torch.tensor([1.5]))
     assert torch.allclose(u[:, 0], torch.tensor([-1.0, 0.5, 2.0]))
+
+
+def test_target_q_mean_changes_the_td_target_and_is_validated():
+    """``algorithm.target_q=mean``: the TD target takes the twins' mean (>= their min), so the
+    same seed trains differently; anything but min/mean is a one-line config error."""
+    from pirl_cli.config import ConfigError
+
+    a = _run("num_seeds=1", "seed=3", episodes=12)
+    b = _run("num_seeds=1", "seed=3", "algorithm.target_q=mean", episodes=12)
+    assert a.target_min and not b.target_min
+    assert not torch.equal(a.theta, b.theta)
+    with pytest.raises(ConfigError, match="algorithm.target_q"):
+        validate_train(make_cfg(*BASE, "algorithm.target_q=max"))

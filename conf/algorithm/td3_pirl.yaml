@@ -19,4 +19,6 @@ value: mean             # the value estimate Q(s, pi(s)): mean of the twins, or 
                         # 0.0085 on interval_noisy, 0.435 / 0.447 on planar; both are biased
                         # low, the mean less (-0.087 / -0.095 on beard). Evaluation only: the
                         # TD targets always take the min (clipped double Q).
+target_q: min           # the TD target's Qhat(s', a'): min of the twins (clipped double Q,
+                        # TD3) or mean
 boundary_actions: all   # (TD3 always imposes the boundary conditions on sampled actions)
