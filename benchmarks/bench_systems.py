@@ -278,8 +278,8 @@ class Naive:
 
 
 # --- checks -----------------------------------------------------------------------------------
-def ours(name: str, K: int) -> Trainer:
-    cfg = compose_cfg(name, f"num_seeds={K}")
+def ours(name: str, K: int, *overrides: str) -> Trainer:
+    cfg = compose_cfg(name, f"num_seeds={K}", *overrides)
     tr = Trainer(cfg, validate_train(cfg))
     for _ in range(int(cfg.algorithm.learning_starts) + 20):  # every later step updates
         tr.step(10**9)
@@ -448,6 +448,9 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     ap.add_argument("--systems", default=",".join(SYSTEMS),
                     help=f"comma-separated systems (default: all: {','.join(SYSTEMS)})")
+    ap.add_argument("--normalize", action="store_true",
+                    help="also time K=8 with network.normalize_inputs=true (the folded input "
+                         "map), interleaved with the rest")
     opt = ap.parse_args()
     names = [n.strip() for n in opt.systems.split(",") if n.strip()]
     torch.set_num_threads(opt.threads)
@@ -480,6 +483,12 @@ def main() -> None:
         contenders[f"{name}/naive"] = naive.step
         for K, tr in trainers.items():
             contenders[f"{name}/ours_K{K}"] = (lambda t=tr: t.step(10**9))
+        if opt.normalize:
+            tr_map = ours(name, 8, "network.normalize_inputs=true")
+            ok = check_fused_path(name, tr_map) and ok
+            status[name] = "ok" if ok else "PROBLEM"
+            contenders[f"{name}/ours_K8_mapped"] = (lambda t=tr_map: t.step(10**9))
+            steps[f"{name}/ours_K8_mapped"] = n_steps["ours_K8"]
         for k in n_steps:
             steps[f"{name}/{k}"] = n_steps[k]
     calls_before = SENT.reference_calls()
@@ -502,6 +511,10 @@ def main() -> None:
         k1, k8 = med[f"{name}/ours_K1"], med[f"{name}/ours_K8"] / 8
         out(f"{name}_ratio_naive_over_ours_K1", nv / k1)
         out(f"{name}_ratio_naive_over_ours_K8_per_seed", nv / k8)
+        if opt.normalize:
+            km = med[f"{name}/ours_K8_mapped"]
+            out(f"{name}_ours_K8_mapped_ms_per_step", 1e3 * km)
+            out(f"{name}_ratio_mapped_over_plain_K8", km / med[f"{name}/ours_K8"])
         rows.append(f"| {name} | {'/'.join(map(str, dims[name]))} | {1e3 * nv:.3g} | "
                     f"{1e3 * k1:.3g} ({nv / k1:.1f}x) | {1e3 * k8:.3g} ({nv / k8:.1f}x) | "
                     f"{status[name]} |")

@@ -58,6 +58,8 @@ class AlgorithmConfig:
     target_noise_clip: float = 0.5  # td3: its clip (fraction of half-width)
     value: str = "min"  # td3: the value Q(s, pi(s)) of the twins' min or mean
     target_q: str = "min"  # td3: the TD target's Qhat(s', a') of the twins: min (TD3) or mean
+    presquash_penalty: float = 0.0  # td3: beta of the actor's penalty beta relu(|z| - z_max)^2
+    presquash_max: float = 3.0  # td3: z_max (the pre-squash output's free range)
 
 
 @dataclass
@@ -268,6 +270,9 @@ def validate_train(cfg: DictConfig) -> dict:
         _need(a.value in ("min", "mean"), "algorithm.value", a.value, "use min or mean")
         _need(a.target_q in ("min", "mean"), "algorithm.target_q", a.target_q,
               "use min (clipped double Q) or mean")
+        _need(a.presquash_penalty >= 0, "algorithm.presquash_penalty", a.presquash_penalty,
+              "need >= 0 (0 = no penalty)")
+        _need(a.presquash_max > 0, "algorithm.presquash_max", a.presquash_max, "need > 0")
     _need(a.learning_starts <= a.replay_capacity, "algorithm.learning_starts",
           a.learning_starts, f"must be <= algorithm.replay_capacity={a.replay_capacity}")
     _need(0 <= a.eps_min <= a.eps_start <= 1, "algorithm.eps_start", a.eps_start,

@@ -24,8 +24,14 @@ still training (finished members are frozen, :mod:`pirl_cli.ensemble`):
    (they hold for every action); computed by the same fused forward-mode workspace as the DQN
    (:class:`pirl_cli.model.JetWorkspace` with one output and inputs ``[h, x, a]``);
 8. every ``policy_delay``-th update of a member: one Adam step of its actor on
-   ``-mean Q_1(s, pi(s))`` over ``S_D`` (autograd through ``Q_1``'s input), and the soft update
-   of the target actor and critics (``eta``).
+   ``-mean Q_1(s, pi(s)) + beta mean relu(|z| - z_max)^2`` over ``S_D`` (autograd through
+   ``Q_1``'s input; ``z`` the actor's output before the squash, ``beta =
+   algorithm.presquash_penalty``, ``z_max = algorithm.presquash_max``), and the soft update of
+   the target actor and critics (``eta``). The penalty is zero while ``|z| <= z_max`` (``tanh(3)
+   = 0.995``: the box's edge stays reachable, as a bang-bang optimum needs). Without it an actor
+   that an early critic pushes into a corner of the box stays there: ``tanh'(z)`` vanishes, and
+   so does the critic's gradient through it (measured on planar: |z| of 5 to 16 at 95-100% of
+   the states, every member's policy a constant corner).
 
 The twin critics of the K members are one ensemble of 2K networks: rows ``0..K-1`` are the
 members' ``Q_1``, rows ``K..2K-1`` their ``Q_2`` (member ``k``'s generator draws its ``Q_1``, then
@@ -84,6 +90,8 @@ class TD3Trainer(EnsembleRun):
         self.eta = float(a.eta)
         self.policy_delay = int(a.policy_delay)
         self.target_min = str(a.get("target_q", "min")) == "min"
+        self.z_penalty = float(a.get("presquash_penalty", 0.0))
+        self.z_max = float(a.get("presquash_max", 3.0))
         box = system.control_box.to(dtype)
         self.lo, self.hi = box[:, 0], box[:, 1]
         self.centre, self.half = (self.hi + self.lo) / 2, (self.hi - self.lo) / 2
@@ -229,9 +237,14 @@ class TD3Trainer(EnsembleRun):
         due = upd & (self.updates % self.policy_delay == 0)
         if bool(due.any()):
             phi = self.phi
-            pi = self.act(phi, s_D)
+            z = self.actor(s_D, phi)[..., :self.m]
+            pi = squash(z, self.centre, self.half)
             q1 = self.critic(torch.cat((s_D, pi), -1), hs.theta[:K])[..., 0]
-            (g_phi,) = torch.autograd.grad(-q1.mean(-1).sum(), phi)
+            loss_actor = -q1.mean(-1)
+            if self.z_penalty > 0:  # keep the actor out of tanh's flat tails (see above)
+                excess = torch.relu(z.abs() - self.z_max)
+                loss_actor = loss_actor + self.z_penalty * excess.square().mean((-2, -1))
+            (g_phi,) = torch.autograd.grad(loss_actor.sum(), phi)
             self.opt_actor.step(g_phi, due)
             w = (self.eta * due.to(self.dtype)).unsqueeze(-1)
             self.theta_hat.lerp_(hs.theta, two(w))
