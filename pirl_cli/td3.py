@@ -143,6 +143,18 @@ class TD3Trainer(EnsembleRun):
         inp = torch.cat((s, a), dim=-1)
         return self.critic(torch.cat((inp, inp)), theta)[..., 0].view(2, self.K, -1)
 
+    def actor_loss(self, phi: torch.Tensor, theta_q1: torch.Tensor, s: torch.Tensor
+                   ) -> torch.Tensor:
+        """Each member's actor loss ``[K]``: ``-mean_s Q_1(s, pi(s)) + beta mean relu(|z| -
+        z_max)^2`` (``z`` the pre-squash output; step 8 of the module docstring)."""
+        z = self.actor(s, phi)[..., :self.m]
+        pi = squash(z, self.centre, self.half)
+        loss = -self.critic(torch.cat((s, pi), -1), theta_q1)[..., 0].mean(-1)
+        if self.z_penalty > 0:  # keep the actor out of tanh's flat tails
+            excess = torch.relu(z.abs() - self.z_max)
+            loss = loss + self.z_penalty * excess.square().mean((-2, -1))
+        return loss
+
     # --- the step --------------------------------------------------------------------------
     def _hot(self) -> _TD3Hot:
         hs = getattr(self, "_hot_state", None)
@@ -237,14 +249,7 @@ class TD3Trainer(EnsembleRun):
         due = upd & (self.updates % self.policy_delay == 0)
         if bool(due.any()):
             phi = self.phi
-            z = self.actor(s_D, phi)[..., :self.m]
-            pi = squash(z, self.centre, self.half)
-            q1 = self.critic(torch.cat((s_D, pi), -1), hs.theta[:K])[..., 0]
-            loss_actor = -q1.mean(-1)
-            if self.z_penalty > 0:  # keep the actor out of tanh's flat tails (see above)
-                excess = torch.relu(z.abs() - self.z_max)
-                loss_actor = loss_actor + self.z_penalty * excess.square().mean((-2, -1))
-            (g_phi,) = torch.autograd.grad(loss_actor.sum(), phi)
+            (g_phi,) = torch.autograd.grad(self.actor_loss(phi, hs.theta[:K], s_D).sum(), phi)
             self.opt_actor.step(g_phi, due)
             w = (self.eta * due.to(self.dtype)).unsqueeze(-1)
             self.theta_hat.lerp_(hs.theta, two(w))

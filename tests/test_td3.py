@@ -213,3 +213,32 @@ def test_target_q_mean_changes_the_td_target_and_is_validated():
     assert not torch.equal(a.theta, b.theta)
     with pytest.raises(ConfigError, match="algorithm.target_q"):
         validate_train(make_cfg(*BASE, "algorithm.target_q=max"))
+
+
+def test_presquash_penalty_is_zero_inside_z_max_and_pulls_saturated_actors_back():
+    """The actor loss is ``-mean Q_1(s, pi(s))`` while ``|z| <= z_max``; beyond it the penalty
+    ``beta mean relu(|z| - z_max)^2`` is added, and its gradient lowers ``|z|`` (where tanh is
+    flat and the critic's gradient through it has vanished)."""
+    tr = TD3Trainer(make_cfg(*BASE, "num_seeds=2", "algorithm.presquash_penalty=0.5",
+                             "algorithm.presquash_max=1.0"), validate_train(make_cfg(*BASE)))
+    tr_off = TD3Trainer(make_cfg(*BASE, "num_seeds=2"), validate_train(make_cfg(*BASE)))
+    s = torch.cat((torch.rand(2, 50, 1), torch.rand(2, 50, 2) * 4 - 2), -1)
+    theta = tr.theta.detach()[:2]
+    phi = tr.phi.detach().clone()
+    z = tr.actor(s, phi)[..., :1]
+    assert float(z.abs().max()) < 1.0  # the default init: inside z_max, no penalty
+    assert torch.equal(tr.actor_loss(phi, theta, s), tr_off.actor_loss(phi, theta, s))
+    # a saturated actor: scale the last layer's weights up
+    big = phi.clone()
+    off, fi, fo = tr.actor._shapes[-1]
+    big[:, off:off + fi * fo + fo] *= 200.0
+    z = tr.actor(s, big)[..., :1]
+    assert float((z.abs() > 5).float().mean()) > 0.5
+    excess = torch.relu(z.abs() - 1.0).square().mean((-2, -1))
+    gap = tr.actor_loss(big, theta, s) - tr_off.actor_loss(big, theta, s)
+    assert torch.allclose(gap, 0.5 * excess, rtol=1e-5)
+    big.requires_grad_(True)
+    (g,) = torch.autograd.grad(tr.actor_loss(big, theta, s).sum(), big)
+    with torch.no_grad():  # a small step down the gradient reduces |z|
+        z_after = tr.actor(s, big - 1e-3 * g / g.abs().max())[..., :1]
+    assert float(z_after.abs().mean()) < float(z.abs().mean())
