@@ -281,7 +281,8 @@ def systems(
     Writes REPORT.md and pictures into out (default docs/systems). Keys: quick, out, systems
     (comma-separated experiments), seeds, seed, episodes, paths, paths_policy, n_jobs,
     algorithms (comma-separated: each experiment trained by each, the same budget), control_levels
-    (the exact reference over a control grid for every run); any other KEY=VALUE is a Hydra
+    (the exact reference over a control grid for every run), merge (true: keep the rows of the
+    other systems in out/REPORT.md, for a rerun of some); any other KEY=VALUE is a Hydra
     override for every training run. `make controls` compares the algorithms (issue 13).
     """
     from .systems_report import EXPERIMENTS, Settings
@@ -304,6 +305,7 @@ def systems(
                                  f"{', '.join(EXPERIMENTS)}")
         if "algorithms" in settings:
             s.algorithms = tuple(x for x in settings.pop("algorithms").split(",") if x)
+        s.merge = settings.pop("merge", "false").lower() in ("1", "true", "yes")
         if "control_levels" in settings:
             val = settings.pop("control_levels")
             if val not in ("null", "None", ""):

@@ -52,6 +52,7 @@ class Settings:
     extra: tuple[str, ...] = field(default_factory=tuple)
     algorithms: tuple[str, ...] = ()  # () = each experiment's own; else a sweep over them
     control_levels: int | None = None  # the exact reference: pirl evaluate control_levels=L
+    merge: bool = False  # keep the rows (and pictures) of out/REPORT.md's other systems
 
     @classmethod
     def quick(cls, out: Path) -> Settings:
@@ -245,6 +246,30 @@ def _cell(r: dict, key: str, fmt: str = "{:.4g}") -> str:
     return base + (f"; ensemble {fmt.format(ens)}" if ens is not None else "")
 
 
+def kept_from(text: str, replaced: set[str]) -> tuple[dict[str, str], list[str]]:
+    """The table rows (by system name) and picture lines of a previous REPORT.md whose system is
+    not in ``replaced`` (``merge=true``)."""
+    rows: dict[str, str] = {}
+    pics: list[str] = []
+    in_table = False
+    for line in text.splitlines():
+        if line.startswith("|---"):
+            in_table = True
+            continue
+        if in_table and line.startswith("| "):
+            name = line.split("|")[1].strip()
+            if name not in replaced:
+                rows[name] = line
+        elif in_table and not line.startswith("|"):
+            in_table = False
+        if line.startswith("!["):
+            stem = line[2:line.index("]")]
+            if not any(stem.startswith(n.replace(" (", "_").replace(")", "") + "_critic")
+                       for n in replaced):
+                pics.append(line)
+    return rows, pics
+
+
 def write_report(s: Settings, rows: list[dict], figs: list[str], wall, t_train, t_eval) -> Path:
     lines = ["# pirl: the systems library against its ground truth", "",
              f"Wall time: **{wall / 60:.1f} min** (training {t_train / 60:.1f} min, evaluation "
@@ -284,8 +309,24 @@ def write_report(s: Settings, rows: list[dict], figs: list[str], wall, t_train, 
         lines.append(f"| {r['system']} | {r['problem']} | {truth} | "
                      f"{_cell(r, 'mse_critic_vs_exact')} | {_cell(r, 'gap')} | {adv} | "
                      f"{r['episodes']} | {r['wall_s']:.0f} | {verdict.get(r.get('met'), '—')} |")
-    lines += ["", "## Pictures", ""] + [f"![{Path(f).stem}]({Path(f).name})" for f in figs]
     path = s.out / "REPORT.md"
+    pics = [f"![{Path(f).stem}]({Path(f).name})" for f in figs]
+    if s.merge and path.exists():
+        kept_rows, kept_pics = kept_from(path.read_text(), {r["system"] for r in rows})
+        if kept_rows:
+            i = lines.index("|---|---|---|---|---|---|---|---|---|")
+            lines[i - 1:i - 1] = [
+                "Merged: the rows of " + ", ".join(r["system"] for r in rows) + " are from this "
+                "run; the rows of " + ", ".join(kept_rows) + " are kept from the previous "
+                "report in this folder (its own run: see its history in git).", ""]
+            n_new = len(rows)
+            table = lines[-n_new:] + list(kept_rows.values())
+            order = {e: i for i, e in enumerate(EXPERIMENTS)}
+            table.sort(key=lambda ln: order.get(ln.split("|")[1].strip().split(" (")[0],
+                                                len(order)))
+            lines[-n_new:] = table
+            pics += kept_pics
+    lines += ["", "## Pictures", ""] + pics
     tmp = s.out / ".REPORT.md.tmp"
     tmp.write_text("\n".join(lines) + "\n")
     os.replace(tmp, path)

@@ -51,3 +51,38 @@ def test_systems_bad_settings_are_one_line(tmp_path, arg, needle):
     p = run_cli("systems", arg, f"out={tmp_path}")
     assert p.returncode == 2 and needle in p.stderr, p.stderr
     assert len(p.stderr.strip().splitlines()) == 1
+
+
+def _fake_row(name: str, mse: float) -> dict:
+    return {"system": name, "problem": "safety", "reference": "dp", "exact": True,
+            "episodes": 10, "wall_s": 1.0, "mse_critic_vs_exact": [mse, mse],
+            "ensemble_mse_critic_vs_exact": mse, "met": True}
+
+
+def test_merge_keeps_the_other_systems_rows_and_pictures(tmp_path):
+    """``merge=true``: a rerun of some systems replaces their rows and pictures and keeps the
+    others' verbatim; without it the report has the new rows only."""
+    from pirl_cli.systems_report import kept_from, write_report
+
+    s = Settings(out=tmp_path, systems=("interval", "dubins", "dubins_reach"))
+    old = [_fake_row("interval", 0.1), _fake_row("dubins", 0.2), _fake_row("dubins_reach", 0.3)]
+    figs = [str(tmp_path / f"{r['system']}_critic_truth_error.png") for r in old]
+    write_report(s, old, figs, 60.0, 30.0, 30.0)
+    text = (tmp_path / "REPORT.md").read_text()
+    rows, pics = kept_from(text, {"dubins"})
+    assert list(rows) == ["interval", "dubins_reach"]
+    assert pics == ["![interval_critic_truth_error](interval_critic_truth_error.png)",
+                    "![dubins_reach_critic_truth_error](dubins_reach_critic_truth_error.png)"]
+    s2 = Settings(out=tmp_path, systems=("dubins",), merge=True)
+    write_report(s2, [_fake_row("dubins", 0.25)],
+                 [str(tmp_path / "dubins_critic_truth_error.png")], 6.0, 3.0, 3.0)
+    merged = (tmp_path / "REPORT.md").read_text()
+    table = [ln for ln in merged.splitlines() if ln.startswith("| ") and "system" not in ln]
+    # in the library's order
+    assert [ln.split("|")[1].strip() for ln in table] == ["interval", "dubins", "dubins_reach"]
+    assert "0.25" in table[1] and rows["interval"] in merged and rows["dubins_reach"] in merged
+    assert "0.2 ±" not in merged and merged.count("![") == 3
+    assert "kept from the previous report" in merged
+    s3 = Settings(out=tmp_path, systems=("dubins",))
+    write_report(s3, [_fake_row("dubins", 0.25)], [], 6.0, 3.0, 3.0)
+    assert "interval" not in (tmp_path / "REPORT.md").read_text()
