@@ -221,7 +221,8 @@ def test_presquash_penalty_is_zero_inside_z_max_and_pulls_saturated_actors_back(
     flat and the critic's gradient through it has vanished)."""
     tr = TD3Trainer(make_cfg(*BASE, "num_seeds=2", "algorithm.presquash_penalty=0.5",
                              "algorithm.presquash_max=1.0"), validate_train(make_cfg(*BASE)))
-    tr_off = TD3Trainer(make_cfg(*BASE, "num_seeds=2"), validate_train(make_cfg(*BASE)))
+    tr_off = TD3Trainer(make_cfg(*BASE, "num_seeds=2", "algorithm.presquash_penalty=0"),
+                        validate_train(make_cfg(*BASE)))
     s = torch.cat((torch.rand(2, 50, 1), torch.rand(2, 50, 2) * 4 - 2), -1)
     theta = tr.theta.detach()[:2]
     phi = tr.phi.detach().clone()

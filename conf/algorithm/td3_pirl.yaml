@@ -21,4 +21,14 @@ value: mean             # the value estimate Q(s, pi(s)): mean of the twins, or 
                         # TD targets always take the min (clipped double Q).
 target_q: min           # the TD target's Qhat(s', a'): min of the twins (clipped double Q,
                         # TD3) or mean
+presquash_penalty: 1.0  # beta of the actor's beta relu(|z| - z_max)^2 on its pre-squash output
+presquash_max: 3.0      # z_max: free while |z| <= 3 (tanh(3) = 0.995: the box's edge stays
+                        # reachable). Measured (seeds 0-3, K = 4, not reported): without it,
+                        # planar's actors sat in a corner of the box (|z| of 5 to 16, tanh' ~ 0,
+                        # no gradient back) and 1-2 of 4 interval_noisy members collapsed;
+                        # with beta = 1 the members' critic MSE vs the DP went 0.074 -> 0.0070
+                        # (interval_noisy) and 0.48 -> 0.34 (planar), the members' median
+                        # policy gap on planar 0.51 -> 0.22; the ensemble gaps moved 0.0053 ->
+                        # 0.021 (interval_noisy; 20 paths per state, standard error ~0.008) and
+                        # 0.081 -> 0.080 (planar).
 boundary_actions: all   # (TD3 always imposes the boundary conditions on sampled actions)
