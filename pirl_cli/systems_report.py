@@ -92,7 +92,9 @@ def label(run: dict, s: Settings) -> tuple[str, str]:
 
 
 def _name(exp: str, alg: str, s: Settings) -> str:
-    return f"{exp} ({alg})" if len(s.algorithms) > 1 else exp
+    """A row's name: the experiment, with the algorithm whenever algorithms= was given (so that
+    a rerun of one algorithm's rows, ``merge=true``, replaces exactly those rows)."""
+    return f"{exp} ({alg})" if s.algorithms else exp
 
 
 def reference_levels(critic, s: Settings) -> int | None:

@@ -9,7 +9,7 @@ import json
 import pytest
 from conftest import run_cli
 
-from pirl_cli.systems_report import Settings, policy_paths, train_command
+from pirl_cli.systems_report import Settings, _name, policy_paths, train_command
 
 
 def test_train_command_sweeps_experiments_and_algorithms(tmp_path):
@@ -86,3 +86,13 @@ def test_merge_keeps_the_other_systems_rows_and_pictures(tmp_path):
     s3 = Settings(out=tmp_path, systems=("dubins",))
     write_report(s3, [_fake_row("dubins", 0.25)], [], 6.0, 3.0, 3.0)
     assert "interval" not in (tmp_path / "REPORT.md").read_text()
+
+
+def test_row_names_carry_the_algorithm_whenever_algorithms_are_given(tmp_path):
+    """A rerun of one algorithm (algorithms=td3_pirl, merge=true) must name its rows as the
+    two-algorithm report did, or the merge keeps the stale rows next to the new ones."""
+    assert _name("beard", "td3_pirl", Settings(out=tmp_path, algorithms=("td3_pirl",))) == \
+        "beard (td3_pirl)"
+    assert _name("beard", "pirl", Settings(out=tmp_path, algorithms=("pirl", "td3_pirl"))) == \
+        "beard (pirl)"
+    assert _name("beard", "pirl", Settings(out=tmp_path)) == "beard"
