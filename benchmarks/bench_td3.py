@@ -145,6 +145,7 @@ class NaiveTD3:
         self.actor_t = copy.deepcopy(self.actor)
         self.opt = torch.optim.Adam([*self.q1.parameters(), *self.q2.parameters()], lr=a.lr)
         self.opt_actor = torch.optim.Adam(self.actor.parameters(), lr=a.actor_lr)
+        self.z_penalty, self.z_max = float(a.presquash_penalty), float(a.presquash_max)
         box = s.control_box.to(dtype)
         self.lo, self.hi = box[:, 0], box[:, 1]
         self.centre, self.half = (self.hi + self.lo) / 2, (self.hi - self.lo) / 2
@@ -230,7 +231,13 @@ class NaiveTD3:
         return loss_D, loss_P, loss_B
 
     def actor_loss(self, s_D) -> torch.Tensor:
-        return -self.q1(torch.cat((s_D, self.pi(self.actor, s_D)), -1)).mean()
+        """``-mean Q_1(s, pi(s)) + beta mean relu(|z| - z_max)^2`` (the pre-squash penalty of
+        ``algorithm.presquash_penalty``, as TD3Trainer.actor_loss)."""
+        z = self.actor(s_D)
+        loss = -self.q1(torch.cat((s_D, self.centre + self.half * torch.tanh(z)), -1)).mean()
+        if self.z_penalty > 0:
+            loss = loss + self.z_penalty * torch.relu(z.abs() - self.z_max).square().mean()
+        return loss
 
     def sample_PB(self):
         s = self.system
