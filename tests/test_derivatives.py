@@ -110,25 +110,33 @@ def test_jet_matches_torch_func(act):
     assert d2.abs().max() > 1e-3  # the second-order term is not trivially zero here
 
 
+def _workspace_pass(net, system, bt):
+    """The fused workspace's greedy and jet passes on a batch: ``(Q greedy, the same by the
+    plain forward, Q(S_D), W_P)``."""
+    from pirl_cli.losses import residual_inputs
+
+    K, nB = bt["s_B"].shape[:2]
+    ws = net.workspace(nB, bt["s_P"].shape[1], bt["s_D"].shape[1], system.noise_dim)
+    s_env = torch.rand(K, 3, dtype=DT)
+    ws.s_BP.copy_(torch.cat((bt["s_B"], bt["s_P"]), dim=1))
+    ws.s_env.copy_(s_env)
+    theta = net.theta.detach()
+    q_g = ws.greedy(theta).clone()
+    q_g_ref = net(torch.cat((bt["s_B"], bt["s_P"], s_env[:, None]), 1))
+    residual_inputs(ws, system, bt["s_P"], system.actions.to(DT)[bt["a_P"]])
+    ws.s_D.copy_(bt["s_D"])
+    q_D, wp = ws.jet(theta)
+    return q_g, q_g_ref, q_D, wp
+
+
 @pytest.mark.parametrize("act", ACTS)
 def test_workspace_forward_matches_torch_func(act):
     """The training hot path: greedy Q, Q(S_D) and W_P = J f~ + 1/2 sum_j sigma_j^T H sigma_j."""
     net, system = _net(act), _system()
     K, nD, nP, nB = 2, 3, 4, 2
     bt = _batch(K, nD, nP, nB, system.num_actions)
-    ws = net.workspace(nB, nP, nD, system.noise_dim)
-    s_env = torch.rand(K, 3, dtype=DT)
-    ws.s_BP.copy_(torch.cat((bt["s_B"], bt["s_P"]), dim=1))
-    ws.s_env.copy_(s_env)
-    theta = net.theta.detach()
-    q_g = ws.greedy(theta).clone()
-    assert torch.allclose(q_g, net(torch.cat((bt["s_B"], bt["s_P"], s_env[:, None]), 1)),
-                          atol=1e-12)
-    from pirl_cli.losses import residual_inputs
-
-    residual_inputs(ws, system, bt["s_P"], system.actions.to(DT)[bt["a_P"]])
-    ws.s_D.copy_(bt["s_D"])
-    q_D, wp = ws.jet(theta)
+    q_g, q_g_ref, q_D, wp = _workspace_pass(net, system, bt)
+    assert torch.allclose(q_g, q_g_ref, atol=1e-12)
     u = system.actions[bt["a_P"]]
     v, dirs = augmented_directions(system, bt["s_P"], u)
     _, d1_ref, d2_ref = _reference_jet(net, bt["s_P"], v, dirs)

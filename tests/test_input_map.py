@@ -23,6 +23,7 @@ from test_derivatives import (
     _naive_loss,
     _reference_jet,
     _system,
+    _workspace_pass,
 )
 
 from pirl_cli.critic import Critic
@@ -76,19 +77,8 @@ def test_jet_and_workspace_match_torch_func_with_a_map(act):
     assert torch.allclose(d1, d1_ref, atol=1e-11, rtol=1e-10)
     assert torch.allclose(d2, d2_ref, atol=1e-10, rtol=1e-10)
 
-    from pirl_cli.losses import residual_inputs
-
-    ws = net.workspace(nB, nP, nD, system.noise_dim)
-    s_env = torch.rand(K, 3, dtype=DT)
-    ws.s_BP.copy_(torch.cat((bt["s_B"], bt["s_P"]), dim=1))
-    ws.s_env.copy_(s_env)
-    theta = net.theta.detach()
-    q_g = ws.greedy(theta).clone()
-    assert torch.allclose(q_g, net(torch.cat((bt["s_B"], bt["s_P"], s_env[:, None]), 1)),
-                          atol=1e-12)
-    residual_inputs(ws, system, bt["s_P"], u)
-    ws.s_D.copy_(bt["s_D"])
-    q_D, wp = ws.jet(theta)
+    q_g, q_g_ref, q_D, wp = _workspace_pass(net, system, bt)
+    assert torch.allclose(q_g, q_g_ref, atol=1e-12)
     assert torch.allclose(q_D, net(bt["s_D"]), atol=1e-12)
     assert torch.allclose(wp, d1_ref + 0.5 * d2_ref, atol=1e-10, rtol=1e-10)
 
