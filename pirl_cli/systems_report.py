@@ -194,6 +194,12 @@ def row(name: str, run: dict, ev: dict) -> dict:
     return r
 
 
+def picture_stem(name: str) -> str:
+    """The file stem of a row's picture (``beard (td3_pirl)`` ->
+    ``beard_td3_pirl_critic_truth_error``); :func:`kept_from` matches pictures by it."""
+    return name.replace(" (", "_").replace(")", "") + "_critic_truth_error"
+
+
 def pictures(out: Path, name: str, ev: dict) -> list[str]:
     """Critic (ensemble mean), truth (exact) and their difference on the critic set."""
     import matplotlib
@@ -207,8 +213,7 @@ def pictures(out: Path, name: str, ev: dict) -> list[str]:
         return []
     axes = crit["axes"]
     c, e = np.asarray(crit["values"]), np.asarray(src["exact_grid"]["values"])
-    stem = name.replace(" (", "_").replace(")", "")
-    path = out / f"{stem}_critic_truth_error.png"
+    path = out / f"{picture_stem(name)}.png"
     if len(axes) == 1:
         fig, ax = plt.subplots(1, 2, figsize=(10, 3.6))
         ax[0].plot(axes[0], e, "k-", label="exact Psi* (DP)")
@@ -265,9 +270,7 @@ def kept_from(text: str, replaced: set[str]) -> tuple[dict[str, str], list[str]]
         elif in_table and not line.startswith("|"):
             in_table = False
         if line.startswith("!["):
-            stem = line[2:line.index("]")]
-            if not any(stem.startswith(n.replace(" (", "_").replace(")", "") + "_critic")
-                       for n in replaced):
+            if line[2:line.index("]")] not in {picture_stem(n) for n in replaced}:
                 pics.append(line)
     return rows, pics
 
