@@ -412,7 +412,7 @@ class JetWorkspace:
         self._zero = torch.zeros((), dtype=dtype)
         self._layers_src, self._layers = None, None
         imap = model.input_map
-        if imap is not None:  # the folded first layer, refreshed from theta on every pass
+        if imap is not None:  # the folded first layer, refreshed from theta by greedy()
             h1 = widths[1]
             self._W0 = z(K, d, h1)
             self._b0 = z(K, 1, h1)
@@ -439,18 +439,23 @@ class JetWorkspace:
         ``a_env``)."""
         return torch.argmax(q, dim=-1, out=self.a_greedy)
 
-    def _layer_views(self, theta: Tensor) -> list[tuple[Tensor, Tensor, Tensor]]:
+    def _layer_views(self, theta: Tensor, fold: bool = False
+                     ) -> list[tuple[Tensor, Tensor, Tensor]]:
         """``[(W [K, in, out], b [K, 1, out], W^T), ...]`` as views of ``theta`` (cached; of
         ``theta.detach()``: the pass is hand-written, autograd is never involved, so no
-        ``no_grad`` context is needed)."""
-        if theta is not self._layers_src:
+        ``no_grad`` context is needed). With an input map, layer 0 is the folded copy,
+        recomputed when ``fold`` (:meth:`greedy`, the first pass of an update: theta moves in
+        place between updates) or when ``theta`` is a different tensor; :meth:`jet` and
+        :meth:`backward` follow :meth:`greedy` at the same ``theta`` and reuse it."""
+        new_src = theta is not self._layers_src
+        if new_src:
             views = self.model.layers(theta.detach())
             self._layers = [(W, b, W.transpose(1, 2)) for W, b in views]
             self._layers_src = theta
             if self.model.input_map is not None:
                 self._raw0 = self._layers[0]
                 self._layers[0] = (self._W0, self._b0, self._W0.transpose(1, 2))
-        if self.model.input_map is not None:  # theta moves in place: fold it every time
+        if self.model.input_map is not None and (fold or new_src):
             W, b, _ = self._raw0
             torch.mul(W, self._scale_col, out=self._W0)
             torch.baddbmm(b, self._neg_shift_row, self._W0, out=self._b0)
@@ -459,7 +464,7 @@ class JetWorkspace:
     # -- forward ----------------------------------------------------------------------------
     def greedy(self, theta: Tensor) -> Tensor:
         """``Q`` at the greedy rows ``[S_B | S_P | s_env]``: ``[K, G, A]``."""
-        layers = self._layer_views(theta)
+        layers = self._layer_views(theta, fold=True)
         last = len(layers) - 1
         for i, (W, b, _) in enumerate(layers):
             lv = self.layer_views[i]
