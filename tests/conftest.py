@@ -12,6 +12,7 @@ import pytest
 import torch
 from hydra import compose, initialize_config_module
 
+import pirl_cli  # noqa: F401  (MKL's strict reproducibility mode, pirl_cli/blas.py)
 from pirl_cli.systems.base import System
 
 REPO = Path(__file__).resolve().parent.parent
