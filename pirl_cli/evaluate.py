@@ -217,7 +217,10 @@ def evaluate_checkpoint(checkpoint: str | Path, tau: float | None = None, paths:
 
     ``regret_paths > 0`` adds the regret decomposition of each greedy policy on the policy set
     (:mod:`pirl_cli.regret`; Euler and an exact solution needed): where, in steps to go, the
-    policy's gap to ``Psi*`` arises. ``paths_paper100`` is the old name of ``paths_policy``.
+    policy's gap to ``Psi*`` arises. It is taken against the DP's controls (a grid with
+    ``control_levels``): a policy's control is matched to them by value, and one that is not
+    among them (a TD3 actor's) is assessed by ``Q*`` at that control.
+    ``paths_paper100`` is the old name of ``paths_policy``.
 
     The exact reference ``Psi*`` is the DP over the system's actions, or over a grid of
     ``control_levels`` values per input over its control box (``pirl solve control_levels=L``);

@@ -46,11 +46,19 @@ def test_regret_sums_to_the_gap(setup, u):
     assert np.isclose(per_start.mean(), per_step.sum())
 
 
-def test_rejects_actions_outside_the_action_set(setup):
+def test_a_control_outside_the_action_set_is_assessed_at_that_control(setup):
+    """(It was refused before issue 19: a TD3 actor's or a control grid's controls.) The regret
+    is ``max_a Q* - Q*(x, u)`` at the control taken, so the sum is still the gap."""
     system, sol, starts = setup
-    with pytest.raises(ValueError, match="outside system.actions"):
-        regret_decomposition(system, constant_policy(system, 0.3), sol, starts, 2,
-                             generator=torch.Generator().manual_seed(0))
+    pol = constant_policy(system, 0.3)
+    per_step, _, se = regret_decomposition(system, pol, sol, starts, 2000,
+                                           generator=torch.Generator().manual_seed(2))
+    p, p_se = safety_probability(system, pol, starts, N, 20000, dtype=torch.float64,
+                                 generator=torch.Generator().manual_seed(3))
+    gap = float(sol.value(N, starts).mean()) - float(p.mean())
+    se_gap = float(np.sqrt((p_se**2).sum()) / len(p))
+    assert gap > 0.01
+    assert abs(per_step.sum() - gap) < 4 * np.hypot(se, se_gap) + 2e-4
 
 
 def test_regret_of_a_state_dependent_suboptimal_policy_is_its_gap(setup):

@@ -1,0 +1,136 @@
+"""The defects of the review of issue 19 (item 4), each pinned by a test that failed before its
+fix: the regret decomposition against a DP over other controls than the policy's (a control
+grid, a TD3 actor), reward shaping on systems other than beard, the Monte Carlo stream of
+``pirl montecarlo grid=null``, and the precision of evaluation Monte Carlo."""
+
+from __future__ import annotations
+
+import h5py
+import numpy as np
+import pytest
+import torch
+from conftest import make_cfg
+
+from pirl_cli import dp
+from pirl_cli.evaluate import evaluate_checkpoint
+from pirl_cli.montecarlo import constant_policy, safety_probability
+from pirl_cli.regret import q_at, regret_decomposition
+from pirl_cli.systems.beard import Beard
+from pirl_cli.systems.interval import Interval
+from pirl_cli.trainer import train
+
+N = 6
+
+
+def _starts(n: int, dim: int, seed: int = 0) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    if dim == 1:
+        return (torch.rand(n, 1, generator=g, dtype=torch.float64) * 1.8 - 0.9)
+    return torch.stack([torch.rand(n, generator=g) * 3 - 1.5,
+                        torch.rand(n, generator=g) * 2 - 1], dim=-1).double()
+
+
+def _regret_and_gap(system, pol, sol, starts, paths=1000, mc_paths=10000):
+    """``(regret sum, MC gap, tolerance)``: the decomposition and an independent Monte Carlo."""
+    per_step, _, se = regret_decomposition(system, pol, sol, starts, paths,
+                                           generator=torch.Generator().manual_seed(2))
+    p, p_se = safety_probability(system, pol, starts, sol.n_steps, mc_paths,
+                                 dtype=torch.float64, generator=torch.Generator().manual_seed(3))
+    gap = float(sol.value(sol.n_steps, starts).mean()) - float(p.mean())
+    se_gap = float(np.sqrt((p_se**2).sum()) / len(p))
+    return float(per_step.sum()), gap, 4 * np.hypot(se, se_gap) + 2e-4  # 2e-4: DP interpolation
+
+
+# --- 1. regret: controls matched by value, Q* at a continuous control ------------------------
+@pytest.fixture(scope="module")
+def interval_grid9():
+    """interval's DP over 9 control levels ([-1, -0.75, ..., 1]): interval's 5 actions are in
+    the grid, at other indices (0.5 is action 3 of the system, control 6 of the grid)."""
+    system = Interval()
+    return system, dp.solve(dp.with_control_grid(system, 9), N), _starts(40, 1)
+
+
+def test_regret_against_a_control_grid_reads_the_policy_s_control_by_value(interval_grid9):
+    system, sol, starts = interval_grid9
+    pol = constant_policy(system, 0.5)  # one of the system's actions and of the grid's controls
+    reg, gap, tol = _regret_and_gap(system, pol, sol, starts)
+    assert gap > 0.01  # a constant control is clearly suboptimal: the test has teeth
+    assert abs(reg - gap) < tol, (reg, gap, tol)
+
+
+def test_regret_at_a_continuous_control_sums_to_the_gap(interval_grid9):
+    """A proportional controller and a constant 0.3 take controls the DP never maximised over:
+    their regret is Q* at their own controls."""
+    system, sol, starts = interval_grid9
+
+    def proportional(n, x):  # towards the centre (never one of the grid's controls but 0)
+        return (-0.7 * x).clamp(-1.0, 1.0)
+
+    for pol in (proportional, constant_policy(system, 0.3)):
+        reg, gap, tol = _regret_and_gap(system, pol, sol, starts)
+        assert gap > 0.01
+        assert abs(reg - gap) < tol, (reg, gap, tol)
+
+
+def test_q_at_equals_the_dp_q_values_at_the_dp_controls():
+    """``q_at`` is the DP's own expectation: bit for bit the cached smoothing on beard (one
+    noise level), and the closed-form sum of ``q_values(exact=True)`` on interval with
+    control-dependent noise (one noise level per control)."""
+    x2 = _starts(30, 2) * torch.tensor([1.0, 0.9], dtype=torch.float64)
+    beard = Beard()
+    sol = dp.solve(beard, 3, resolution=[121, 81])
+    q = sol.q_values(2, x2)
+    for a in range(beard.num_actions):
+        assert torch.equal(q_at(sol, 2, x2, beard.actions[a].expand(30, -1)), q[:, a])
+    noisy = Interval(control_noise=0.5)
+    sol = dp.solve(noisy, 3)
+    x1 = _starts(30, 1)
+    qe = sol.q_values(2, x1, exact=True)
+    for a in range(noisy.num_actions):
+        got = q_at(sol, 2, x1, noisy.actions[a].expand(30, -1))
+        assert torch.allclose(got, qe[:, a], rtol=0, atol=1e-12)
+
+
+def test_regret_with_control_dependent_noise_at_a_continuous_control():
+    system = Interval(control_noise=0.5)
+    sol = dp.solve(system, N)
+    starts = _starts(30, 1)
+
+    def pol(n, x):  # towards the centre, proportionally (never one of the actions but 0)
+        return (-0.7 * x).clamp(-1.0, 1.0)
+
+    reg, gap, tol = _regret_and_gap(system, pol, sol, starts)
+    assert gap > 0.01
+    assert abs(reg - gap) < tol, (reg, gap, tol)
+
+
+INTERVAL_RUN = ("system=interval", "tau=0.5", "tau_D=0.5", "progress=false", "dtype=float64")
+
+
+def _check_regret(res: dict) -> None:
+    assert len(res["regret_by_step"]) == res["n_steps"]
+    tol = 4 * np.hypot(res["regret_sum_se"], res["policy_mc_mean_grid99_se"]) + 2e-3
+    assert abs(res["regret_sum"] - res["optimality_gap_grid99"]) < tol, res
+
+
+def test_evaluate_regret_of_a_td3_checkpoint(tmp_path):
+    """It aborted ("the policy took an action outside system.actions") and wrote nothing."""
+    train(make_cfg(*INTERVAL_RUN, "episodes=6", "seed=5", "algorithm=td3_pirl"),
+          tmp_path / "td3")
+    ck = tmp_path / "td3" / "checkpoint.h5"
+    res = evaluate_checkpoint(ck, paths=50, paths_policy=200, regret_paths=50)
+    assert res["control_levels"] == 11
+    _check_regret(res)
+    with h5py.File(ck.with_name("evaluation.h5")) as f:
+        assert f["regret_by_step"].shape == (1, res["n_steps"])
+        assert np.isclose(f["summary/regret_sum"][0], res["regret_sum"])
+
+
+def test_evaluate_regret_of_a_dqn_checkpoint_on_a_control_grid(tmp_path):
+    """interval's actions [-1, -0.5, 0, 0.5, 1] are controls 0, 2, 4, 6, 8 of the 9-level grid:
+    read at their indices 0..4 of the grid they were the wrong controls (this run's greedy
+    actions -1 and -0.5: regret 0.196 against the Monte Carlo gap 0.166, tolerance 0.009)."""
+    train(make_cfg(*INTERVAL_RUN, "episodes=30", "seed=1", "algorithm=dqn"), tmp_path / "dqn")
+    res = evaluate_checkpoint(tmp_path / "dqn" / "checkpoint.h5", paths=50, paths_policy=1000,
+                              regret_paths=400, control_levels=9)
+    _check_regret(res)
