@@ -241,6 +241,10 @@ def validate_train(cfg: DictConfig) -> dict:
     _need(cfg.dtype in ("float32", "float64"), "dtype", cfg.dtype, "use float32 or float64")
     a = cfg.algorithm
     _need(a.reward in ("sparse", "shaped"), "algorithm.reward", a.reward, "use sparse or shaped")
+    if a.reward == "shaped":  # reward shaping needs a safe set to shape on (not reach-avoid)
+        from .problem import check_shaping
+
+        check_shaping(system)
     _need(a.lr > 0, "algorithm.lr", a.lr, "the learning rate must be > 0")
     _need(a.lr_decay_episodes >= 1, "algorithm.lr_decay_episodes", a.lr_decay_episodes,
           "need a positive integer")

@@ -64,13 +64,29 @@ def transition(
 
 
 def shaped_reward(
-    reward: torch.Tensor, x: torch.Tensor, done: torch.Tensor, c: float
+    reward: torch.Tensor, x: torch.Tensor, done: torch.Tensor, c: float,
+    system: System | None = None,
 ) -> torch.Tensor:
-    """Reward shaping baseline (DESIGN 3): ``r + c (1 - x2^2)`` on non-terminal transitions.
+    """Reward shaping baseline (DESIGN 3): ``r + c phi(x)`` on non-terminal transitions, with
+    ``phi = system.shaping`` (:meth:`System.shaping`: a function of the signed distance to
+    ``dC``; beard's is the paper's ``1 - x2^2``).
 
-    Written for the paper's system (``x2`` is the constrained coordinate).
+    ``system=None`` is the paper's beard formula ``phi = 1 - x2^2`` (what this function computed
+    before it took the system; right for beard only: pass the system).
     """
-    return reward + c * (1.0 - x[..., 1] ** 2) * (~done).to(x.dtype)
+    phi = 1.0 - x[..., 1] ** 2 if system is None else system.shaping(x)
+    return reward + c * phi * (~done).to(x.dtype)
+
+
+def check_shaping(system: System) -> None:
+    """A :class:`~pirl_cli.config.ConfigError` (one line) where ``algorithm.reward=shaped``
+    has no meaning on ``system`` (reach-avoid): :meth:`System.check_shaping`."""
+    from .config import ConfigError
+
+    try:
+        system.check_shaping()
+    except ValueError as exc:
+        raise ConfigError(f"algorithm.reward=shaped is invalid: {exc}") from None
 
 
 def to_input(n: torch.Tensor, x: torch.Tensor, dt: float) -> torch.Tensor:

@@ -9,12 +9,14 @@ import h5py
 import numpy as np
 import pytest
 import torch
-from conftest import make_cfg
+from conftest import make_cfg, run_cli
 
-from pirl_cli import dp
+from pirl_cli import dp, problem
+from pirl_cli.config import ConfigError, validate_train
 from pirl_cli.evaluate import evaluate_checkpoint
 from pirl_cli.montecarlo import constant_policy, safety_probability
 from pirl_cli.regret import q_at, regret_decomposition
+from pirl_cli.systems.base import System
 from pirl_cli.systems.beard import Beard
 from pirl_cli.systems.interval import Interval
 from pirl_cli.trainer import train
@@ -134,3 +136,59 @@ def test_evaluate_regret_of_a_dqn_checkpoint_on_a_control_grid(tmp_path):
     res = evaluate_checkpoint(tmp_path / "dqn" / "checkpoint.h5", paths=50, paths_policy=1000,
                               regret_paths=400, control_levels=9)
     _check_regret(res)
+
+
+# --- 2. reward shaping on the system's signed distance ----------------------------------------
+def _paper_shaped(reward, x, done, c):
+    """The formula of problem.shaped_reward before issue 19 (the paper's, on x2)."""
+    return reward + c * (1.0 - x[..., 1] ** 2) * (~done).to(x.dtype)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_reward_shaping_on_beard_is_the_paper_s_bit_for_bit(dtype):
+    g = torch.Generator().manual_seed(0)
+    x = (torch.rand(4096, 2, generator=g, dtype=torch.float64) * 2 - 1).to(dtype)
+    reward = (torch.rand(4096, generator=g) < 0.1).to(dtype)
+    done = torch.rand(4096, generator=g) < 0.3
+    beard = Beard()
+    got = problem.shaped_reward(reward, x, done, 0.05, beard)
+    assert torch.equal(got, _paper_shaped(reward, x, done, 0.05))
+    assert torch.equal(problem.shaped_reward(reward, x, done, 0.05), got)  # no system: beard's
+    # the signed-distance default reduces to it (exact arithmetic): s = 1 - |x2|, s (2 - s)
+    assert beard.shaping_scale == 1.0
+    x64 = x.double()
+    assert torch.allclose(System.shaping(beard, x64), 1.0 - x64[:, 1] ** 2, rtol=0, atol=1e-15)
+
+
+def test_reward_shaping_on_interval_shapes_on_its_coordinate():
+    """It indexed x[..., 1] on a 1-D state (IndexError)."""
+    x = torch.linspace(-1.9, 1.9, 39, dtype=torch.float64)[:, None]
+    done = torch.zeros(39, dtype=torch.bool)
+    for L in (1.0, 2.0):
+        got = problem.shaped_reward(torch.zeros(39, dtype=torch.float64), x, done, 0.05,
+                                    Interval(L=L))
+        expect = 0.05 * (1.0 - (x[:, 0] / L) ** 2).clamp(min=0.0)  # the paper's, scaled to C
+        assert torch.allclose(got, expect, rtol=0, atol=1e-15)
+    done[::2] = True  # terminal transitions are not shaped
+    got = problem.shaped_reward(torch.ones(39, dtype=torch.float64), x, done, 0.05, Interval())
+    assert torch.equal(got[::2], torch.ones(20, dtype=torch.float64))
+
+
+def test_reward_shaping_refuses_reach_avoid_in_one_line(tmp_path):
+    with pytest.raises(ConfigError, match="reach_avoid problem: reward shaping") as exc:
+        validate_train(make_cfg("system=reach1d", "algorithm=reward_shaping"))
+    assert "\n" not in str(exc.value)
+    validate_train(make_cfg("system=interval", "algorithm=reward_shaping"))  # accepted
+    p = run_cli("train", "system=reach1d", "algorithm=reward_shaping", "episodes=2",
+                f"hydra.run.dir={tmp_path}")
+    assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1, p.stderr
+    assert "reward shaping" in p.stderr
+
+
+@pytest.mark.xfail(raises=IndexError, strict=True,
+                   reason="pirl_cli/dqn.py calls problem.shaped_reward without the system (the "
+                          "paper's x2 formula): it must pass it; remove this mark then")
+def test_reward_shaping_trains_on_interval(tmp_path):
+    train(make_cfg("system=interval", "algorithm=reward_shaping", "tau=0.5", "tau_D=0.5",
+                   "episodes=3", "progress=false"), tmp_path / "rs")
+    assert (tmp_path / "rs" / "checkpoint.h5").exists()

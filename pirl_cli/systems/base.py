@@ -284,6 +284,45 @@ class System:
             return (d > 0).to(x.dtype)
         return torch.clamp(d / eps, 0.0, 1.0)
 
+    # --- reward shaping (DESIGN 3's baseline) -------------------------------------------
+    def shaping(self, x: torch.Tensor) -> torch.Tensor:
+        """The shaping term ``phi(x)`` of ``algorithm=reward_shaping`` (``r + c phi(x)`` on
+        non-terminal steps): ``s (2 - s)`` with ``s = clip(d(x) / d_max, 0, 1)`` the signed
+        distance to ``dC`` relative to its largest value on ``omega_P``
+        (:attr:`shaping_scale`): 0 on ``dC``, 1 deepest inside, quadratic in the distance.
+        On a slab ``{|x_i| < L}`` it is the paper's ``1 - (x_i / L)^2`` (``d = L - |x_i|``):
+        beard's ``1 - x2^2`` exactly in exact arithmetic (beard writes that formula itself, so
+        its rewards keep their rounding). A system may define its own. Safety problems only
+        (:meth:`check_shaping`)."""
+        self.check_shaping()
+        s = torch.clamp(self.signed_distance(x) / self.shaping_scale, 0.0, 1.0)
+        return s * (2.0 - s)
+
+    def check_shaping(self) -> None:
+        """A one-line :class:`ValueError` where reward shaping has no meaning: reach-avoid (the
+        success is reaching ``T``, not staying away from ``dC``)."""
+        if self.reach:
+            raise ValueError(f"system {self.name!r} is a reach_avoid problem: reward shaping "
+                             f"rewards the distance to dC, which means nothing when success "
+                             f"is reaching the target; use algorithm=dqn or pirl")
+        if not math.isfinite(self.shaping_scale) or not self.shaping_scale > 0:
+            raise ValueError(f"system {self.name!r}: reward shaping needs a finite, positive "
+                             f"largest signed distance on omega_P, got {self.shaping_scale}")
+
+    @property
+    def shaping_scale(self) -> float:
+        """``d_max``: the largest signed distance on a grid of ``omega_P`` (an odd number of
+        points per axis, so its centre is on it; beard: 1, at ``x2 = 0``)."""
+        if getattr(self, "_shaping_scale", None) is None:
+            n = self.state_dim
+            k = max(3, min(1025, int(2 ** (16 / n))))
+            k -= 1 - k % 2  # odd
+            axes = [torch.linspace(float(lo), float(hi), k, dtype=torch.float64)
+                    for lo, hi in self.omega_P.tolist()]
+            grid = torch.cartesian_prod(*axes).reshape(-1, n)
+            self._shaping_scale = float(self.signed_distance(grid).max())
+        return self._shaping_scale
+
     def wrap(self, x: torch.Tensor) -> torch.Tensor:
         """Periodic coordinates into ``[-pi, pi)`` (identity without any)."""
         if not self.periodic:

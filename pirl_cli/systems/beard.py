@@ -67,6 +67,11 @@ class Beard(System):
     def signed_distance(self, x: torch.Tensor) -> torch.Tensor:
         return 1.0 - x[..., 1].abs()
 
+    def shaping(self, x: torch.Tensor) -> torch.Tensor:
+        """The paper's shaping term ``1 - x2^2`` (DESIGN 3), written as always (the default of
+        :meth:`System.shaping` equals it in exact arithmetic, not in its rounding)."""
+        return 1.0 - x[..., 1] ** 2
+
     def nominal(self, x: torch.Tensor) -> torch.Tensor:
         """Feedback linearisation + LQR (paper Fig. 1a), clipped to ``[-u_max, u_max]``."""
         x1, x2 = x[..., 0], x[..., 1]
