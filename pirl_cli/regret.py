@@ -115,7 +115,7 @@ def q_at(sol: DPSolution, n: int, x: torch.Tensor, u: torch.Tensor) -> torch.Ten
         else:  # diagonal-like sigma(u) (the exact scheme's condition): per-axis std per point
             std = system.diffusion(xc, uc).to(torch.float64).abs().sum(-1) * sqdt  # [b, d]
             t = None
-            for i, ax in enumerate(axes):
+            for i, ax in enumerate(groups[0][1]):  # the smoothed table's axes (nodes, ends)
                 full = _per_point_expectations(ax, mean[:, i], std[:, i])
                 if t is None:
                     t = (full @ table.reshape(table.shape[0], -1)).reshape(
