@@ -32,10 +32,16 @@ _CBWR_STRICT = 0x10000
 _CBWR_SUCCESS = 0
 
 
+def _left_alone() -> bool:
+    """``PIRL_BLAS_STRICT=0``: leave MKL in its own default mode (for the benchmark that
+    measures what strict mode costs, benchmarks/bench_alignment.py)."""
+    return os.environ.get("PIRL_BLAS_STRICT", "1") == "0"
+
+
 def set_env_default() -> None:
     """``MKL_CBWR=AUTO,STRICT`` in this process's environment unless the user chose a mode
     (and so in every subprocess it starts); effective only before MKL's first call."""
-    if not os.environ.get("MKL_CBWR"):
+    if not os.environ.get("MKL_CBWR") and not _left_alone():
         os.environ["MKL_CBWR"] = STRICT_ENV
 
 
@@ -75,13 +81,13 @@ def mode() -> str:
 def ensure_strict() -> str:
     """Make MKL's strict CNR mode hold (see the module docstring) and return :func:`mode`.
 
-    A mode the user chose through ``MKL_CBWR`` is respected (that is how the benchmarks time the
-    non-strict mode); with no choice, strict is set, and a warning says where it cannot be.
+    A mode the user chose through ``MKL_CBWR`` is respected, and ``PIRL_BLAS_STRICT=0`` leaves
+    MKL alone; otherwise strict is set, and a warning says where it cannot be.
     """
     lib = _mkl()
     if lib is None:
         return "no MKL"
-    if os.environ.get("MKL_CBWR") in (None, "", STRICT_ENV):
+    if os.environ.get("MKL_CBWR") in (None, "", STRICT_ENV) and not _left_alone():
         if not lib.mkl_serv_cbwr_get(_CBWR_ALL) & _CBWR_STRICT:
             rc = lib.mkl_serv_cbwr_set(_CBWR_AUTO | _CBWR_STRICT)
             if rc != _CBWR_SUCCESS:

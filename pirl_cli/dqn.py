@@ -26,7 +26,7 @@ from omegaconf import DictConfig
 from . import problem
 from .ensemble import EnsembleRun
 from .losses import fused_terms_and_grad, td_target
-from .model import EnsembleMLP, run_input_map, theta_from_weights
+from .model import EnsembleMLP, pad_rows, run_input_map, theta_from_weights
 from .optim import MaskedAdam
 from .replay import EnsembleReplay
 from .rng import ChunkTables, MemberStreams, normals
@@ -214,12 +214,16 @@ class DQNTrainer(EnsembleRun):
     def load(self, st: dict) -> None:
         with torch.no_grad():
             self.theta.copy_(theta_from_weights(st["weights"], self.model))
-        theta_hat = torch.as_tensor(st["target"]["theta"], dtype=self.dtype)
+        # flat arrays of a checkpoint written before the aligned layout are re-laid out
+        theta_hat = self.model.from_dense(
+            torch.as_tensor(np.asarray(st["target"]["theta"]))).to(self.dtype)
         if theta_hat.shape != self.theta.shape:
             raise ValueError(f"target.theta has shape {tuple(theta_hat.shape)}, expected "
                              f"{tuple(self.theta.shape)}")
         self.theta_hat = theta_hat.clone()
-        self.opt.load_state_dict({k: torch.as_tensor(v) for k, v in st["optim"].items()})
+        self.opt.load_state_dict(
+            {k: self.model.from_dense(torch.as_tensor(np.asarray(v))) if k in ("m", "v")
+             else torch.as_tensor(np.asarray(v)) for k, v in st["optim"].items()})
         self.replay.load(st["replay"])
         self.streams.load(st["rng"])
         env, c = st["env"], st["counters"]
@@ -240,14 +244,16 @@ def _loaded(value, dtype: torch.dtype, shape: tuple, name: str) -> torch.Tensor:
 
 # --- hot-path helpers (DQNTrainer.step / DQNTrainer._update) ---------------------------------
 def _forward(model: EnsembleMLP, layers: list, s: torch.Tensor) -> torch.Tensor:
-    """``model(s, theta)`` from precomputed layer views of a ``theta`` that needs no grad."""
-    a = s
+    """``model(s, theta)`` from precomputed layer views of a ``theta`` that needs no grad (the
+    batch padded to aligned rows and trimmed, as in :meth:`EnsembleMLP.forward`)."""
+    B = s.shape[1]
+    a = pad_rows(s)
     last = len(layers) - 1
     for i, (w, b) in enumerate(layers):
         a = torch.baddbmm(b, a, w)
         if i < last:
             a = model.act.phi(a)
-    return a
+    return a if a.shape[1] == B else a[:, :B]
 
 
 class _HotState(ChunkTables):

@@ -65,15 +65,40 @@ class Activation:
 
 
 # A network with one output (an actor-critic's Q([h, x, a]), an actor of one control input) gets
-# a spare output that no loss reads (so its weights never move): a batched matrix product with a
-# single output column takes a kernel whose rounding depends on the batch size, i.e. on the
-# number of members, and a member must not depend on K (pirl_cli.td3).
+# a spare output that no loss reads (so its weights never move). It was added when a member of a
+# TD3 ensemble differed from its standalone run with one output column; the cause was MKL's
+# alignment-dependent rounding (pirl_cli/blas.py), which strict mode and the aligned buffers
+# below now remove. It is kept so that runs and checkpoints keep their layout.
 MIN_OUTPUTS = 2
 
 
 def padded_outputs(n: int) -> int:
     """The output width of a network with ``n`` outputs that are read (see MIN_OUTPUTS)."""
     return max(int(n), MIN_OUTPUTS)
+
+
+# Every member's block of a batched buffer starts on a multiple of ALIGN elements (64 bytes in
+# float32), as a standalone run's block (offset 0) does: the row counts of the workspace's buffers,
+# of the batches through :meth:`EnsembleMLP.forward`, and the flat parameter layout are padded to
+# it (the padding is zeros, never read; outputs are trimmed). Why: MKL without its strict mode
+# rounds by the output pointer's alignment (pirl_cli/blas.py), and an elementwise op takes its
+# vector body or its scalar tail by an element's position (torch's sigmoid and softplus differ
+# between the two in the last bit); so member k's bits must not depend on where its block starts.
+ALIGN = 16
+
+
+def aligned(n: int) -> int:
+    """``n`` rounded up to a multiple of :data:`ALIGN`."""
+    return -(-int(n) // ALIGN) * ALIGN
+
+
+def pad_rows(s: Tensor) -> Tensor:
+    """``s [K, B, d]`` with zero rows appended up to ``aligned(B)`` rows (``s`` itself when
+    ``B`` is aligned)."""
+    K, B, d = s.shape
+    if B % ALIGN == 0:
+        return s
+    return torch.cat((s, s.new_zeros(K, aligned(B) - B, d)), dim=1)
 
 
 @dataclass(frozen=True)
@@ -173,24 +198,30 @@ class EnsembleMLP(nn.Module):
         self._phi = self.act.phi
         self.sizes = [int(in_dim), *[int(h) for h in hidden], int(out_dim)]
         self.K = len(generators)
-        self._shapes: list[tuple[int, int, int]] = []  # (offset, fan_in, fan_out)
+        # layer l: W_l at theta[:, off : off + fan_in fan_out], b_l at theta[:, off_b : off_b +
+        # fan_out]; every part starts on a multiple of ALIGN (zeros between parts, never read)
+        self._shapes: list[tuple[int, int, int]] = []  # (offset of W, fan_in, fan_out)
+        self._bias_offsets: list[int] = []
         off = 0
         for fan_in, fan_out in zip(self.sizes[:-1], self.sizes[1:], strict=True):
             self._shapes.append((off, fan_in, fan_out))
-            off += fan_in * fan_out + fan_out
+            self._bias_offsets.append(aligned(off + fan_in * fan_out))
+            off = aligned(self._bias_offsets[-1] + fan_out)
         self.num_params = off
-        rows = []
-        for g in generators:
-            parts = []
-            for _, fan_in, fan_out in self._shapes:
+        # the layout of checkpoints written before the padding: the parts back to back
+        self.dense_params = sum(fi * fo + fo for _, fi, fo in self._shapes)
+        theta = torch.zeros(self.K, self.num_params, dtype=dtype)
+        for k, g in enumerate(generators):
+            for (off, fan_in, fan_out), off_b in zip(self._shapes, self._bias_offsets,
+                                                     strict=True):
                 # torch.nn.Linear's default init: U(-1/sqrt(fan_in), 1/sqrt(fan_in)) for W and
                 # b, drawn per member from that member's generator.
                 bound = 1.0 / math.sqrt(fan_in)
-                parts.append((torch.rand(fan_in * fan_out, generator=g, dtype=dtype) * 2 - 1)
-                             * bound)
-                parts.append((torch.rand(fan_out, generator=g, dtype=dtype) * 2 - 1) * bound)
-            rows.append(torch.cat(parts))
-        self.theta = nn.Parameter(torch.stack(rows))
+                theta[k, off:off + fan_in * fan_out] = (
+                    torch.rand(fan_in * fan_out, generator=g, dtype=dtype) * 2 - 1) * bound
+                theta[k, off_b:off_b + fan_out] = (
+                    torch.rand(fan_out, generator=g, dtype=dtype) * 2 - 1) * bound
+        self.theta = nn.Parameter(theta)
 
     @property
     def num_layers(self) -> int:
@@ -201,10 +232,29 @@ class EnsembleMLP(nn.Module):
         th = self.theta if theta is None else theta
         K = th.shape[0]
         out = []
-        for off, fi, fo in self._shapes:
+        for (off, fi, fo), off_b in zip(self._shapes, self._bias_offsets, strict=True):
             w = th[:, off:off + fi * fo].view(K, fi, fo)
-            b = th[:, off + fi * fo:off + fi * fo + fo].view(K, 1, fo)
+            b = th[:, off_b:off_b + fo].view(K, 1, fo)
             out.append((w, b))
+        return out
+
+    def from_dense(self, flat: Tensor) -> Tensor:
+        """A flat ``[K, P]`` array of a checkpoint (a target network, Adam's moments) in this
+        network's layout: as it is if it has :attr:`num_params` columns; scattered into the
+        aligned layout if it has the back-to-back layout of checkpoints written before the
+        padding (:attr:`dense_params` columns); ValueError otherwise."""
+        flat = torch.as_tensor(flat)
+        if flat.shape[-1] == self.num_params:
+            return flat
+        if flat.shape[-1] != self.dense_params:
+            raise ValueError(f"a flat parameter array has {flat.shape[-1]} columns, the network "
+                             f"needs {self.num_params}")
+        out = flat.new_zeros(*flat.shape[:-1], self.num_params)
+        src = 0
+        for (off, fi, fo), off_b in zip(self._shapes, self._bias_offsets, strict=True):
+            out[..., off:off + fi * fo] = flat[..., src:src + fi * fo]
+            out[..., off_b:off_b + fo] = flat[..., src + fi * fo:src + fi * fo + fo]
+            src += fi * fo + fo
         return out
 
     def effective_layers(self, theta: Tensor | None = None) -> list[tuple[Tensor, Tensor]]:
@@ -216,15 +266,18 @@ class EnsembleMLP(nn.Module):
         return layers
 
     def forward(self, s: Tensor, theta: Tensor | None = None) -> Tensor:
-        """``Q(s, .)`` for ``s [K, B, in_dim]`` -> ``[K, B, out_dim]`` (``theta`` default: own)."""
-        a = s
+        """``Q(s, .)`` for ``s [K, B, in_dim]`` -> ``[K, B, out_dim]`` (``theta`` default: own).
+
+        The batch is padded to ``aligned(B)`` rows and trimmed (see :data:`ALIGN`)."""
+        B = s.shape[1]
+        a = pad_rows(s)
         layers = self.effective_layers(theta)
         last = len(layers) - 1
         for i, (w, b) in enumerate(layers):
             a = torch.baddbmm(b, a, w)
             if i < last:
                 a = self._phi(a)
-        return a
+        return a if a.shape[1] == B else a[:, :B]
 
     def jet(
         self,
@@ -288,9 +341,14 @@ class JetWorkspace:
 
     Rows of every layer's input buffer ``acts[i] [K, R, width]``::
 
-        [ S_B (n_B) | S_P (n_P) | s_env (1) | S_D (n_D) | t_j (w * n_P) | c (n_P) ]
-          '---------- greedy rows -------'               '--- PDE tangent rows ---'
-          '-------------------- primal rows ---------'
+        [ S_B (n_B) | S_P (n_P) | s_env (1) | 0 | S_D (n_D) | t_j (w * n_P) | c (n_P) | 0 ]
+          '------------ greedy rows (G) -------'               '--- PDE tangent rows ---'
+          '---------------------- primal rows ---------'
+
+    The zero rows ``0`` pad ``G`` and ``R - G`` to multiples of :data:`ALIGN`, so that every
+    member's block of every buffer (``[K, G, h]``, ``[K, R - G, h]``, ``[K, R, h]``) starts on
+    an aligned element, as a standalone run's does; they stay zero in the inputs, get no
+    gradient, and contribute exact zeros to the weight gradients.
 
     :meth:`greedy` runs the primal rows of ``S_B``, ``S_P`` and the environment state (no
     gradient; their activations are kept), :meth:`jet` then runs only the remaining rows
@@ -328,13 +386,16 @@ class JetWorkspace:
         self.n_B, self.n_D, self.nc = int(n_B), int(n_D), nc
         self.with_pde = with_pde
         p0, p1 = self.n_B, self.n_B + nc  # collocation primal rows
-        G = p1 + 1  # greedy rows (the last is the environment state)
+        E = p1  # the environment state's row
+        # greedy rows [S_B | S_P | s_env | zero rows up to a multiple of ALIGN]
+        G = aligned(E + 1)
         D0, D1 = G, G + self.n_D  # data rows; primal rows end at D1
         T0, T1 = D1, D1 + nc * w
         C0 = T1
-        R = C0 + nc
-        self.p0, self.p1, self.G, self.D0, self.D1 = p0, p1, G, D0, D1
-        self.T0, self.T1, self.C0, self.R = T0, T1, C0, R
+        C1 = C0 + nc
+        R = G + aligned(C1 - G)  # [... | c | zero rows up to a multiple of ALIGN after G]
+        self.p0, self.p1, self.E, self.G, self.D0, self.D1 = p0, p1, E, G, D0, D1
+        self.T0, self.T1, self.C0, self.C1, self.R = T0, T1, C0, C1, R
         widths = model.sizes
         L = len(widths) - 1
         z = lambda *s: torch.zeros(*s, dtype=dtype)  # noqa: E731
@@ -357,11 +418,20 @@ class JetWorkspace:
                                                                                   start=1)]
         self.gz = [*self.gin[1:], z(K, R, widths[-1])]
         self.grad = z(K, model.num_params)
-        gparts = []
-        for _off, fi, fo in model._shapes:
-            gparts += [z(K, fi, fo), z(K, fo)]
+        # d loss / d (W_l, b_l) in contiguous buffers (bmm into a strided out is slow), joined
+        # into grad in theta's layout with zero blocks where theta has its alignment padding
+        gparts, gflat, end = [], [], 0
+        for (off, fi, fo), off_b in zip(model._shapes, model._bias_offsets, strict=True):
+            for start, part in ((off, z(K, fi, fo)), (off_b, z(K, fo))):
+                if start > end:
+                    gflat.append(z(K, start - end))
+                gparts.append(part)
+                gflat.append(part.view(K, -1))
+                end = start + gflat[-1].shape[1]
+        if model.num_params > end:
+            gflat.append(z(K, model.num_params - end))
         self._gparts = gparts
-        self._gflat = [p.view(K, -1) for p in gparts]
+        self._gflat = gflat
         self._gW_last_t = z(K, widths[-1], widths[-2])
 
         self.layer_views = []
@@ -370,7 +440,7 @@ class JetWorkspace:
             Z, zg, gz = self.zj[i], self.zg[i], self.gz[i]
             lv = SimpleNamespace(
                 h=h, ag=self.acts[i][:, :G], aj=self.acts[i][:, G:], zg=zg, zj=Z,
-                zd=Z[:, :self.n_D], wp=Z[:, C0 - G:], at=self.acts[i].transpose(1, 2),
+                zd=Z[:, :self.n_D], wp=Z[:, C0 - G:C1 - G], at=self.acts[i].transpose(1, 2),
                 gz=gz, gz_prim=gz[:, :D1], gW=gparts[2 * i], gb=gparts[2 * i + 1])
             if i < L - 1:
                 nxt, gin = self.acts[i + 1], self.gin[i + 1]
@@ -383,16 +453,16 @@ class JetWorkspace:
                     lv.e, lv.h3 = z(K, nc, h), z(K, nc, h)
                     lv.ssq = shared("ssq", K, nc, h)
                     # the t_j and c rows together: [K, w + 1, n_P, h]
-                    lv.ztc = Z[:, T0 - G:].view(K, w + 1, nc, h)
+                    lv.ztc = Z[:, T0 - G:C1 - G].view(K, w + 1, nc, h)
                     lv.zt = lv.ztc[:, :w]
                     lv.zt_j = [lv.zt[:, j] for j in range(w)]
-                    lv.zc = Z[:, C0 - G:]
-                    lv.ytc_out = nxt[:, T0:].view(K, w + 1, nc, h)
-                    lv.cy = nxt[:, C0:]
-                    lv.g_ytc = gin[:, T0:].view(K, w + 1, nc, h)
-                    lv.g_yc = gin[:, C0:]
-                    lv.gzc, lv.gz_c = gz[:, p0:p1], gz[:, C0:]
-                    lv.gztc = gz[:, T0:].view(K, w + 1, nc, h)
+                    lv.zc = Z[:, C0 - G:C1 - G]
+                    lv.ytc_out = nxt[:, T0:C1].view(K, w + 1, nc, h)
+                    lv.cy = nxt[:, C0:C1]
+                    lv.g_ytc = gin[:, T0:C1].view(K, w + 1, nc, h)
+                    lv.g_yc = gin[:, C0:C1]
+                    lv.gzc, lv.gz_c = gz[:, p0:p1], gz[:, C0:C1]
+                    lv.gztc = gz[:, T0:C1].view(K, w + 1, nc, h)
                     lv.gzt = lv.gztc[:, :w]
                     lv.eg, lv.g_d1 = shared("eg", K, nc, h), shared("g_d1", K, nc, h)
                     lv.eg_b = lv.eg.unsqueeze(1)
@@ -400,13 +470,13 @@ class JetWorkspace:
 
             self.layer_views.append(lv)
         gl = self.gz[-1]
-        self._g_out = (gl[:, :self.n_B], gl[:, D0:D1], gl[:, C0:])
+        self._g_out = (gl[:, :self.n_B], gl[:, D0:D1], gl[:, C0:C1])
         a0 = self.acts[0]
-        self.s_BP = a0[:, :G - 1]
-        self.s_env = a0[:, G - 1]
+        self.s_BP = a0[:, :E]
+        self.s_env = a0[:, E]
         self.s_D = a0[:, D0:D1]
         self.dirs = a0[:, T0:T1].view(K, w, nc, d).transpose(1, 2)
-        self.v = a0[:, C0:R]
+        self.v = a0[:, C0:C1]
         self._one = torch.ones((), dtype=dtype)
         self._two = torch.full((), 2.0, dtype=dtype)
         self._zero = torch.zeros((), dtype=dtype)
@@ -419,9 +489,10 @@ class JetWorkspace:
             self._scale_col = imap.scale.view(1, d, 1)
             self._neg_shift_row = (-imap.shift).view(1, 1, d).expand(K, 1, d)
             self._neg_shift_col = (-imap.shift).view(1, d, 1)
-        self.a_greedy = torch.zeros(K, G, dtype=torch.long)
+        self._q_greedy = self.zg[-1][:, :E + 1]
+        self.a_greedy = torch.zeros(K, E + 1, dtype=torch.long)
         self.a_B, self.a_P, self.a_env = (self.a_greedy[:, :p0], self.a_greedy[:, p0:p1],
-                                          self.a_greedy[:, G - 1])
+                                          self.a_greedy[:, E])
         self._unsq = {id(t): (t, t.unsqueeze(-1)) for t in (self.a_B, self.a_P)}
 
 
@@ -435,7 +506,7 @@ class JetWorkspace:
         return t.unsqueeze(-1)
 
     def greedy_actions(self, q: Tensor) -> Tensor:
-        """``argmax_a q`` into the workspace's buffer ``[K, G]`` (views: ``a_B``, ``a_P``,
+        """``argmax_a q`` into the workspace's buffer ``[K, E + 1]`` (views: ``a_B``, ``a_P``,
         ``a_env``)."""
         return torch.argmax(q, dim=-1, out=self.a_greedy)
 
@@ -463,7 +534,8 @@ class JetWorkspace:
 
     # -- forward ----------------------------------------------------------------------------
     def greedy(self, theta: Tensor) -> Tensor:
-        """``Q`` at the greedy rows ``[S_B | S_P | s_env]``: ``[K, G, A]``."""
+        """``Q`` at the greedy rows ``[S_B | S_P | s_env]``: ``[K, E + 1, A]`` (a view of the
+        output buffer without its zero rows)."""
         layers = self._layer_views(theta, fold=True)
         last = len(layers) - 1
         for i, (W, b, _) in enumerate(layers):
@@ -474,7 +546,7 @@ class JetWorkspace:
                     torch.tanh(lv.zg, out=lv.ag_out)
                 else:
                     lv.ag_out.copy_(self.act.phi(lv.zg))
-        return self.zg[-1]
+        return self._q_greedy
 
     def jet(self, theta: Tensor) -> tuple[Tensor, Tensor]:
         """After :meth:`greedy` at the same ``theta``: ``(Q(S_D) [K, n_D, A], W_P [K, n_P, A])``.
@@ -596,15 +668,17 @@ def theta_from_weights(tree: dict, model: EnsembleMLP) -> Tensor:
     fit (a missing one is a KeyError)."""
     import numpy as np
 
-    parts = []
-    for i, (_off, fi, fo) in enumerate(model._shapes):
+    theta = torch.zeros(model.K, model.num_params, dtype=model.theta.dtype)
+    for i, ((off, fi, fo), off_b) in enumerate(zip(model._shapes, model._bias_offsets,
+                                                   strict=True)):
         w = torch.as_tensor(np.asarray(tree[f"layer{i}"]["W"]))
         b = torch.as_tensor(np.asarray(tree[f"layer{i}"]["b"]))
         if tuple(w.shape) != (model.K, fi, fo) or tuple(b.shape) != (model.K, fo):
             raise ValueError(f"layer{i} has shapes {tuple(w.shape)} and {tuple(b.shape)}, the "
                              f"network needs [{model.K}, {fi}, {fo}] and [{model.K}, {fo}]")
-        parts += [w.reshape(w.shape[0], -1), b]
+        theta[:, off:off + fi * fo] = w.reshape(w.shape[0], -1)
+        theta[:, off_b:off_b + fo] = b
     if f"layer{len(model._shapes)}" in tree:
         raise ValueError(f"the weights have more layers than the network's "
                          f"{len(model._shapes)}")
-    return torch.cat(parts, dim=1).to(model.theta.dtype)
+    return theta

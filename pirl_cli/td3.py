@@ -295,14 +295,18 @@ class TD3Trainer(EnsembleRun):
         with torch.no_grad():
             self.theta.copy_(theta_from_weights(w, self.critic))
             self.phi.copy_(theta_from_weights(st["actor"], self.actor))
-        th = self._unpairs(st["target"]["theta"]).to(self.dtype)
-        ph = torch.as_tensor(np.asarray(st["target"]["phi"])).to(self.dtype)
+        # flat arrays of a checkpoint written before the aligned layout are re-laid out
+        th = self.critic.from_dense(self._unpairs(st["target"]["theta"])).to(self.dtype)
+        ph = self.actor.from_dense(torch.as_tensor(np.asarray(st["target"]["phi"]))
+                                   ).to(self.dtype)
         if th.shape != self.theta.shape or ph.shape != self.phi.shape:
             raise ValueError("the target networks' shapes do not match the networks'")
         self.theta_hat, self.phi_hat = th.clone(), ph.clone()
-        self.opt.load_state_dict({k: self._unpairs(v) for k, v in st["optim"].items()})
-        self.opt_actor.load_state_dict({k: torch.as_tensor(np.asarray(v))
-                                        for k, v in st["optim_actor"].items()})
+        self.opt.load_state_dict({k: self.critic.from_dense(self._unpairs(v)) if k in ("m", "v")
+                                  else self._unpairs(v) for k, v in st["optim"].items()})
+        self.opt_actor.load_state_dict(
+            {k: self.actor.from_dense(torch.as_tensor(np.asarray(v))) if k in ("m", "v")
+             else torch.as_tensor(np.asarray(v)) for k, v in st["optim_actor"].items()})
         self.replay.load(st["replay"])
         self.streams.load(st["rng"])
         env, c = st["env"], st["counters"]

@@ -206,17 +206,28 @@ def test_a_start_outside_the_safe_set_is_an_unsafe_episode():
     assert p.tolist() == [0.0, 1.0]
 
 
+# evaluation sets whose sizes are not multiples of 16 states (110 and 10001): before the
+# aligned batches, member k's block of such a batch started 4 or 8 bytes off a 64-byte boundary
+ODD_SETS = ("+system.evaluation.sets.odd110={grid: [[-1.2, 1.2, 11], [-0.9, 0.9, 10]]}",
+            "+system.evaluation.sets.odd10001={grid: [[-1.5, 1.5, 73], [-1.2, 1.2, 137]]}",
+            "system.evaluation.critic=odd110", "system.evaluation.policy=odd10001")
+
+
 def test_evaluation_streams_are_per_member(tmp_path):
-    """Member k of an ensemble gets exactly the Monte Carlo numbers of its standalone run."""
+    """Member k of an ensemble gets exactly the Monte Carlo numbers of its standalone run, on
+    sets of 110 and 10001 states, after training that did update (past learning_starts)."""
     from pirl_cli.evaluate import evaluate_checkpoint
 
-    _train(tmp_path / "ens", "num_seeds=2", "seed=6", "episodes=5", "tau_D=0.5")
-    _train(tmp_path / "solo", "num_seeds=1", "seed=7", "episodes=5", "tau_D=0.5")
+    _train(tmp_path / "ens", "num_seeds=2", "seed=6", "episodes=12", "tau_D=1.0", *ODD_SETS)
+    _train(tmp_path / "solo", "num_seeds=1", "seed=7", "episodes=12", "tau_D=1.0", *ODD_SETS)
+    with h5py.File(tmp_path / "ens" / "checkpoint.h5", "r") as f:
+        assert int(np.min(f["counters"]["updates"][()])) > 0
     kw = dict(paths=20, paths_paper100=2, exact=False, seed=3)
     ens = evaluate_checkpoint(tmp_path / "ens" / "checkpoint.h5", **kw)
     solo = evaluate_checkpoint(tmp_path / "solo" / "checkpoint.h5", **kw)
+    assert np.asarray(solo["critic_grid"]["values"]).size == 110
     m1 = ens["members"][1]
-    for key in ("critic_grid", "policy_mc_grid", "policy_mc_mean_paper100"):
+    for key in ("critic_grid", "policy_mc_grid", "policy_mc_mean_odd10001"):
         np.testing.assert_array_equal(np.asarray(m1[key]), np.asarray(solo[key]), err_msg=key)
     # and a member's numbers do not depend on the members before it
     assert m1["policy_mc_grid"] != ens["members"][0]["policy_mc_grid"]

@@ -20,13 +20,19 @@ from pirl_cli.rng import derived_generator
 from pirl_cli.trainer import train
 
 KW = dict(paths=40, paths_paper100=2, seed=5)
+# evaluation sets of 110 and 10001 states: sizes that are not multiples of 16 (before the
+# aligned batches a member's block of such a batch could start off a 64-byte boundary)
+CRITIC_SET, POLICY_SET = "odd110", "odd10001"
+ODD_SETS = (f"+system.evaluation.sets.{CRITIC_SET}={{grid: [[-1.2, 1.2, 11], [-0.9, 0.9, 10]]}}",
+            f"+system.evaluation.sets.{POLICY_SET}={{grid: [[-1.5, 1.5, 73], [-1.2, 1.2, 137]]}}",
+            f"system.evaluation.critic={CRITIC_SET}", f"system.evaluation.policy={POLICY_SET}")
 
 
 @pytest.fixture(scope="module")
 def ensemble_run(tmp_path_factory):
     run = tmp_path_factory.mktemp("ens") / "run"
     train(make_cfg("progress=false", "num_seeds=3", "seed=2", "episodes=25", "tau=0.5",
-                   "tau_D=0.5"), run)
+                   "tau_D=0.5", *ODD_SETS), run)
     ckpt = run / "checkpoint.h5"
     return ckpt, evaluate_checkpoint(ckpt, **KW)
 
@@ -53,7 +59,7 @@ def test_ensemble_critic_is_the_members_mean_with_their_spread(ensemble_run):
     exact = np.asarray(ens["exact_grid"])
     inside = (exact >= grids.min(0)) & (exact <= grids.max(0))
     assert ens["band_coverage"] == pytest.approx(inside.mean())
-    for key in ("mse_critic_vs_exact", "optimality_gap_paper100"):
+    for key in ("mse_critic_vs_exact", f"optimality_gap_{POLICY_SET}"):
         avg = np.mean([m[key] for m in res["members"]])
         assert ens["member_average"][key] == pytest.approx(avg)
 
@@ -70,7 +76,7 @@ def test_ensemble_policy_is_greedy_on_the_mean_q(ensemble_run):
     got = critic.policy("ensemble")(n, x.float())
     assert torch.equal(got, expect)
     # the ensemble's greedy-action map is the argmax of the mean Q at h = tau
-    es = critic.system.eval_set("eval10")
+    es = critic.system.eval_set(CRITIC_SET)
     a = critic.system.actions[critic.ensemble_q(0.5, es.starts).argmax(-1), 0].numpy()
     np.testing.assert_array_equal(res["ensemble"]["greedy_action_grid"]["values"],
                                   es.reshape(a))
@@ -79,18 +85,19 @@ def test_ensemble_policy_is_greedy_on_the_mean_q(ensemble_run):
 def test_policy_mc_is_a_separate_monte_carlo_run_with_the_same_stream(ensemble_run):
     ckpt, res = ensemble_run
     critic = Critic.load(ckpt)
-    es = critic.system.eval_set("eval10")
+    es = critic.system.eval_set(CRITIC_SET)
+    assert es.starts.shape[0] == 110
     n = 5
     for k in (0, 2):
         p, _ = safety_probability(critic.system, critic.policy(k), es.starts, n, KW["paths"],
                                   generator=derived_generator("mc", KW["seed"], "member",
-                                                              critic.seeds[k], "eval10"))
+                                                              critic.seeds[k], CRITIC_SET))
         np.testing.assert_array_equal(res["members"][k]["policy_mc_grid"]["values"],
                                       es.reshape(p))
     p, _ = safety_probability(critic.system, critic.policy("ensemble"), es.starts, n,
                               KW["paths"], generator=derived_generator("mc", KW["seed"],
                                                                        "ensemble",
-                                                                       *critic.seeds, "eval10"))
+                                                                       *critic.seeds, CRITIC_SET))
     np.testing.assert_array_equal(res["ensemble"]["policy_mc_grid"]["values"], es.reshape(p))
 
 
@@ -99,17 +106,18 @@ def test_exact_grid_is_dp_solve(ensemble_run):
     ckpt, res = ensemble_run
     system = Critic.load(ckpt).system
     sol = dp.solve(system, 5)
-    es, ps = system.eval_set("eval10"), system.eval_set("paper100")
+    es, ps = system.eval_set(CRITIC_SET), system.eval_set(POLICY_SET)
+    assert ps.starts.shape[0] == 10001
     np.testing.assert_allclose(res["members"][1]["exact_grid"]["values"],
                                es.reshape(sol.value(5, es.starts)), rtol=0, atol=1e-12)
-    assert res["members"][1]["exact_mean_paper100"] == pytest.approx(
+    assert res["members"][1][f"exact_mean_{POLICY_SET}"] == pytest.approx(
         float(sol.value(5, ps.starts).mean()), abs=1e-12)
 
 
 def test_evaluation_file_and_calibration_figure(ensemble_run):
     ckpt, res = ensemble_run
     with h5py.File(ckpt.with_name("evaluation.h5"), "r") as f:
-        assert f["critic_grid"].shape == (3, 10, 10)
+        assert f["critic_grid"].shape == (3, 11, 10)
         np.testing.assert_array_equal(f["ensemble/critic_grid"][()],
                                       res["ensemble"]["critic_grid"]["values"])
         assert float(f["ensemble/summary/mse_critic_vs_exact"][()]) == pytest.approx(
@@ -121,7 +129,8 @@ def test_evaluation_file_and_calibration_figure(ensemble_run):
 
 def test_montecarlo_member_ensemble_gives_evaluates_numbers(ensemble_run, tmp_path):
     ckpt, res = ensemble_run
-    common = ["policy=checkpoint", f"checkpoint={ckpt}", "grid=eval10", f"paths={KW['paths']}",
+    common = ["policy=checkpoint", f"checkpoint={ckpt}", f"grid={CRITIC_SET}",
+              f"paths={KW['paths']}",
               "tau=0.5", f"seed={KW['seed']}", "plot=false"]
     p = run_cli("montecarlo", *common, "member=ensemble", f"hydra.run.dir={tmp_path / 'e'}",
                 "--json")

@@ -130,11 +130,17 @@ def _same(a, b):
                                     for x, y in zip(ra, rb, strict=True))
 
 
+# batch sizes that are not multiples of 16 rows (every buffer of the workspace, the TD target's
+# batch and the actor's batch): before the aligned layout, member k's blocks of such buffers
+# started off a 64-byte boundary
+ODD_BATCHES = ("algorithm.batch_data=50", "algorithm.batch_pde=37", "algorithm.batch_boundary=21")
+
+
 def test_member_equals_standalone_run_bit_for_bit():
-    ens = _run("num_seeds=3", "seed=4")
+    ens = _run("num_seeds=3", "seed=4", *ODD_BATCHES)
     assert int(ens.updates.min()) > 0
     for k in (0, 2):
-        solo = _run("num_seeds=1", f"seed={4 + k}")
+        solo = _run("num_seeds=1", f"seed={4 + k}", *ODD_BATCHES)
         assert _same(ens.records[k], solo.records[0])
         st_e, st_s = ens.state(), solo.state()
         for grp in ("weights", "actor"):
