@@ -111,7 +111,9 @@ def policies_from_cfg(cfg: DictConfig, overrides: list[str], generator: torch.Ge
                 f"({critic.system.describe()}), not the requested {requested.describe()}; drop "
                 f"the system override")
         member = cfg.get("member")
-        grid = str(cfg.grid)
+        # the streams are keyed on the resolved set's name (grid=null: the policy set), as in
+        # `pirl evaluate`: the same set gives the same numbers
+        grid = set_from_cfg(cfg, critic.system).name
         if member == "ensemble":
             return critic.system, [(f"ensemble of {critic.K} (seeds {critic.seeds})",
                                     critic.policy("ensemble"),

@@ -5,6 +5,8 @@ grid, a TD3 actor), reward shaping on systems other than beard, the Monte Carlo 
 
 from __future__ import annotations
 
+import json
+
 import h5py
 import numpy as np
 import pytest
@@ -192,3 +194,34 @@ def test_reward_shaping_trains_on_interval(tmp_path):
     train(make_cfg("system=interval", "algorithm=reward_shaping", "tau=0.5", "tau_D=0.5",
                    "episodes=3", "progress=false"), tmp_path / "rs")
     assert (tmp_path / "rs" / "checkpoint.h5").exists()
+
+
+# --- 3. pirl montecarlo policy=checkpoint grid=null: the stream of the resolved set ------------
+@pytest.fixture(scope="module")
+def interval_ckpt(tmp_path_factory):
+    run = tmp_path_factory.mktemp("mc") / "run"
+    train(make_cfg(*INTERVAL_RUN, "episodes=8", "seed=2", "num_seeds=2"), run)
+    return run / "checkpoint.h5"
+
+
+@pytest.mark.parametrize("grid", [None, "grid99"])
+def test_montecarlo_of_a_checkpoint_equals_evaluate_on_the_same_set(tmp_path, interval_ckpt,
+                                                                    grid):
+    """grid=null keyed its streams on the string "None": other numbers than evaluate's."""
+    ev = evaluate_checkpoint(interval_ckpt, paths=10, paths_policy=40, exact=False)
+    args = ["montecarlo", "policy=checkpoint", f"checkpoint={interval_ckpt}", "paths=40",
+            "tau=0.5", "plot=false", f"hydra.run.dir={tmp_path}", "--json"]
+    if grid is not None:
+        args.append(f"grid={grid}")
+    p = run_cli(*args)
+    assert p.returncode == 0, p.stderr
+    doc = json.loads(p.stdout)
+    assert doc["set"]["name"] == "grid99"
+    got = [m["mean"] for m in doc["members"]]
+    want = [m["policy_mc_mean_grid99"] for m in ev["members"]]
+    assert got == want, (got, want)
+    with h5py.File(tmp_path / "montecarlo.h5") as f, \
+            h5py.File(interval_ckpt.with_name("evaluation.h5")) as g:
+        assert f["probability"].shape == (2, 99)
+        assert np.array_equal(np.asarray(f["probability"]).mean(1),
+                              np.asarray(g["summary/policy_mc_mean_grid99"]))
