@@ -124,7 +124,7 @@ class DQNTrainer(EnsembleRun):
                                                            start=start)
         reward = success.to(self.dtype)  # the sparse reward: 1 on a successful end
         if self.shaped:
-            reward = problem.shaped_reward(reward, self.x, done, self.shaping_c)
+            reward = problem.shaped_reward(reward, self.x, done, self.shaping_c, sys_)
         if not everyone:  # frozen members do not move
             reward = reward * active
             done = done & active

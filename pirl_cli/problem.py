@@ -63,19 +63,12 @@ def transition(
     return success, n_next, x_next, done
 
 
-def shaped_reward(
-    reward: torch.Tensor, x: torch.Tensor, done: torch.Tensor, c: float,
-    system: System | None = None,
-) -> torch.Tensor:
+def shaped_reward(reward: torch.Tensor, x: torch.Tensor, done: torch.Tensor, c: float,
+                  system: System) -> torch.Tensor:
     """Reward shaping baseline (DESIGN 3): ``r + c phi(x)`` on non-terminal transitions, with
     ``phi = system.shaping`` (:meth:`System.shaping`: a function of the signed distance to
-    ``dC``; beard's is the paper's ``1 - x2^2``).
-
-    ``system=None`` is the paper's beard formula ``phi = 1 - x2^2`` (what this function computed
-    before it took the system; right for beard only: pass the system).
-    """
-    phi = 1.0 - x[..., 1] ** 2 if system is None else system.shaping(x)
-    return reward + c * phi * (~done).to(x.dtype)
+    ``dC``; beard's is the paper's ``1 - x2^2``)."""
+    return reward + c * system.shaping(x) * (~done).to(x.dtype)
 
 
 def check_shaping(system: System) -> None:

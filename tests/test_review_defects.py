@@ -155,7 +155,6 @@ def test_reward_shaping_on_beard_is_the_paper_s_bit_for_bit(dtype):
     beard = Beard()
     got = problem.shaped_reward(reward, x, done, 0.05, beard)
     assert torch.equal(got, _paper_shaped(reward, x, done, 0.05))
-    assert torch.equal(problem.shaped_reward(reward, x, done, 0.05), got)  # no system: beard's
     # the signed-distance default reduces to it (exact arithmetic): s = 1 - |x2|, s (2 - s)
     assert beard.shaping_scale == 1.0
     x64 = x.double()
@@ -187,9 +186,6 @@ def test_reward_shaping_refuses_reach_avoid_in_one_line(tmp_path):
     assert "reward shaping" in p.stderr
 
 
-@pytest.mark.xfail(raises=IndexError, strict=True,
-                   reason="pirl_cli/dqn.py calls problem.shaped_reward without the system (the "
-                          "paper's x2 formula): it must pass it; remove this mark then")
 def test_reward_shaping_trains_on_interval(tmp_path):
     train(make_cfg("system=interval", "algorithm=reward_shaping", "tau=0.5", "tau_D=0.5",
                    "episodes=3", "progress=false"), tmp_path / "rs")
