@@ -11,9 +11,7 @@ Read-only commands (``evaluate``, ``compare``) take a path and ``key=value`` set
 from __future__ import annotations
 
 import json
-import os
 import sys
-import tempfile
 from pathlib import Path
 
 import typer
@@ -54,46 +52,14 @@ def _json_default(o: object):
 
 
 def _forward(task_name: str, args: list[str], as_json: bool) -> None:
-    """Validate ``args`` then run the Hydra task ``task_name`` with them as ``sys.argv``."""
+    """Run the Hydra task ``task_name`` with ``args`` (:func:`pirl_cli.tasks.run_task`) and
+    report its jobs' results: one JSON document with ``--json``, errors on stderr."""
     from . import tasks
-    from .launchers import shares_tmp
 
     try:
-        launcher = tasks.prevalidate(task_name, args)
+        docs = tasks.run_task(task_name, args)
     except UserError as exc:
         fail(f"pirl {task_name}: {exc}")
-    extra = [f"hydra.job.name={task_name}"]
-    results_dir = None
-    if not shares_tmp(launcher):
-        # jobs on other machines (SLURM, Ray): the results file on the shared filesystem (the
-        # working directory's outputs/, like the run directories), named in the job's config
-        results_dir = Path("outputs/.results").resolve()
-        results_dir.mkdir(parents=True, exist_ok=True)
-    fd, results_file = tempfile.mkstemp(prefix="pirl-results-", suffix=".jsonl",
-                                        dir=results_dir)
-    os.close(fd)
-    if results_dir is not None:
-        extra.append(f"+hydra.job.env_set.{tasks.RESULTS_ENV}={results_file}")
-    old_argv, old_env = sys.argv, os.environ.get(tasks.RESULTS_ENV)
-    os.environ[tasks.RESULTS_ENV] = results_file
-    sys.argv = [f"pirl-{task_name}", *tasks.hydra_argv(args, extra)]
-    try:
-        tasks.TASKS[task_name]()
-    except SystemExit as exc:
-        if exc.code not in (0, None):
-            raise
-    finally:
-        sys.argv = old_argv
-        if old_env is None:
-            os.environ.pop(tasks.RESULTS_ENV, None)
-        else:
-            os.environ[tasks.RESULTS_ENV] = old_env
-    try:
-        lines = Path(results_file).read_text().splitlines()
-    finally:
-        Path(results_file).unlink(missing_ok=True)
-    docs = [json.loads(line) for line in lines if line.strip()]
-    docs.sort(key=lambda d: d.pop("_job", 0))  # in sweep order, whichever job ended first
     errors = [d for d in docs if "error" in d]
     if as_json and docs:
         multi = any(a in ("-m", "--multirun") for a in args)

@@ -19,7 +19,6 @@ settings), so no setting is trained twice.
 from __future__ import annotations
 
 import json
-import subprocess
 import sys
 import time
 from dataclasses import dataclass
@@ -52,6 +51,11 @@ class Settings:
     launcher: str = "joblib"
     extra: tuple[str, ...] = ()  # Hydra overrides for both sweeps
 
+    @property
+    def heldout(self) -> bool:
+        """Whether the seeds are the held-out block (the report says so)."""
+        return self.seed == HELDOUT_SEED
+
     @classmethod
     def quick(cls, out: Path) -> Settings:
         return cls(out=out, seeds=2, episodes=300, snapshots=(100, 200, 300), paths=200,
@@ -62,28 +66,30 @@ def _log(msg: str) -> None:
     print(f"[reproduce] {msg}", file=sys.stderr, flush=True)
 
 
-def sweep_command(name: str, s: Settings) -> list[str]:
-    """The ``pirl train -m +experiment=NAME`` command line of one sweep."""
+def sweep_overrides(name: str, s: Settings) -> list[str]:
+    """The arguments of one sweep, ``pirl train -m +experiment=NAME ...``."""
     sweep_dir = s.out / "runs" / name
     launch = ([f"hydra.launcher.n_jobs={s.n_jobs}"] if s.launcher == "joblib"
               else [f"hydra/launcher={s.launcher}"])
-    return [sys.executable, "-m", "pirl_cli", "train", "-m", f"+experiment={name}",
+    return ["-m", f"+experiment={name}",
             f"episodes={s.episodes}", f"num_seeds={s.seeds}", f"seed={s.seed}",
             f"snapshots=[{','.join(map(str, s.snapshots))}]", *launch,
-            f"hydra.sweep.dir={sweep_dir}", *s.extra, "--json"]
+            f"hydra.sweep.dir={sweep_dir}", *s.extra]
 
 
 def run_sweep(name: str, s: Settings) -> list[dict]:
-    """Run one sweep in a subprocess; the per-run JSON documents."""
-    cmd = sweep_command(name, s)
-    _log(" ".join(cmd[2:]))
-    p = subprocess.run(cmd, capture_output=True, text=True)
-    if p.returncode == 2 and p.stderr.strip():  # a bad override: the CLI's one line
-        raise ConfigError(p.stderr.strip().splitlines()[-1])
-    if p.returncode != 0:
-        raise RuntimeError(f"sweep {name} failed (exit {p.returncode}): "
-                           f"{p.stderr.strip().splitlines()[-1:]}")
-    return json.loads(p.stdout)["runs"]
+    """Run one sweep through Hydra's launcher (in this process: the training task as a
+    function, the jobs where the launcher puts them); the per-run result documents. A bad
+    override is a ConfigError (one line) before anything runs."""
+    from .tasks import run_task
+
+    args = sweep_overrides(name, s)
+    _log("train " + " ".join(args))
+    docs = run_task("train", args)
+    bad = [d for d in docs if "error" in d]
+    if bad:
+        raise RuntimeError(f"sweep {name}: {len(bad)} run(s) failed, first: {bad[0]['error']}")
+    return docs
 
 
 def _setting(run: dict) -> tuple[str, float]:

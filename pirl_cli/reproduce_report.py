@@ -166,8 +166,8 @@ def _g(v: float) -> str:
 
 
 def write_report(s, tables, figs, wall, t_train, t_eval, sol, tau: float) -> Path:
-    from .reproduce import HELDOUT_SEED
-
+    """``REPORT.md`` from the campaign's settings ``s`` (:class:`pirl_cli.reproduce.Settings`)
+    and its tables and figures."""
     seeds = tables["fig4"][0]["seeds"]
     lines = ["# pirl: reproduction of the paper's Figures 1-4", "",
              f"Wall time: **{wall / 60:.1f} min** (training {t_train / 60:.1f} min, evaluation "
@@ -175,7 +175,7 @@ def write_report(s, tables, figs, wall, t_train, t_eval, sol, tau: float) -> Pat
              f"({platform.processor() or platform.platform()}), torch {torch.__version__}.", "",
              f"Settings: {s.seeds} seeds per setting (one ensemble), seeds {seeds[0]}-"
              f"{seeds[-1]}" + (" (held out: the defaults were tuned on seeds 0-15, "
-                               "docs/ablation.md)" if s.seed == HELDOUT_SEED else "") +
+                               "docs/ablation.md)" if s.heldout else "") +
              f", {s.episodes} episodes, tau = {tau:g}, Monte Carlo {s.paths} paths per point on "
              f"the 10x10 grid and {s.paths_paper100} on the 100x100 grid, maps with "
              f"{s.paths_maps} paths; integrator euler (the training environment) throughout. "

@@ -16,10 +16,8 @@ Monte Carlo safety at least the baseline controller's.
 
 from __future__ import annotations
 
-import json
 import os
 import platform
-import subprocess
 import sys
 import time
 from dataclasses import dataclass, field
@@ -69,17 +67,17 @@ def _log(msg: str) -> None:
     print(f"[systems] {msg}", file=sys.stderr, flush=True)
 
 
-def train_command(s: Settings) -> list[str]:
-    """One multirun over the systems' experiments (the joblib launcher, ``n_jobs`` at once)."""
-    cmd = [sys.executable, "-m", "pirl_cli", "train", "-m",
-           f"+experiment={','.join(s.systems)}", f"num_seeds={s.seeds}", f"seed={s.seed}",
-           "hydra/launcher=joblib", f"hydra.launcher.n_jobs={s.n_jobs}", "progress=false",
-           f"hydra.sweep.dir={s.out / 'runs'}", *s.extra, "--json"]
+def train_overrides(s: Settings) -> list[str]:
+    """The arguments of one multirun over the systems' experiments, ``pirl train -m ...``
+    (the joblib launcher, ``n_jobs`` at once)."""
+    args = ["-m", f"+experiment={','.join(s.systems)}", f"num_seeds={s.seeds}",
+            f"seed={s.seed}", "hydra/launcher=joblib", f"hydra.launcher.n_jobs={s.n_jobs}",
+            "progress=false", f"hydra.sweep.dir={s.out / 'runs'}", *s.extra]
     if s.algorithms:
-        cmd.insert(5, f"algorithm={','.join(s.algorithms)}")
+        args.insert(2, f"algorithm={','.join(s.algorithms)}")
     if s.episodes is not None:
-        cmd.insert(-1, f"episodes={s.episodes}")
-    return cmd
+        args.append(f"episodes={s.episodes}")
+    return args
 
 
 def label(run: dict, s: Settings) -> tuple[str, str]:
@@ -128,13 +126,11 @@ def run(s: Settings) -> dict:
 
     t0 = time.perf_counter()
     s.out.mkdir(parents=True, exist_ok=True)
-    cmd = train_command(s)
-    _log(" ".join(cmd[2:]))
-    p = subprocess.run(cmd, capture_output=True, text=True)
-    if p.returncode != 0:
-        raise RuntimeError(f"training failed (exit {p.returncode}): "
-                           f"{p.stderr.strip().splitlines()[-1:]}")
-    runs = json.loads(p.stdout)["runs"]
+    from .tasks import run_task
+
+    args = train_overrides(s)
+    _log("train " + " ".join(args))
+    runs = run_task("train", args)  # Hydra's launcher, in this process (see run_task)
     bad = [r for r in runs if "error" in r]
     if bad:
         raise RuntimeError(f"{len(bad)} runs failed, first: {bad[0]['error']}")

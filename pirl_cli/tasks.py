@@ -14,6 +14,7 @@ import json
 import os
 import re
 import sys
+import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -132,6 +133,53 @@ def train_task(cfg: DictConfig) -> None:
             return
     _record(result, run_dir)
     print(summary_line(result), file=sys.stderr)
+
+
+def run_task(task_name: str, args: list[str]) -> list[dict]:
+    """Validate ``args``, run the Hydra task ``task_name`` with them as ``sys.argv`` (so every
+    Hydra feature works: overrides, ``-m``, launchers, ``hydra.run.dir``) and return its jobs'
+    result documents in sweep order (a failed job's is ``{"error": ..., "run_dir": ...}``).
+
+    A UserError (one line) for arguments refused before anything runs. The CLI prints the
+    documents; the campaigns (``reproduce``, ``systems``) read them, in the same process (a
+    launcher such as joblib runs the jobs in worker processes of its own).
+    """
+    from .launchers import shares_tmp
+
+    launcher = prevalidate(task_name, args)
+    extra = [f"hydra.job.name={task_name}"]
+    results_dir = None
+    if not shares_tmp(launcher):
+        # jobs on other machines (SLURM, Ray): the results file on the shared filesystem (the
+        # working directory's outputs/, like the run directories), named in the job's config
+        results_dir = Path("outputs/.results").resolve()
+        results_dir.mkdir(parents=True, exist_ok=True)
+    fd, results_file = tempfile.mkstemp(prefix="pirl-results-", suffix=".jsonl",
+                                        dir=results_dir)
+    os.close(fd)
+    if results_dir is not None:
+        extra.append(f"+hydra.job.env_set.{RESULTS_ENV}={results_file}")
+    old_argv, old_env = sys.argv, os.environ.get(RESULTS_ENV)
+    os.environ[RESULTS_ENV] = results_file
+    sys.argv = [f"pirl-{task_name}", *hydra_argv(args, extra)]
+    try:
+        TASKS[task_name]()
+    except SystemExit as exc:
+        if exc.code not in (0, None):
+            raise
+    finally:
+        sys.argv = old_argv
+        if old_env is None:
+            os.environ.pop(RESULTS_ENV, None)
+        else:
+            os.environ[RESULTS_ENV] = old_env
+    try:
+        lines = Path(results_file).read_text().splitlines()
+    finally:
+        Path(results_file).unlink(missing_ok=True)
+    docs = [json.loads(line) for line in lines if line.strip()]
+    docs.sort(key=lambda d: d.pop("_job", 0))  # in sweep order, whichever job ended first
+    return docs
 
 
 def summary_line(result: dict) -> str:

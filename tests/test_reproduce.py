@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from conftest import run_cli
 
-from pirl_cli.reproduce import Settings, sweep_command, targets
+from pirl_cli.reproduce import Settings, sweep_overrides, targets
 from pirl_cli.reproduce_report import fig4_table, per_seed_table
 
 
@@ -50,10 +50,10 @@ def test_targets_grade_every_seed_and_the_ensemble():
 
 def test_sweeps_use_the_held_out_seeds_and_pass_overrides_and_launchers():
     s = Settings(out=Path("out"), extra=("system.sigma=0.25",))
-    cmd = sweep_command("fig4", s)
+    cmd = sweep_overrides("fig4", s)
     assert "seed=1000" in cmd and "system.sigma=0.25" in cmd and "hydra.launcher.n_jobs=2" in cmd
     s.launcher = "submitit_local"
-    cmd = sweep_command("fig4", s)
+    cmd = sweep_overrides("fig4", s)
     assert "hydra/launcher=submitit_local" in cmd and not any("n_jobs" in c for c in cmd)
 
 

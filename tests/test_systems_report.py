@@ -9,14 +9,14 @@ import json
 import pytest
 from conftest import run_cli
 
-from pirl_cli.systems_report import Settings, _name, policy_paths, train_command
+from pirl_cli.systems_report import Settings, _name, policy_paths, train_overrides
 
 
-def test_train_command_sweeps_experiments_and_algorithms(tmp_path):
+def test_train_overrides_sweep_experiments_and_algorithms(tmp_path):
     s = Settings(out=tmp_path, systems=("beard", "planar"), algorithms=("pirl", "td3_pirl"))
-    cmd = train_command(s)
+    cmd = train_overrides(s)
     assert "+experiment=beard,planar" in cmd and "algorithm=pirl,td3_pirl" in cmd
-    assert "algorithm=pirl,td3_pirl" not in train_command(Settings(out=tmp_path))
+    assert "algorithm=pirl,td3_pirl" not in train_overrides(Settings(out=tmp_path))
 
 
 def test_policy_paths_reach_the_standard_error():
