@@ -34,6 +34,8 @@ from .reference import _threads, cache_dir
 
 MAX_STATE_DIM = 3
 CROSS_CHECK_COUNT = 6  # states of the Monte Carlo cross-check
+BOUNDARY_PATHS = 20000  # paths per state of the near-boundary check (SE <= 0.0035)
+BOUNDARY_Z = 2.0  # the check passes where V_N >= MC - BOUNDARY_Z * SE at every state
 
 
 def validate_solve(cfg: DictConfig, system=None):
@@ -97,6 +99,52 @@ def cross_check(system, sol: dp.DPSolution, n_steps: int, paths: int, integrator
     return [{"x": pt.tolist(), "V": float(vv), "mc": float(pp), "se": float(ss),
              "z": float((pp - vv) / ss) if ss > 0 else 0.0}
             for pt, vv, pp, ss in zip(x, v, p, se, strict=True)]
+
+
+def boundary_check(system, sol: dp.DPSolution, n_steps: int, paths: int, integrator: str,
+                   seed: int = 0, sets: dict | None = None) -> dict:
+    """The DP against Monte Carlo of its own greedy policy on the near-boundary states
+    (:func:`pirl_cli.dp.boundary_sets`): the optimum is no less than any policy's value, so a
+    DP that resolves the boundaries has ``V_N(x) >= MC(x) - 2 SE`` at (almost) every state.
+
+    Per state ``margin = V_N - MC + 2 SE`` (negative: the DP is below its own policy by more
+    than 2 SE); the SE is ``sqrt((p (1 - p) + 1 / M) / M)`` (``M`` paths; not 0 where every
+    path agrees). A correct DP still has each margin negative with probability ~2.3 % (one
+    side of 2 SE), so over ``S`` states some are expected (``expected_below_by_chance``); a
+    set ``passed`` when no state is below ``MC - z_S SE``, ``z_S`` the one-sided Bonferroni
+    level of 5 % over its states (2.73 for 16), and the mean of ``V_N - MC`` is above
+    ``-2 SE`` of that mean. Per set: states, values, estimates, margins, the worst margin and
+    state, the count below 2 SE."""
+    from scipy.stats import norm
+
+    sets = dp.boundary_sets(system) if sets is None else sets
+    out = {"paths": int(paths), "z": BOUNDARY_Z, "sets": {}}
+    pol = sol.policy()
+    for k, (name, es) in enumerate(sets.items()):
+        x = es.starts.to(torch.float64)
+        v = sol.value(n_steps, x).double().numpy()
+        p, _ = montecarlo.safety_probability(
+            system, pol, x, n_steps, paths, integrator=integrator,
+            generator=torch.Generator().manual_seed(seed + 1000 * (k + 1)), dtype=torch.float64)
+        p = np.asarray(p, dtype=np.float64)
+        se = np.sqrt((p * (1.0 - p) + 1.0 / paths) / paths)
+        margin = v - p + BOUNDARY_Z * se
+        zs = float(norm.isf(0.05 / len(v)))
+        diff = v - p
+        pooled = float(diff.mean() + 2.0 * np.sqrt((se**2).sum()) / len(v))
+        worst = int(np.argmin(margin))
+        out["sets"][name] = {
+            "states": x.tolist(), "V": v.tolist(), "mc": p.tolist(), "se": se.tolist(),
+            "margin": margin.tolist(), "worst_margin": float(margin[worst]),
+            "worst_state": x[worst].tolist(), "mean_mc_minus_V": float(-diff.mean()),
+            "below_2se": int((margin < 0).sum()),
+            "expected_below_by_chance": float(len(v) * norm.sf(BOUNDARY_Z)),
+            "z_family": zs, "worst_family_margin": float((diff + zs * se).min()),
+            "mean_margin": pooled,
+            "passed": bool((diff + zs * se >= 0).all() and pooled >= 0)}
+    out["worst_margin"] = min((s["worst_margin"] for s in out["sets"].values()), default=0.0)
+    out["passed"] = all(s["passed"] for s in out["sets"].values())
+    return out
 
 
 def closed_form_check(system, sol: dp.DPSolution, n_steps: int, es) -> dict:
@@ -183,7 +231,12 @@ def run_solve(cfg: DictConfig, run_dir: str | Path) -> dict:
         result["closed_form"] = closed_form_check(system, sol, n_steps,
                                                   ps or next(iter(sets.values())))
     if cfg.convergence:
-        result["convergence"] = dp.convergence_report(system, n_steps, base=sol, **kwargs)
+        near = dp.boundary_sets(system)
+        result["convergence"] = dp.convergence_report(system, n_steps, base=sol,
+                                                      sets={**sets, **near}, **kwargs)
+        result["boundary_check"] = boundary_check(
+            system, sol, n_steps, int(cfg.get("boundary_paths") or BOUNDARY_PATHS),
+            str(cfg.integrator), int(cfg.seed), sets=near)
         checks = cross_check(system, sol, n_steps, int(cfg.mc_paths), str(cfg.integrator),
                              int(cfg.seed))
         result["mc_cross_check"] = {"paths": int(cfg.mc_paths), "points": checks,

@@ -238,9 +238,11 @@ def test_closed_form_systems_report_closed_form(tmp_path):
 def test_fractions_keep_the_volume_of_curved_sets():
     system = Point2(reach=True)
     sol = dp.solve(system, 1, resolution=[61, 61])
-    a, c = sol._fractions()
-    h = 3.0 / 60
-    w = torch.ones(61, dtype=torch.float64)
+    a, c = sol._fractions()  # on the (sub-cell refined) table the DP smooths
+    nf = sol._smoothing()[0][0].n
+    assert a.shape == c.shape == (nf, nf) and (nf - 1) % 60 == 0
+    h = 3.0 / (nf - 1)
+    w = torch.ones(nf, dtype=torch.float64)
     w[0] = w[-1] = 0.5  # trapezoid weights: the dual cells of the face nodes are half cells
     cell = h * h * w[:, None] * w[None, :]
     area_t = math.pi * 0.4**2
@@ -252,8 +254,8 @@ def test_fractions_keep_the_volume_of_curved_sets():
 
 @pytest.mark.parametrize("reach", [False, True])
 def test_curved_sets_vs_monte_carlo_and_refinement(reach):
-    """Box minus an obstacle disc (and a goal disc): the DP converges at second order under
-    refinement (h = s/2, s/4, s/8) and the MC of its greedy policy agrees with it."""
+    """Box minus an obstacle disc (and a goal disc): the DP hardly moves under refinement (h =
+    s/2, s/4, s/8) and the MC of its greedy policy agrees with it."""
     system = Point2(reach=reach)
     s = system.sigma * math.sqrt(system.dt)
     n = 10
@@ -266,7 +268,11 @@ def test_curved_sets_vs_monte_carlo_and_refinement(reach):
         assert sol.settings["curved"]["method"] == "dual-cell fractions"
         vals.append(sol.value(n, pts).numpy())
     d1, d2 = np.abs(vals[1] - vals[0]), np.abs(vals[2] - vals[1])
-    assert d2.max() < 0.003 and d2.max() < d1.max() / 2.5, (d1, d2)
+    # with the sub-cell refinement of the curved sets and the one-step lookahead of value(),
+    # already the coarsest grid is within 1e-3 of the finest (measured: 3.6e-4 / 5.1e-4 at
+    # s/2 -> s/4, 2.0e-4 / 4.1e-4 at s/4 -> s/8, safety / reach: at that level the changes no
+    # longer halve twice; before, the test allowed 3e-3 at s/4 -> s/8, second order)
+    assert d1.max() < 0.001 and d2.max() < 0.0006, (d1, d2)
     p, se = _mc(system, sol, pts, n, 20000, 7)
     assert np.all(np.abs(p - vals[2]) <= 4 * se + d2.max()), (p, vals[2], se)
     assert ((vals[2] > 0.05) & (vals[2] < 0.95)).sum() >= 2  # informative states
@@ -303,7 +309,9 @@ def test_periodic_shift_invariance_and_seam():
     v = a.value(10, x).numpy()
     assert v[0] == pytest.approx(v[1], abs=1e-9) and v[2] == pytest.approx(v[1], abs=1e-12)
     i = int(np.argmin(np.abs(a.axes[0] - 0.3)))
-    assert v[3] == pytest.approx(0.5 * (a.V[10][i, -1] + a.V[10][i, 0]), abs=1e-12)
+    vi = a.value(10, x, lookahead=False).numpy()  # the interpolant of the node values
+    assert vi[0] == pytest.approx(vi[1], abs=1e-9) and vi[2] == pytest.approx(vi[1], abs=1e-12)
+    assert vi[3] == pytest.approx(0.5 * (a.V[10][i, -1] + a.V[10][i, 0]), abs=1e-12)
     # the policy's Monte Carlo (the step wraps psi) agrees with V
     pts = torch.tensor([[0.5, 3.0], [-0.5, -3.0], [0.8, 0.1], [0.0, 1.6]], dtype=torch.float64)
     p, se = _mc(Ring(0.0), a, pts, 10, 10000, 5)
@@ -332,7 +340,7 @@ def test_save_load_periodic_and_curved(tmp_path):
     assert torch.equal(back.value(3, x), sol.value(3, x))
     assert torch.equal(back.q_values(3, x), sol.q_values(3, x))
     bare = dp.load_solution(tmp_path / "ring.h5")  # no curved part: values need no system
-    assert torch.equal(bare.value(3, x), sol.value(3, x))
+    assert torch.equal(bare.value(3, x), sol.value(3, x, lookahead=False))  # the interpolant
     point = Point2(reach=True)
     sol = dp.solve(point, 3, resolution=[31, 31])
     dp.save_solution(tmp_path / "point.h5", sol)

@@ -52,8 +52,20 @@ a tensor grid and ``g_n = max_a E[V_{n-1}(x')]`` continuous (``DPSolution.V`` ho
   smooths the interpolant of ``a + c g`` exactly. This keeps the volumes of the sets (the
   trapezoid rule of the fractions is exact), so the error of representing the jump at a curved
   boundary is second order in ``h``, not the first order of the indicator at the nodes;
-  :func:`convergence_report` measures it, Monte Carlo of the greedy policy checks it. Values at
-  a point (:meth:`DPSolution.value`) use the system's exact indicators there.
+  :func:`convergence_report` measures it, Monte Carlo of the greedy policy checks it. Where
+  the grid is coarse against the noise (exact scheme, ``h_i > s_i / 4`` on an axis the curved
+  part depends on), the table the DP smooths is *sub-cell refined* (issue 19):
+  ``settings["curved"]["refine"] = r`` per axis, the node values interpolated onto the ``r``
+  times finer nested grid and multiplied there by the fine cells' fractions
+  (:func:`~.solver.smoothing_grid`), which equals the coarse interpolant away from the
+  boundary and puts the jump on cells ``r`` times smaller (dubins: ``[3, 3, 1]``).
+* Values at a point (:meth:`DPSolution.value`) with the system: one DP step taken at the point
+  (``max_a E[V_{n-1}(x')]``, the greedy policy's own q-values; at nodes the node value), so
+  between nodes there is no interpolation error of ``g_n``, which near ``dC`` and ``dT``
+  (where ``g`` bends) was the largest error left; the exact indicators apply at the point.
+  Without a system: the interpolant. :func:`boundary_sets` names states near every kind of
+  boundary; ``pirl solve convergence=true`` checks there that the DP is not below Monte Carlo
+  of its own greedy policy (docs/systems/GROUND_TRUTH.md).
 * Where the grid is coarse against the noise (some spacing ``h_i > s_i / 4``: 3-D grids under
   the node budget, never beard's default), the node values are corrected for the bias of the
   interpolant before smoothing (:func:`~.solver.sharpen`: ``g - sum_i D_i g / 12``; the hat
@@ -102,7 +114,7 @@ from __future__ import annotations
 
 from .chain import INTEGRATORS
 from .controls import control_grid, controls_of, with_control_grid
-from .convergence import convergence_report, report_sets
+from .convergence import boundary_sets, convergence_report, report_sets, step_reach
 from .gaussian import hat_expectations, periodic_hat_expectations
 from .grid import default_box, default_resolution
 from .sets import fractions, safe_box, target_face
@@ -111,9 +123,10 @@ from .solver import SCHEME_VERSION, SCHEMES, reach_truncation, resolve, solve
 from .storage import load_solution, save_solution, settings_key, solve_cached
 
 __all__ = [
-    "INTEGRATORS", "SCHEMES", "SCHEME_VERSION", "DPSolution", "Policy", "control_grid",
+    "INTEGRATORS", "SCHEMES", "SCHEME_VERSION", "DPSolution", "Policy", "boundary_sets",
+    "control_grid",
     "controls_of", "convergence_report", "default_box", "default_resolution", "fractions",
     "hat_expectations", "load_solution", "periodic_hat_expectations", "reach_truncation",
     "report_sets", "resolve", "safe_box", "save_solution", "settings_key", "solve",
-    "solve_cached", "target_face", "with_control_grid",
+    "solve_cached", "step_reach", "target_face", "with_control_grid",
 ]

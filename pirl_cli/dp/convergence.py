@@ -12,6 +12,9 @@ from .grid import OPEN
 from .solution import DPSolution
 
 VARIANTS = ("half_spacing", "wide_box", "fine_quadrature", "fine_controls")
+BOUNDARY_STEPS = 1  # near-boundary states: within this many steps' reach of dC or dT
+BOUNDARY_COUNT = 16  # states per near-boundary set
+BOUNDARY_SEED = 0
 
 
 def report_sets(system) -> dict:
@@ -22,6 +25,81 @@ def report_sets(system) -> dict:
     from ..evalsets import sample_set
 
     return {"sample256": sample_set("sample256", 256, 0, system.omega_P.tolist())}
+
+
+def step_reach(system, steps: int = BOUNDARY_STEPS, probe=None) -> list[float]:
+    """Per axis, how far ``steps`` steps of the chain carry a state: ``3 sqrt(steps) s_i +
+    steps dt max|f_i|`` (``s_i`` the largest per-step noise std along axis ``i``, ``f`` the
+    drift over ``probe`` states and all actions; default probe: 4096 uniform states of
+    omega_P)."""
+    import torch
+
+    from .chain import noise_scale
+
+    if probe is None:
+        g = torch.Generator().manual_seed(BOUNDARY_SEED + 1)
+        lo, hi = system.omega_P.lo.double(), system.omega_P.hi.double()
+        probe = lo + torch.rand(4096, system.state_dim, generator=g, dtype=torch.float64) \
+            * (hi - lo)
+    smax, _ = noise_scale(system, probe)
+    A = system.num_actions
+    f = system.drift(probe.repeat_interleave(A, 0), system.actions.double().repeat(
+        probe.shape[0], 1)).double()
+    fmax = f.abs().max(0).values.tolist()
+    return [3.0 * math.sqrt(steps) * s + steps * system.dt * v
+            for s, v in zip(smax, fmax, strict=True)]
+
+
+def boundary_sets(system, count: int = BOUNDARY_COUNT, seed: int = BOUNDARY_SEED,
+                  steps: int = BOUNDARY_STEPS, candidates: int = 2**16) -> dict:
+    """Seeded samples of states of ``C \\ T`` near each kind of boundary, as evaluation sets
+    (``kind="sample"``), at most ``count`` states each:
+
+    * ``near_dC_faces``: within reach of a face of the bounding box of ``C`` (walls, angle
+      limits: grid ends with nodes on them);
+    * ``near_dC_curved``: within reach of a curved part of ``dC`` (an obstacle: dual-cell
+      fractions);
+    * ``near_dT``: within reach of the target (reach-avoid).
+
+    "Within reach": some probe ``x +- r_i e_i`` (``r`` = :func:`step_reach`, ``steps`` steps
+    of noise at 3 std and of the largest drift) leaves the box, lies in the curved unsafe part
+    or in ``T``. The candidates are ``candidates`` uniform states of omega_P (``seed``), in
+    order. A set no state falls into is absent (beard has no curved part, no target)."""
+    import torch
+
+    from ..evalsets import EvalSet
+    from .sets import safe_box
+
+    d = system.state_dim
+    r = torch.tensor(step_reach(system, steps), dtype=torch.float64)
+    g = torch.Generator().manual_seed(int(seed))
+    lo, hi = system.omega_P.lo.double(), system.omega_P.hi.double()
+    x = lo + torch.rand(candidates, d, generator=g, dtype=torch.float64) * (hi - lo)
+    x = x[system.is_safe(system.wrap(x))]
+    if system.reach:
+        x = x[~system.in_target(system.wrap(x))]
+    box = torch.tensor(safe_box(system), dtype=torch.float64)  # +-inf where unbounded
+    face = torch.zeros(x.shape[0], dtype=torch.bool)
+    curved = torch.zeros_like(face)
+    target = torch.zeros_like(face)
+    for i in range(d):
+        for sgn in (-1.0, 1.0):
+            p = x.clone()
+            p[:, i] += sgn * r[i]
+            out = (p[:, i] <= box[i, 0]) | (p[:, i] >= box[i, 1])  # never on a periodic axis
+            pw = system.wrap(p)
+            safe = system.is_safe(pw)
+            face |= out
+            curved |= ~out & ~safe
+            if system.reach:
+                target |= safe & system.in_target(pw)
+    out = {}
+    for name, mask in (("near_dC_faces", face), ("near_dC_curved", curved),
+                       ("near_dT", target)):
+        pts = x[mask][:count]
+        if pts.shape[0]:
+            out[name] = EvalSet(name, "sample", pts.contiguous())
+    return out
 
 
 def compare(a: DPSolution, b: DPSolution, sets: dict) -> dict:

@@ -302,5 +302,19 @@ def fractions(system, axes: list[Axis], subsamples: int | None = None, detect_on
     return a, c
 
 
-__all__ = ["FACE", "OPEN", "PERIODIC", "TARGET", "TWO_PI", "fractions", "safe_box",
-           "target_face"]
+def curved_axes(system, axes: list[Axis]) -> list[bool]:
+    """Per axis: whether the indicators of ``C \\ T`` and ``T`` at the grid nodes vary along it
+    (the axes a curved part depends on: dubins' obstacle disc varies along ``x`` and ``y``,
+    not along the heading ``psi``)."""
+    shape = tuple(ax.n for ax in axes)
+    cn, tn = _indicators(system, _mesh([_node_coords(ax) for ax in axes]))
+    cn, tn = cn.reshape(shape), tn.reshape(shape)
+    out = []
+    for i in range(len(axes)):
+        first_c, first_t = cn.narrow(i, 0, 1), tn.narrow(i, 0, 1)
+        out.append(bool((cn != first_c).any() or (tn != first_t).any()))
+    return out
+
+
+__all__ = ["FACE", "OPEN", "PERIODIC", "TARGET", "TWO_PI", "curved_axes", "fractions",
+           "safe_box", "target_face"]

@@ -48,6 +48,7 @@ class DPSolution:
     _frac: object = field(default=None, repr=False)  # None: unknown; False: no curved part
     _smoothed: OrderedDict = field(default_factory=OrderedDict, repr=False)
     _grp: list = field(default_factory=list, repr=False)  # exact scheme: (actions, axes)
+    _sm: object = field(default=None, repr=False)  # sub-cell refinement: (fine axes, prolongation)
 
     @property
     def n_steps(self) -> int:
@@ -74,8 +75,21 @@ class DPSolution:
         if not self._grp:
             from .solver import action_groups
 
-            self._grp = action_groups(self.settings, self.axes, self._axes())
+            fine, prol = self._smoothing()
+            self._grp = action_groups(self.settings, [ax.nodes.numpy() for ax in fine]
+                                      if prol is not None else self.axes, fine)
         return self._grp
+
+    def _smoothing(self) -> tuple[list[Axis], object]:
+        """The axes of the table the DP smooths and the prolongation onto them (sub-cell
+        refinement of curved sets, :func:`~.solver.smoothing_grid`; else the grid's own)."""
+        if self._sm is None:
+            from .solver import build_axes, smoothing_grid
+
+            fine, prol = smoothing_grid(self.settings, self.axes)
+            self._sm = (self._axes(), None) if prol is None else \
+                (build_axes(self.settings, fine), prol)
+        return self._sm
 
     def _fractions(self):
         if self._frac is None:
@@ -84,7 +98,7 @@ class DPSolution:
             else:
                 from .sets import fractions
 
-                self._frac = fractions(self._need_system(), self._axes(),
+                self._frac = fractions(self._need_system(), self._smoothing()[0],
                                        self.settings["curved"]["subsamples"])
         return self._frac
 
@@ -94,7 +108,8 @@ class DPSolution:
 
         g = torch.from_numpy(np.ascontiguousarray(self.V[n]))
         sharp = self.settings.get("sharpen", False)
-        return augment(node_table(g, self._fractions(), self._axes(), sharp), self._axes(),
+        fine, prol = self._smoothing()
+        return augment(node_table(g, self._fractions(), self._axes(), sharp, prol), fine,
                        ghost=ghost)
 
     def _check_n(self, n: int, lo: int) -> None:
@@ -126,15 +141,35 @@ class DPSolution:
         return x.to(torch.float64).reshape(-1, len(self.axes)), dt
 
     # --- evaluation --------------------------------------------------------------------------
-    def value(self, n: int, x: torch.Tensor) -> torch.Tensor:
+    def value(self, n: int, x: torch.Tensor, lookahead: bool | None = None) -> torch.Tensor:
         """``V_n(x)``: ``x [B, d]`` -> ``[B]`` (x's dtype); 1 in ``T``, 0 outside ``C``.
 
-        The interpolant of the node values with the faces of ``C`` and of a half-space target
-        applied exactly; curved parts of ``C`` or ``T`` by the system's own indicators at ``x``
-        (so a curved set needs the system).
+        With the system (``lookahead`` default ``True`` then) and ``n >= 1``: one DP step taken
+        at ``x`` itself, ``max_a E[V_{n-1}(x')]`` (:meth:`q_values`, the greedy policy's own
+        values), which at a grid node is the node value ``g_n`` and between nodes avoids the
+        interpolation error of ``g_n`` (``O(h^2)``, large near ``dC`` and ``dT`` where ``g``
+        bends: up to 5e-3 in the mean near a wall or an obstacle on a grid of ``h ~ s``).
+        Beyond an open end of the grid box: the value at the nearest point of the box (the
+        constant extension). Without a system (a loaded solution), with ``lookahead=False``
+        or at ``n = 0``: the interpolant of the node values ``I[g_n](x)`` with the faces of
+        ``C`` and of a half-space target applied exactly. Curved parts of ``C`` or ``T`` by
+        the system's own indicators at ``x`` (so a curved set needs the system).
         """
         self._check_n(n, 0)
         xx, dt = self._prep(x)
+        if lookahead is None:
+            lookahead = self.system is not None
+        if lookahead and n >= 1:
+            system = self._need_system()
+            xc = xx.clone()  # beyond an open end the value is extended constantly, as I[g_n]
+            for i, ax in enumerate(self._axes()):
+                if not ax.periodic:
+                    xc[:, i] = xc[:, i].clamp(ax.lo, ax.hi)
+            out = self.q_values(n, xc).max(-1).values.clamp(0.0, 1.0)
+            xw = system.wrap(xx)
+            safe = system.is_safe(xw)
+            tgt = system.in_target(xw) & safe if system.reach else torch.zeros_like(safe)
+            return torch.where(tgt, 1.0, torch.where(safe, out, 0.0)).to(dt)
         table = torch.from_numpy(np.ascontiguousarray(self.V[n]))
         axes = self._axes()
         table = augment(table, axes, ghost=True)

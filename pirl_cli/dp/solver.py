@@ -22,13 +22,15 @@ from .grid import (
     default_box,
     default_resolution,
 )
-from .sets import SUBSAMPLES, fractions, safe_box, target_face
+from .sets import SUBSAMPLES, curved_axes, fractions, safe_box, target_face
 from .solution import DPSolution
 
 SCHEME_VERSION = 1
 SETS_VERSION = 1  # of the representation of curved sets and targets (part of their cache key)
 SCHEMES = ("auto", "exact", "gauss-hermite")
 SHARPEN_RATIO = 0.25  # the interpolation bias is corrected where some h_i > s_i / 4
+SUBCELL_RATIO = 0.25  # curved sets: the smoothed table is refined to spacing <= s_i / 4
+MAX_REFINE = 8  # the largest sub-cell refinement factor per axis
 TRUNCATION_TOL = 1e-10  # a truncated side of a reach grid: reach probability below this
 _CHUNK = 2**17  # points per chunk in evaluations
 
@@ -261,9 +263,85 @@ def resolve(system, n_steps: int, integrator: str = "euler", resolution=None, bo
                             detect_only=True))
     if curved:
         st["curved"] = {"method": "dual-cell fractions", "subsamples": SUBSAMPLES.get(d, 6)}
+        if scheme == "exact":
+            ref = subcell_refinement(system, st, spacing)
+            if any(r > 1 for r in ref):
+                st["curved"]["refine"] = ref
     if curved or system.reach or periodic:
         st["sets_version"] = SETS_VERSION
     return st
+
+
+def subcell_refinement(system, st: dict, spacing: list[float]) -> list[int]:
+    """Per axis, the factor ``r_i`` by which the table the exact scheme smooths is finer than
+    the grid where ``C`` or ``T`` has curved parts: ``r_i = ceil(h_i / (s_i / 4))`` on the axes
+    the curved parts depend on (:func:`~.sets.curved_axes`), 1 on the others (and where
+    ``h_i <= s_i / 4`` already), at most :data:`MAX_REFINE`.
+
+    The DP then smooths ``a' + c' P g`` on the fine grid (:func:`smoothing_grid`): ``P g`` the
+    multilinear interpolant of the node values at the fine nodes, ``a', c'`` the dual-cell
+    fractions of the *fine* cells. Away from the curved boundary ``I_fine[P g] = I[g]`` (the
+    grids nest), so nothing changes there; at the boundary the jump of ``1[C] I[g]`` is
+    represented on cells ``r`` times smaller, its error ``O((h / r)^2)`` instead of ``O(h^2)``.
+    The z grid (and the evaluation of ``S`` at the means) is the same; the smoothing's work
+    grows by at most ``prod r_i`` on its first contraction."""
+    axes = build_axes({**st, "scheme": "none"}, grid_axes(st))
+    dep = curved_axes(system, axes)
+    out = []
+    for h, s, dpd in zip(spacing, st["noise_std"], dep, strict=True):
+        r = math.ceil(h / (SUBCELL_RATIO * s) - 1e-9) if dpd and s > 0 else 1
+        out.append(int(min(max(r, 1), MAX_REFINE)))
+    return out
+
+
+def smoothing_grid(st: dict, axes_np: list[np.ndarray]
+                   ) -> tuple[list[np.ndarray], list[torch.Tensor | None] | None]:
+    """The nodes of the table the exact scheme smooths and the prolongation from the grid to
+    it: ``(axes_np, None)`` without sub-cell refinement; else the refined nodes (``r (n - 1) +
+    1`` per axis, ``r K`` on a periodic axis, nesting the grid) and per axis the dense linear
+    interpolation matrix ``P_i [n_fine, n]`` (``None`` where ``r_i = 1``)."""
+    ref = (st.get("curved") or {}).get("refine")
+    if not ref:
+        return axes_np, None
+    per = set(st.get("periodic", []))
+    fine, prol = [], []
+    for i, (nodes, r) in enumerate(zip(axes_np, ref, strict=True)):
+        n = len(nodes)
+        if r == 1:
+            fine.append(nodes)
+            prol.append(None)
+            continue
+        m = r * n if i in per else r * (n - 1) + 1
+        t = torch.arange(m, dtype=torch.float64) / r
+        b = torch.floor(t)
+        if i in per:
+            fine.append(axis_nodes(-math.pi, math.pi, m, True))
+            b1 = torch.remainder(b + 1, n)
+        else:
+            fine.append(np.linspace(float(nodes[0]), float(nodes[-1]), m))
+            b = b.clamp(max=n - 2)
+            b1 = b + 1
+        u = t - b
+        P = torch.zeros(m, n, dtype=torch.float64)
+        rows = torch.arange(m)
+        P[rows, b.long()] += 1.0 - u
+        P[rows, b1.long()] += u
+        prol.append(P)
+    return fine, prol
+
+
+def prolong(g: torch.Tensor, prol: list[torch.Tensor | None] | None) -> torch.Tensor:
+    """``g`` interpolated (multilinearly) onto the fine nodes of :func:`smoothing_grid`."""
+    if prol is None:
+        return g
+    t = g
+    for i, P in enumerate(prol):
+        if P is None:
+            continue
+        before, after = math.prod(t.shape[:i]), math.prod(t.shape[i + 1:])
+        t = torch.matmul(P, t.reshape(before, t.shape[i], after)).reshape(
+            *t.shape[:i], P.shape[0], *t.shape[i + 1:])
+    return t
 
 
 def _action_noise(astd: list[list[float]], gbox, zfactor: float, pflags) -> dict:
@@ -334,8 +412,10 @@ def solve(
                  gh_order, max_z)
     axes_np = grid_axes(st)
     axes = build_axes(st, axes_np)
-    groups = action_groups(st, axes_np, axes) if st["scheme"] == "exact" else None
-    frac = fractions(system, axes, st["curved"]["subsamples"]) if "curved" in st else None
+    sm_np, prol = smoothing_grid(st, axes_np)  # sub-cell refinement of curved sets, if any
+    sm_axes = axes if prol is None else build_axes(st, sm_np)
+    groups = action_groups(st, sm_np, sm_axes) if st["scheme"] == "exact" else None
+    frac = fractions(system, sm_axes, st["curved"]["subsamples"]) if "curved" in st else None
     d = len(axes)
     grid_shape = tuple(ax.n for ax in axes)
     nodes = torch.stack(torch.meshgrid(*[ax.nodes for ax in axes], indexing="ij"), -1)
@@ -355,7 +435,8 @@ def solve(
     per_chunk = max(2**20 // (A * (st["gh_order"] or 1) ** system.noise_dim), 1)
     sharp = st.get("sharpen", False)
     for n in range(1, N + 1):
-        table = augment(node_table(g, frac, axes, sharp), axes, ghost=st["scheme"] != "exact")
+        table = augment(node_table(g, frac, axes, sharp, prol), sm_axes,
+                        ghost=st["scheme"] != "exact")
         q = torch.empty(nodes.shape[0], A, dtype=torch.float64)
         if st["scheme"] == "exact":  # one exact smoothing per noise level (one if constant)
             for idx, gax in groups:
@@ -377,12 +458,16 @@ def solve(
             progress(n, N)
     st["solve_seconds"] = time.perf_counter() - t0
     return DPSolution(axes=axes_np, V=V, greedy=greedy, settings=st, system=system, _ax=axes,
-                      _frac=frac if frac is not None else False, _grp=groups or [])
+                      _frac=frac if frac is not None else False, _grp=groups or [],
+                      _sm=(sm_axes, prol) if prol is not None else None)
 
 
 def sharpen(g: torch.Tensor, axes: list[Axis]) -> torch.Tensor:
-    """``g - sum_i D_i g / 12``, ``D_i`` the second difference along axis ``i`` (one-sided at a
-    face or target end, reflected at an open end, periodic on a periodic axis).
+    """``g - sum_i D_i g / 12``, ``D_i`` the second difference along axis ``i``: at a face or
+    target end node the second difference of its inner neighbour (copied); at an open end
+    ``g_1 - g_0``, the second difference with a ghost node equal to the end node (the
+    interpolant is extended *constantly* beyond an open end, not reflected); periodic on a
+    periodic axis.
 
     The Gaussian smoothing of the multilinear interpolant ``I[g]`` of smooth node values is,
     to leading order, that of ``g + sum_i h_i^2 / 12 d_i^2 g`` (the hat basis adds the variance
@@ -412,12 +497,15 @@ def sharpen(g: torch.Tensor, axes: list[Axis]) -> torch.Tensor:
 
 
 def node_table(g: torch.Tensor, frac, axes: list[Axis] | None = None,
-               sharp: bool = False) -> torch.Tensor:
+               sharp: bool = False, prol=None) -> torch.Tensor:
     """The node values whose interpolant the DP smooths: ``g`` on a box, ``a + c g`` with the
     dual-cell fractions of curved sets (:mod:`pirl_cli.dp.sets`); with ``sharp`` ``g``
-    corrected for the interpolation bias first (:func:`sharpen`)."""
+    corrected for the interpolation bias first (:func:`sharpen`); with ``prol`` (sub-cell
+    refinement, :func:`smoothing_grid`) ``g`` prolonged to the fine nodes, whose fractions
+    ``frac`` then are."""
     if sharp:
         g = sharpen(g, axes)
+    g = prolong(g, prol)
     if frac is None or frac is False:
         return g
     a, c = frac
