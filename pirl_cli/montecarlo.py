@@ -122,7 +122,7 @@ def safety_probability(
     substeps: int = 10,
     generator: torch.Generator,
     batch_size: int = 2**20,
-    dtype: torch.dtype = torch.float32,
+    dtype: torch.dtype = torch.float64,
     progress: Callable[[int, int], None] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Monte Carlo estimate of ``Psi^u(N dt, x)`` for every start ``x``: the probability of the
@@ -159,7 +159,11 @@ def safety_probability(
             and the same arguments repeat the result exactly).
         batch_size: the number of paths simulated at once (bounds memory; start-path pairs are
             flattened, so one start's paths may span batches).
-        dtype: the floating dtype of the simulation.
+        dtype: the floating dtype of the simulation (states, noise and the policy's input):
+            float64 by default, the precision of the DP it is compared with; every
+            evaluation (``pirl evaluate``, ``pirl montecarlo``, ``pirl solve``'s checks,
+            ``pirl reproduce``) runs at the default. float32 draws other noise (another
+            stream) and is 1.0-1.5x faster (docs/systems/SYSTEMS.md).
         progress: called as ``progress(done_paths, total_paths)`` after every batch.
 
     Returns:

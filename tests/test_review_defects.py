@@ -221,3 +221,21 @@ def test_montecarlo_of_a_checkpoint_equals_evaluate_on_the_same_set(tmp_path, in
         assert f["probability"].shape == (2, 99)
         assert np.array_equal(np.asarray(f["probability"]).mean(1),
                               np.asarray(g["summary/policy_mc_mean_grid99"]))
+
+
+# --- 4. evaluation Monte Carlo in float64 -------------------------------------------------------
+def test_evaluate_runs_its_monte_carlo_in_float64(interval_ckpt):
+    """It ran in float32 (safety_probability's former default) while the docs said float64."""
+    from pirl_cli.critic import Critic
+    from pirl_cli.rng import derived_generator
+
+    ev = evaluate_checkpoint(interval_ckpt, paths=30, paths_policy=5, exact=False)
+    critic = Critic.load(interval_ckpt)
+    cs = critic.system.eval_set("grid19")
+    n = ev["n_steps"]
+    m = ev["members"][1]
+    for dtype, same in ((torch.float64, True), (torch.float32, False)):
+        p, _ = safety_probability(critic.system, critic.policy(1), cs.starts, n, 30,
+                                  dtype=dtype, generator=derived_generator(
+                                      "mc", 0, "member", critic.seeds[1], "grid19"))
+        assert np.array_equal(np.asarray(m["policy_mc_grid"]["values"]), p) == same, dtype
