@@ -176,8 +176,14 @@ def test_beard_settings_and_numbers_pinned(sol20):
     assert st["resolution"] == [601, 401] and st["box"] == [[-3.0, 3.0], [-1.0, 1.0]]
     assert not {"problem", "periodic", "target_face", "curved", "sharpen", "sets_version",
                 "truncation"} & set(st)
-    assert sol20.mean_on(Beard().eval_set("paper100")) == pytest.approx(0.701098, abs=2e-6)
-    assert sol20.mean_on(Beard().eval_set("eval10")) == pytest.approx(0.871222, abs=2e-6)
+    for name, interp, lookahead in (("paper100", 0.701098, 0.7011027),
+                                    ("eval10", 0.871222, 0.8712224)):
+        starts = Beard().eval_set(name).starts  # the node values' interpolant: as before
+        assert float(sol20.value(N, starts, lookahead=False).mean()) == \
+            pytest.approx(interp, abs=2e-6)
+        # value() takes the DP step at the point (issue 19): no interpolation error between
+        # nodes (+4.7e-6 on paper100)
+        assert sol20.mean_on(Beard().eval_set(name)) == pytest.approx(lookahead, abs=2e-6)
     assert sol20.grid_mean("paper100") == sol20.mean_on(Beard().eval_set("paper100"))
     es = Beard().eval_set("eval10")
     np.testing.assert_array_equal(sol20.grid_values("eval10"), sol20.on_set(es).T)
