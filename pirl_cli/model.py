@@ -319,12 +319,13 @@ class EnsembleMLP(nn.Module):
                 break
             y = self._phi(zp)
             d1, d2 = self.act.derivs(zp, y)
-            d1c, d2c = d1[:, E:], d2[:, E:]
+            dphi_c, d2c = d1[:, E:], d2[:, E:]
             zt4 = zt.view(K, B, w, h)
             ys = d2c * zt4.square().sum(dim=2)
             if zs is not None:
-                ys = ys + d1c * zs
-            rows = torch.cat((y, d1c * zv, (d1c.unsqueeze(2) * zt4).view(K, B * w, h), ys), dim=1)
+                ys = ys + dphi_c * zs
+            rows = torch.cat((y, dphi_c * zv, (dphi_c.unsqueeze(2) * zt4).view(K, B * w, h), ys),
+                             dim=1)
         q_extra, q = zp.split((E, B), dim=1)
         if zs is None:  # a network without hidden layers is linear: no second derivative
             zs = torch.zeros_like(zv)
@@ -363,6 +364,37 @@ class JetWorkspace:
     Inputs are written into the views :attr:`s_BP`, :attr:`s_env`, :attr:`s_D`, :attr:`dirs`
     (``[K, n_P, w, d]``, rows of ``sigma~^T``) and :attr:`v` (``[K, n_P, d]``, ``f~``).
 
+    The buffers of layer ``i`` (``z = a W + b``, ``y = phi(z)``; tangent rows carry no bias:
+    ``t_z = t_a W``), as fields of ``layer_views[i]``::
+
+        in_greedy, in_rest    acts[i][:, :G], acts[i][:, G:]: the rows a of the two passes
+        z_greedy              z of the greedy rows (zg[i], [K, G, h])
+        z_rest                z of the other rows (zj[i], [K, R - G, h]); its views:
+          z_data                z of S_D (the bias added in place)
+          z_tangents            t_{j,z} = t_{j,a} W, [K, w, n_P, h] (z_tangent[j]: one j)
+          z_c                   c_z = c_a W (c = t_v + S / 2, the residual's combined row)
+          residual_out          the last layer's c rows: W_P for every action
+        y_greedy, y_data      phi(z) of the greedy / data rows (layer i + 1's input)
+        dphi                  phi'(z) on the primal rows; dphi_colloc on S_P
+                              (dphi_colloc_rows: broadcast over the w + 1 tangent rows)
+        e_colloc              phi''(z) / d2_scale on S_P (tanh: e = y phi', phi'' = -2 e)
+        t_sq_sum              sum_j t_{j,z}^2
+        phi3_t_sq             phi'''(z) / 2 * sum_j t_{j,z}^2 (for the reverse pass)
+        y_tangents_c          t_{j,y} = phi' t_{j,z} and the c rows, written for layer i + 1
+        y_c                   c_y = phi' c_z + phi'' / 2 sum_j t_{j,z}^2
+      reverse (dL/d of each, in the same row layout):
+        g_z, g_z_primal       dL/dz on all rows, on the primal rows
+        g_z_colloc, g_z_c     dL/dz on S_P, dL/dc_z
+        g_z_tangents(_c)      dL/dt_{j,z} (and the c rows)
+        g_y_primal, g_y_c,    dL/dy, dL/dc_y, dL/dt_{j,y}: views of gin[i + 1]
+          g_y_tangents_c
+        g_dphi                sum_j t_{j,z} g_{t_j,y} + c_z g_{c,y} (the coefficient of phi'')
+        e_g_y_c               e g_{c,y};  tc_product: t_z * g_{t,y} elementwise
+        g_W, g_b              dL/dW, dL/db of the layer (contiguous; joined into grad)
+
+    The plain implementation of the same mathematics is :meth:`EnsembleMLP.jet` (autograd on
+    torch ops); ``tests/test_derivatives.py`` pins this one to it and to ``torch.func``.
+
     Why it looks like this (CPU, small tensors, so the cost is per operation): every buffer and
     every view into it is made once; pre-activations of the greedy rows (``zg``) and of the others
     (``zj``) live in separate contiguous buffers because ``torch.bmm`` into a non-contiguous
@@ -377,7 +409,7 @@ class JetWorkspace:
         self.act = model.act
         self._tanh = model.activation == "tanh"
         # phi'' is stored as d2_scale * e (tanh: e = y phi', phi'' = -2 e)
-        self._sc = -2.0 if self._tanh else 1.0
+        self._d2_scale = -2.0 if self._tanh else 1.0
         K, d = model.K, model.sizes[0]
         dtype = model.theta.dtype
         w = int(noise_dim)
@@ -439,34 +471,37 @@ class JetWorkspace:
             h = widths[i + 1]
             Z, zg, gz = self.zj[i], self.zg[i], self.gz[i]
             lv = SimpleNamespace(
-                h=h, ag=self.acts[i][:, :G], aj=self.acts[i][:, G:], zg=zg, zj=Z,
-                zd=Z[:, :self.n_D], wp=Z[:, C0 - G:C1 - G], at=self.acts[i].transpose(1, 2),
-                gz=gz, gz_prim=gz[:, :D1], gW=gparts[2 * i], gb=gparts[2 * i + 1])
+                width=h, in_greedy=self.acts[i][:, :G], in_rest=self.acts[i][:, G:],
+                z_greedy=zg, z_rest=Z, z_data=Z[:, :self.n_D], residual_out=Z[:, C0 - G:C1 - G],
+                in_transposed=self.acts[i].transpose(1, 2), g_z=gz, g_z_primal=gz[:, :D1],
+                g_W=gparts[2 * i], g_b=gparts[2 * i + 1])
             if i < L - 1:
                 nxt, gin = self.acts[i + 1], self.gin[i + 1]
                 d1 = z(K, D1, h)
-                lv.ag_out, lv.yd_out, lv.y, lv.d1 = nxt[:, :G], nxt[:, G:D1], nxt[:, :D1], d1
-                lv.g_y = gin[:, :D1]
+                lv.y_greedy, lv.y_data, lv.y_primal = nxt[:, :G], nxt[:, G:D1], nxt[:, :D1]
+                lv.dphi = d1
+                lv.g_y_primal = gin[:, :D1]
                 if nc:
-                    lv.yc, lv.zc_p, lv.d1c = nxt[:, p0:p1], zg[:, p0:p1], d1[:, p0:p1]
-                    lv.d1c_b = lv.d1c.unsqueeze(1)
-                    lv.e, lv.h3 = z(K, nc, h), z(K, nc, h)
-                    lv.ssq = shared("ssq", K, nc, h)
+                    lv.y_colloc, lv.z_colloc = nxt[:, p0:p1], zg[:, p0:p1]
+                    lv.dphi_colloc = d1[:, p0:p1]
+                    lv.dphi_colloc_rows = lv.dphi_colloc.unsqueeze(1)
+                    lv.e_colloc, lv.phi3_t_sq = z(K, nc, h), z(K, nc, h)
+                    lv.t_sq_sum = shared("t_sq_sum", K, nc, h)
                     # the t_j and c rows together: [K, w + 1, n_P, h]
-                    lv.ztc = Z[:, T0 - G:C1 - G].view(K, w + 1, nc, h)
-                    lv.zt = lv.ztc[:, :w]
-                    lv.zt_j = [lv.zt[:, j] for j in range(w)]
-                    lv.zc = Z[:, C0 - G:C1 - G]
-                    lv.ytc_out = nxt[:, T0:C1].view(K, w + 1, nc, h)
-                    lv.cy = nxt[:, C0:C1]
-                    lv.g_ytc = gin[:, T0:C1].view(K, w + 1, nc, h)
-                    lv.g_yc = gin[:, C0:C1]
-                    lv.gzc, lv.gz_c = gz[:, p0:p1], gz[:, C0:C1]
-                    lv.gztc = gz[:, T0:C1].view(K, w + 1, nc, h)
-                    lv.gzt = lv.gztc[:, :w]
-                    lv.eg, lv.g_d1 = shared("eg", K, nc, h), shared("g_d1", K, nc, h)
-                    lv.eg_b = lv.eg.unsqueeze(1)
-                    lv.prod = shared("prod", K, w + 1, nc, h)
+                    lv.z_tangents_c = Z[:, T0 - G:C1 - G].view(K, w + 1, nc, h)
+                    lv.z_tangents = lv.z_tangents_c[:, :w]
+                    lv.z_tangent = [lv.z_tangents[:, j] for j in range(w)]
+                    lv.z_c = Z[:, C0 - G:C1 - G]
+                    lv.y_tangents_c = nxt[:, T0:C1].view(K, w + 1, nc, h)
+                    lv.y_c = nxt[:, C0:C1]
+                    lv.g_y_tangents_c = gin[:, T0:C1].view(K, w + 1, nc, h)
+                    lv.g_y_c = gin[:, C0:C1]
+                    lv.g_z_colloc, lv.g_z_c = gz[:, p0:p1], gz[:, C0:C1]
+                    lv.g_z_tangents_c = gz[:, T0:C1].view(K, w + 1, nc, h)
+                    lv.g_z_tangents = lv.g_z_tangents_c[:, :w]
+                    lv.e_g_y_c, lv.g_dphi = shared("eg", K, nc, h), shared("g_dphi", K, nc, h)
+                    lv.e_g_y_c_rows = lv.e_g_y_c.unsqueeze(1)
+                    lv.tc_product = shared("prod", K, w + 1, nc, h)
 
             self.layer_views.append(lv)
         gl = self.gz[-1]
@@ -540,12 +575,12 @@ class JetWorkspace:
         last = len(layers) - 1
         for i, (W, b, _) in enumerate(layers):
             lv = self.layer_views[i]
-            torch.baddbmm(b, lv.ag, W, out=lv.zg)
+            torch.baddbmm(b, lv.in_greedy, W, out=lv.z_greedy)
             if i < last:
                 if self._tanh:
-                    torch.tanh(lv.zg, out=lv.ag_out)
+                    torch.tanh(lv.z_greedy, out=lv.y_greedy)
                 else:
-                    lv.ag_out.copy_(self.act.phi(lv.zg))
+                    lv.y_greedy.copy_(self.act.phi(lv.z_greedy))
         return self._q_greedy
 
     def jet(self, theta: Tensor) -> tuple[Tensor, Tensor]:
@@ -554,46 +589,46 @@ class JetWorkspace:
         ``W_P`` is the PDE residual for every action (select ``a*`` afterwards).
         """
         G, nc, w = self.G, self.nc, self.w
-        act, sc = self.act, self._sc
+        act, sc = self.act, self._d2_scale
         layers = self._layer_views(theta)
         last = len(layers) - 1
         for i, (W, b, _) in enumerate(layers):
             lv = self.layer_views[i]
-            torch.bmm(lv.aj, W, out=lv.zj)
-            lv.zd += b
+            torch.bmm(lv.in_rest, W, out=lv.z_rest)
+            lv.z_data += b
             if i == last:
-                return lv.zd, lv.wp
+                return lv.z_data, lv.residual_out
             if self._tanh:
-                torch.tanh(lv.zd, out=lv.yd_out)
-                torch.addcmul(self._one, lv.y, lv.y, value=-1.0, out=lv.d1)
+                torch.tanh(lv.z_data, out=lv.y_data)
+                torch.addcmul(self._one, lv.y_primal, lv.y_primal, value=-1.0, out=lv.dphi)
             else:
-                lv.yd_out.copy_(act.phi(lv.zd))
-                lv.d1[:, :G] = act.d1(lv.zg, lv.y[:, :G])
-                lv.d1[:, G:] = act.d1(lv.zd, lv.y[:, G:])
+                lv.y_data.copy_(act.phi(lv.z_data))
+                lv.dphi[:, :G] = act.d1(lv.z_greedy, lv.y_primal[:, :G])
+                lv.dphi[:, G:] = act.d1(lv.z_data, lv.y_primal[:, G:])
             if not nc:
                 continue
-            d1c, e, ssq, h3 = lv.d1c, lv.e, lv.ssq, lv.h3
+            dphi_c, e, t_sq_sum, phi3_t_sq = lv.dphi_colloc, lv.e_colloc, lv.t_sq_sum, lv.phi3_t_sq
             if self._tanh:
-                torch.mul(lv.yc, d1c, out=e)
+                torch.mul(lv.y_colloc, dphi_c, out=e)
             else:
-                e.copy_(act.d2(lv.zc_p, lv.yc, d1c))
+                e.copy_(act.d2(lv.z_colloc, lv.y_colloc, dphi_c))
             # t_y = phi' t_z;  c_y = phi' c_z + phi''/2 sum_j t_{j,z}^2  (the output layer
             # needs no t_y: its W_P row is linear in c)
             if i == last - 1:
-                torch.mul(d1c, lv.zc, out=lv.cy)
+                torch.mul(dphi_c, lv.z_c, out=lv.y_c)
             else:
-                torch.mul(lv.d1c_b, lv.ztc, out=lv.ytc_out)
-            torch.mul(lv.zt_j[0], lv.zt_j[0], out=ssq)
+                torch.mul(lv.dphi_colloc_rows, lv.z_tangents_c, out=lv.y_tangents_c)
+            torch.mul(lv.z_tangent[0], lv.z_tangent[0], out=t_sq_sum)
             for j in range(1, w):
-                ssq.addcmul_(lv.zt_j[j], lv.zt_j[j])
-            lv.cy.addcmul_(e, ssq, value=0.5 * sc)
+                t_sq_sum.addcmul_(lv.z_tangent[j], lv.z_tangent[j])
+            lv.y_c.addcmul_(e, t_sq_sum, value=0.5 * sc)
             # for the reverse pass: (phi''' / 2) * sum_j t_j^2
             if self._tanh:  # phi'''/2 = phi' (2 - 3 phi')
-                torch.add(self._two, d1c, alpha=-3.0, out=h3)
-                h3.mul_(d1c).mul_(ssq)
+                torch.add(self._two, dphi_c, alpha=-3.0, out=phi3_t_sq)
+                phi3_t_sq.mul_(dphi_c).mul_(t_sq_sum)
             else:
-                torch.mul(act.d3(lv.zc_p, lv.yc, d1c, e), ssq, out=h3)
-                h3.mul_(0.5)
+                torch.mul(act.d3(lv.z_colloc, lv.y_colloc, dphi_c, e), t_sq_sum, out=phi3_t_sq)
+                phi3_t_sq.mul_(0.5)
         raise AssertionError("unreachable")
 
     # -- reverse ----------------------------------------------------------------------------
@@ -606,7 +641,7 @@ class JetWorkspace:
         ``[K, n, 1]``). ``a_B=None``: ``g_B [K, n_B, A]`` is the gradient w.r.t. every output
         ``Q(S_B)``.
         """
-        nc, sc = self.nc, self._sc
+        nc, sc = self.nc, self._d2_scale
         layers = self._layer_views(theta)
         last = len(layers) - 1
         self.gz[last].zero_()
@@ -627,36 +662,37 @@ class JetWorkspace:
                     # adjoints of t_y = phi' t_z and c_y = phi' c_z + phi''/2 sum_j t_j^2:
                     # g_tz = phi' g_ty + phi'' t_z g_cy,  g_cz = phi' g_cy,
                     # g_z += phi'' (sum_j t_z g_ty + c_z g_cy) + phi'''/2 sum_j t_j^2 g_cy
-                    e, g_yc, g_d1 = lv.e, lv.g_yc, lv.g_d1
-                    torch.mul(e, g_yc, out=lv.eg)
+                    e, g_y_c, g_dphi = lv.e_colloc, lv.g_y_c, lv.g_dphi
+                    torch.mul(e, g_y_c, out=lv.e_g_y_c)
                     top = i == last - 1  # there g_ty = 0: the output does not depend on t
                     if top:
-                        torch.mul(lv.zc, g_yc, out=g_d1)
+                        torch.mul(lv.z_c, g_y_c, out=g_dphi)
                     else:
-                        torch.mul(lv.ztc, lv.g_ytc, out=lv.prod)
-                        torch.sum(lv.prod, dim=1, out=g_d1)
-                lv.gz_prim.mul_(lv.d1)
+                        torch.mul(lv.z_tangents_c, lv.g_y_tangents_c, out=lv.tc_product)
+                        torch.sum(lv.tc_product, dim=1, out=g_dphi)
+                lv.g_z_primal.mul_(lv.dphi)
                 if nc:
-                    lv.gzc.addcmul_(e, g_d1, value=sc)
-                    lv.gzc.addcmul_(lv.h3, g_yc)
+                    lv.g_z_colloc.addcmul_(e, g_dphi, value=sc)
+                    lv.g_z_colloc.addcmul_(lv.phi3_t_sq, g_y_c)
                     if top:
-                        lv.gz_c.mul_(lv.d1c)
-                        torch.addcmul(self._zero, lv.eg_b, lv.zt, value=sc, out=lv.gzt)
+                        lv.g_z_c.mul_(lv.dphi_colloc)
+                        torch.addcmul(self._zero, lv.e_g_y_c_rows, lv.z_tangents, value=sc,
+                                      out=lv.g_z_tangents)
                     else:
-                        lv.gztc.mul_(lv.d1c_b)
-                        lv.gzt.addcmul_(lv.eg_b, lv.zt, value=sc)
+                        lv.g_z_tangents_c.mul_(lv.dphi_colloc_rows)
+                        lv.g_z_tangents.addcmul_(lv.e_g_y_c_rows, lv.z_tangents, value=sc)
 
             if i == last:  # a narrow output: (G^T A)^T is 3x faster than A^T G here
-                torch.bmm(lv.gz.transpose(1, 2), self.acts[i], out=self._gW_last_t)
-                lv.gW.copy_(self._gW_last_t.transpose(1, 2))
+                torch.bmm(lv.g_z.transpose(1, 2), self.acts[i], out=self._gW_last_t)
+                lv.g_W.copy_(self._gW_last_t.transpose(1, 2))
             else:
-                torch.bmm(lv.at, lv.gz, out=lv.gW)
-            torch.sum(lv.gz_prim, dim=1, out=lv.gb)
+                torch.bmm(lv.in_transposed, lv.g_z, out=lv.g_W)
+            torch.sum(lv.g_z_primal, dim=1, out=lv.g_b)
             if i > 0:
-                torch.bmm(lv.gz, WT, out=self.gin[i])
+                torch.bmm(lv.g_z, WT, out=self.gin[i])
         if self.model.input_map is not None:
             # back through the fold: dL/dW_0 = diag(scale) (dL/dW_0' - shift^T dL/db_0')
-            gW, gb = self.layer_views[0].gW, self.layer_views[0].gb
+            gW, gb = self.layer_views[0].g_W, self.layer_views[0].g_b
             gW.addcmul_(self._neg_shift_col, gb.unsqueeze(1)).mul_(self._scale_col)
         return torch.cat(self._gflat, dim=1, out=self.grad)
 

@@ -78,7 +78,8 @@ def test_every_members_block_is_aligned(sizes):
     ws = net.workspace(n_B, n_P, n_D, w, with_pde=n_P > 0)
     assert ws.G % ALIGN == 0 and (ws.R - ws.G) % ALIGN == 0 and ws.G == aligned(ws.E + 1)
     tensors = [*ws.acts, *ws.zg, *ws.zj, *[g for g in ws.gin if g is not None], *ws.gz,
-               ws.grad, *[lv.ag for lv in ws.layer_views], *[lv.aj for lv in ws.layer_views]]
+               ws.grad, *[lv.in_greedy for lv in ws.layer_views],
+               *[lv.in_rest for lv in ws.layer_views]]
     for t in tensors:
         assert t.untyped_storage().data_ptr() % 64 == 0
         assert all(s % ALIGN == 0 for s in _block_starts(t)), tuple(t.shape)

@@ -19,7 +19,9 @@ def _one_unit_net(w: torch.Tensor, b: float, c: torch.Tensor, d: torch.Tensor) -
     net = EnsembleMLP(3, [1], len(c), "tanh", [torch.Generator().manual_seed(0)],
                       dtype=torch.float64)
     with torch.no_grad():
-        net.theta.copy_(torch.cat([w, torch.tensor([b], dtype=torch.float64), c, d])[None])
+        # the parts back to back, placed into the network's aligned layout
+        net.theta.copy_(net.from_dense(
+            torch.cat([w, torch.tensor([b], dtype=torch.float64), c, d])[None]))
     return net
 
 
