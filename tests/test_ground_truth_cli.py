@@ -98,7 +98,9 @@ def test_solve_json_1d_with_convergence(tmp_path):
     conv = doc["convergence"]
     assert {"half_spacing", "fine_quadrature"} <= set(conv) and "wide_box" not in conv
     assert conv["half_spacing"]["max_abs_change"] < 1e-3
-    assert set(conv["sets"]) == {"grid19", "grid99", "sample200"}
+    # the system's evaluation sets and the states near its boundaries (issue 19): interval's
+    # boundary is its two faces
+    assert set(conv["sets"]) == {"grid19", "grid99", "sample200", "near_dC_faces"}
     checks = doc["mc_cross_check"]
     assert len(checks["points"]) == 6 and checks["max_abs_z"] < 5
     assert doc["figures"] == [str(tmp_path / "solution.png")]
