@@ -13,7 +13,8 @@ from pathlib import Path
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
-from .config import ConfigError
+from .config import ConfigError, with_defaults
+from .errors import one_line
 from .storage import (
     CHECKPOINT_FORMAT,
     FORMAT_VERSION,
@@ -59,10 +60,17 @@ def save_metrics(path: Path, records: list[list[tuple]], *, seeds: list[int],
 
 
 def load_checkpoint(path: str | Path) -> tuple[DictConfig, dict]:
-    """``(config, state tree)`` of a checkpoint that can be resumed; StorageError on a bad
-    file (a version-1 checkpoint is read for evaluation only, see :mod:`pirl_cli.critic`)."""
+    """``(config, state tree)`` of a checkpoint that can be resumed, its config merged onto the
+    schema's defaults (:func:`pirl_cli.config.with_defaults`: keys added since it was saved
+    take their defaults); StorageError on a bad file (a version-1 checkpoint is read for
+    evaluation only, see :mod:`pirl_cli.critic`)."""
     with open_pirl_file(path, CHECKPOINT_FORMAT, (FORMAT_VERSION,)) as f:
         cfg = read_config(f)
+        try:
+            cfg = with_defaults(cfg)
+        except Exception as exc:  # a saved value of the wrong type
+            raise StorageError(f"{path}: its config does not match the schema "
+                               f"({one_line(exc)})") from None
         tree = read_tree(f)
         try:
             seeds = [int(s) for s in np.asarray(f.attrs["seeds"]).ravel()]

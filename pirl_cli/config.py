@@ -20,43 +20,56 @@ class ConfigError(Exception):
     """A bad setting; the message is one line saying what was wrong and how to fix it."""
 
 
+# The schema of conf/config.yaml, and the one place of every default. A default is what a key
+# meant before it existed (a checkpoint saved without it is read with it, :func:`with_defaults`),
+# mostly the paper's setting; the presets in conf/ set only what differs (conf/algorithm/pirl.yaml:
+# the tuned default; pirl_paper.yaml: the paper's).
 @dataclass
 class NetworkConfig:
-    hidden: list[int] = field(default_factory=lambda: [32, 32, 32])
-    activation: str = "tanh"
+    """The networks: ``[h, x]`` (TD3's critics: ``[h, x, a]``) -> Q (or the actor's control)."""
+
+    hidden: list[int] = field(default_factory=lambda: [32, 32, 32])  # the paper: 3 x 32
+    activation: str = "tanh"  # tanh | sin | softplus (needs a second derivative: the PDE loss)
+    # true: map [0, tau] x omega_P (and the control box) onto [-1, 1] per input, folded into
+    # the first layer (pirl_cli.model.InputMap)
     normalize_inputs: bool = False
 
 
 @dataclass
 class AlgorithmConfig:
+    """Every algorithm's keys (DQN-PIRL and TD3-PIRL; :mod:`pirl_cli.settings` reads each
+    family's typed settings from them)."""
+
     name: str = "pirl"
-    lam: float | None = None
-    mu: float = 1.0
-    reward: str = "sparse"
+    lam: float | None = None  # the PDE-loss weight; null: the paper's value for tau_D
+    mu: float = 1.0  # the boundary-loss weight
+    reward: str = "sparse"  # sparse | shaped (DQN: r + shaping_c phi(x), System.shaping)
     shaping_c: float = 0.05
     lr: float = 1e-3
-    lr_final: float | None = None
-    lr_decay_episodes: int = 5000
-    eta: float = 1e-3
+    lr_final: float | None = None  # cosine decay of lr to lr_final (null: constant)
+    lr_decay_episodes: int = 5000  # ... over a member's first lr_decay_episodes, then constant
+    eta: float = 1e-3  # the target networks' soft update
     replay_capacity: int = 10000
-    batch_data: int = 64
-    batch_pde: int = 64
-    batch_boundary: int = 64
-    learning_starts: int = 64
+    batch_data: int = 64  # |S_D|
+    batch_pde: int = 64  # |S_P|
+    batch_boundary: int = 64  # |S_B| (boundary_lateral of it on the lateral boundary)
+    learning_starts: int = 64  # updates start once a member's replay holds this many
     eps_start: float = 1.0
-    eps_decay: float = 2e-4
+    eps_decay: float = 2e-4  # epsilon <- max(eps_min, epsilon (1 - eps_decay)) every step
     eps_min: float = 0.01
-    boundary_eps: float = 0.0
-    boundary_lateral: float = 0.5
+    boundary_eps: float = 0.0  # eps of l_eps; 0: the indicator 1[x in C] (the paper's)
+    boundary_lateral: float = 0.5  # the fraction of S_B on the lateral boundary dC
+    # DQN: the boundary conditions on Q(s, a*) only (greedy, the paper's) or on every action
+    # (all: exact for the discrete chain); TD3 always imposes them on sampled actions
     boundary_actions: str = "greedy"
-    double_q: bool = False
+    double_q: bool = False  # DQN: the double-DQN target r + Qhat(s', argmax_a Q(s', a))
     family: str = "dqn"  # dqn (DQN-PIRL, finite actions) | td3 (TD3-PIRL, the control box)
     actor_lr: float = 1e-3  # td3: the actor's learning rate (the same cosine schedule)
     policy_delay: int = 2  # td3: critic updates per actor and target update
     explore_noise: float = 0.2  # td3: exploration std, a fraction of the box's half-width
     target_noise: float = 0.2  # td3: target-policy smoothing std (fraction of half-width)
     target_noise_clip: float = 0.5  # td3: its clip (fraction of half-width)
-    value: str = "min"  # td3: the value Q(s, pi(s)) of the twins' min or mean
+    value: str = "min"  # td3: the value Q(s, pi(s)) of the twins' min or mean (evaluation)
     target_q: str = "min"  # td3: the TD target's Qhat(s', a') of the twins: min (TD3) or mean
     presquash_penalty: float = 0.0  # td3: beta of the actor's penalty beta relu(|z| - z_max)^2
     presquash_max: float = 3.0  # td3: z_max (the pre-squash output's free range)
@@ -64,6 +77,8 @@ class AlgorithmConfig:
 
 @dataclass
 class PirlConfig:
+    """A training run (conf/config.yaml; its comments say what each key does)."""
+
     system: Any = None
     network: NetworkConfig = field(default_factory=NetworkConfig)
     algorithm: AlgorithmConfig = field(default_factory=AlgorithmConfig)
@@ -216,9 +231,13 @@ def validate_system(system) -> None:
             raise ConfigError(f"system.evaluation: {exc}") from None
 
 
-def validate_train(cfg: DictConfig) -> dict:
-    """Check a training config; return derived values (system, step counts, lambda)."""
-    system = build_system(cfg.system)
+def validate_train(cfg: DictConfig, system=None) -> dict:
+    """Check a training config (a ConfigError, one line, naming the key); return the values it
+    derives: ``{"system", "n_tau", "n_tau_D", "lam"}`` (``system``, when given, replaces
+    ``cfg.system``). The trainers take :func:`pirl_cli.settings.train_settings`, the typed
+    reading of the same config; this dict serves the callers that need only these values."""
+    if system is None:
+        system = build_system(cfg.system)
     _need(cfg.tau > 0, "tau", cfg.tau, "the outlook horizon must be > 0")
     _need(cfg.tau_D > 0, "tau_D", cfg.tau_D, "the data horizon must be > 0")
     _need(cfg.tau_D <= cfg.tau + 1e-12, "tau_D", cfg.tau_D,
@@ -291,6 +310,18 @@ def validate_train(cfg: DictConfig) -> dict:
     _need(net.activation in ACTIVATIONS, "network.activation", net.activation,
           f"choose from {sorted(ACTIVATIONS)}")
     return {"system": system, "n_tau": n_tau, "n_tau_D": n_tau_D, "lam": lam}
+
+
+def with_defaults(saved: DictConfig) -> DictConfig:
+    """A saved run config (a checkpoint's) merged onto the schema's defaults: a key added to
+    the schema after the run was saved (``network.normalize_inputs``, ``algorithm.double_q``,
+    ``algorithm.boundary_actions``, ``algorithm.target_q``...) takes its default, which is what
+    the code did before the key existed. Keys the schema does not know are kept; the result is
+    a plain (untyped) config, as the saved one was."""
+    base = OmegaConf.structured(PirlConfig)
+    OmegaConf.set_struct(base, False)
+    merged = OmegaConf.merge(base, saved)
+    return OmegaConf.create(OmegaConf.to_container(merged, resolve=False))
 
 
 def resolved_yaml(cfg: DictConfig, **updates: Any) -> str:

@@ -25,7 +25,7 @@ import numpy as np
 import torch
 from omegaconf import DictConfig
 
-from .config import ConfigError, build_system
+from .config import ConfigError, build_system, with_defaults
 from .errors import one_line
 from .model import EnsembleMLP, padded_outputs, run_input_map, theta_from_weights
 from .montecarlo import Policy
@@ -64,7 +64,7 @@ class Critic:
 
     @property
     def family(self) -> str:
-        return str(self.cfg.algorithm.get("family", "dqn"))
+        return str(self.cfg.algorithm.family)
 
     @classmethod
     def load(cls, path: str | Path) -> Critic:
@@ -73,6 +73,11 @@ class Critic:
         path = Path(path)
         with open_pirl_file(path, CHECKPOINT_FORMAT, READABLE_VERSIONS) as f:
             cfg = read_config(f)
+            try:  # keys added since the checkpoint was saved take their defaults
+                cfg = with_defaults(cfg)
+            except Exception as exc:  # a saved value of the wrong type
+                raise StorageError(f"{path}: its config does not match the schema "
+                                   f"({one_line(exc)})") from None
             try:
                 seeds = [int(s) for s in np.asarray(f.attrs["seeds"]).ravel()]
                 weights = read_tree(f["weights"])
@@ -84,7 +89,7 @@ class Critic:
             system = build_system(cfg.system)
         except ConfigError as exc:
             raise StorageError(f"{path}: {exc}") from None
-        family = str(cfg.algorithm.get("family", "dqn")) if "algorithm" in cfg else "dqn"
+        family = str(cfg.algorithm.family)
         try:
             if episodes.shape != (len(seeds),):
                 raise ValueError(f"episodes has shape {episodes.shape} for {len(seeds)} seeds")
@@ -210,7 +215,7 @@ class TD3Critic(Critic):
             self.actor.theta.copy_(theta_from_weights(actor, self.actor))
         box = system.control_box.to(self.actor.theta.dtype)
         self.centre, self.half = (box[:, 1] + box[:, 0]) / 2, (box[:, 1] - box[:, 0]) / 2
-        self.value_of = str(cfg.algorithm.get("value", "min"))
+        self.value_of = str(cfg.algorithm.value)
 
     def _pi(self, s: torch.Tensor) -> torch.Tensor:
         """``[K, B, m]`` for ``s [B, 1 + n]``."""

@@ -50,3 +50,27 @@ def test_a_short_ensemble_learns_the_safety_probability(tmp_path):
     assert ens["optimality_gap_paper100"] < 0.01, ens["optimality_gap_paper100"]
     assert ens["mse_critic_vs_exact"] < ens["member_average"]["mse_critic_vs_exact"]
     assert max(m["mse_critic_vs_exact"] for m in res["members"]) < 0.06
+
+
+def test_a_checkpoint_saved_before_later_keys_existed_loads_and_resumes(tmp_path):
+    """A checkpoint whose config lacks the keys added later (network.normalize_inputs,
+    algorithm.double_q, boundary_actions, target_q, family, value) is read with the schema's
+    defaults for them (issue 21): it evaluates and resumes."""
+    import h5py
+    from omegaconf import OmegaConf
+
+    from pirl_cli.critic import Critic
+
+    train(make_cfg("progress=false", "episodes=3", "tau_D=0.5", "algorithm.learning_starts=8"),
+          tmp_path / "a")
+    ckpt = tmp_path / "a" / "checkpoint.h5"
+    with h5py.File(ckpt, "r+") as f:
+        c = OmegaConf.create(str(f.attrs["config"]))
+        del c.network["normalize_inputs"]
+        for key in ("double_q", "boundary_actions", "target_q", "family", "value"):
+            del c.algorithm[key]
+        f.attrs["config"] = OmegaConf.to_yaml(c)
+    critic = Critic.load(ckpt)
+    assert critic.family == "dqn" and critic.cfg.algorithm.boundary_actions == "greedy"
+    ov = [f"resume={ckpt}", "episodes=5"]
+    assert train(make_cfg(*ov), tmp_path / "b", overrides=ov)["episodes"] == 5
