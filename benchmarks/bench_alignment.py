@@ -32,8 +32,8 @@ from hydra import compose, initialize_config_module
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from pirl_cli.config import validate_train  # noqa: E402
-from pirl_cli.trainer import Trainer  # noqa: E402
+from pirl_cli.dqn import DQNTrainer  # noqa: E402
+from pirl_cli.trainer import build_trainer  # noqa: E402
 
 
 def out(name: str, value) -> None:
@@ -42,11 +42,11 @@ def out(name: str, value) -> None:
     print(f"{name} = {value}", flush=True)
 
 
-def _trainer(K: int) -> Trainer:
+def _trainer(K: int) -> DQNTrainer:
     with initialize_config_module("pirl_cli.conf", version_base="1.3"):
         cfg = compose("config", overrides=[f"num_seeds={K}", "progress=false",
                                            "algorithm.learning_starts=64"])
-    tr = Trainer(cfg, validate_train(cfg))
+    tr = build_trainer(cfg)
     while int(tr.replay.size.min()) < 64:  # past learning_starts: every step updates
         tr.step(10**9)
     return tr

@@ -55,8 +55,9 @@ import pirl_cli.dqn as dqn_mod  # noqa: E402
 import pirl_cli.losses as losses_mod  # noqa: E402
 from pirl_cli import problem  # noqa: E402
 from pirl_cli.config import validate_train  # noqa: E402
+from pirl_cli.dqn import DQNTrainer  # noqa: E402
 from pirl_cli.model import ACTIVATIONS, EnsembleMLP, JetWorkspace  # noqa: E402
-from pirl_cli.trainer import Trainer  # noqa: E402
+from pirl_cli.trainer import build_trainer  # noqa: E402
 
 SYSTEMS = ["beard", "interval", "reach1d", "pendulum", "dubins", "dubins_reach", "cartpole"]
 # the tuned default's sizes (64 data / 128 PDE / 64 boundary), spelled out
@@ -278,18 +279,18 @@ class Naive:
 
 
 # --- checks -----------------------------------------------------------------------------------
-def ours(name: str, K: int, *overrides: str) -> Trainer:
+def ours(name: str, K: int, *overrides: str) -> DQNTrainer:
     cfg = compose_cfg(name, f"num_seeds={K}", *overrides)
-    tr = Trainer(cfg, validate_train(cfg))
+    tr = build_trainer(cfg)
     for _ in range(int(cfg.algorithm.learning_starts) + 20):  # every later step updates
         tr.step(10**9)
     return tr
 
 
-def check_fused_path(name: str, tr: Trainer, steps: int = 30) -> bool:
+def check_fused_path(name: str, tr: DQNTrainer, steps: int = 30) -> bool:
     """``Trainer.step`` takes the fused path on every update, never a reference one."""
     K = tr.K
-    ws = tr._hot().ws
+    ws = tr._step_inputs().workspace
     ok = True
     shape = dict(with_pde=tr.with_pde, nc=ws.nc, w=ws.w, tanh=ws._tanh)
     if not (tr.with_pde and ws.nc == tr.nP and ws.w == tr.system.noise_dim):
@@ -339,12 +340,12 @@ def _load_naive(net: nn.Module, model: EnsembleMLP, theta: torch.Tensor) -> None
             m.bias.copy_(b[0, 0])
 
 
-def check_agreement(name: str, tr: Trainer, naive: Naive) -> bool:
+def check_agreement(name: str, tr: DQNTrainer, naive: Naive) -> bool:
     """Fused == autograd reference == naive (terms and gradients) on one batch."""
     s = tr.system
-    cfg = tr.cfg
+    settings = tr.settings
     A, w = s.num_actions, s.noise_dim
-    hidden, act = list(cfg.network.hidden), cfg.network.activation
+    hidden, act = list(settings.hidden), settings.activation
     g = torch.Generator().manual_seed(12345)
     nD, nP, nB = tr.nD, tr.nP, tr.nB
     # one batch: S_D from the naive replay memory (real transitions), S_P, S_B from the samplers

@@ -69,6 +69,7 @@ from pirl_cli import problem  # noqa: E402
 from pirl_cli.config import validate_train  # noqa: E402
 from pirl_cli.model import ACTIVATIONS, EnsembleMLP  # noqa: E402
 from pirl_cli.td3 import TD3Trainer  # noqa: E402
+from pirl_cli.trainer import build_trainer  # noqa: E402
 
 SYSTEMS = ["beard"]
 # td3_pirl's default sizes (those of the tuned DQN-PIRL default: 64 data / 128 PDE / 64
@@ -276,7 +277,7 @@ class NaiveTD3:
 # --- ours -------------------------------------------------------------------------------------
 def ours(name: str, K: int, *overrides: str) -> TD3Trainer:
     cfg = compose_cfg(name, f"num_seeds={K}", *overrides)
-    tr = TD3Trainer(cfg, validate_train(cfg))
+    tr = build_trainer(cfg)
     for _ in range(int(cfg.algorithm.learning_starts) + 20):  # every later step updates
         tr.step(10**9)
     return tr
@@ -321,7 +322,7 @@ SENT = Sentinels()
 def check_fused_path(name: str, tr: TD3Trainer, steps: int = 30) -> bool:
     """``TD3Trainer.step`` updates every member once per step, by one fused call."""
     K = tr.K
-    ws = tr._hot().ws
+    ws = tr._step_inputs().workspace
     ok = True
     if not (tr.with_pde and ws.nc == tr.nP and ws.w == tr.system.noise_dim):
         loud(f"{name} K={K}: the workspace is not the full PDE one: "
@@ -394,7 +395,7 @@ def check_agreement(name: str, dtype: str) -> bool:
     inputs and weights (module docstring)."""
     tr = ours(name, 1, f"dtype={dtype}")
     nv = NaiveTD3(compose_cfg(name, f"dtype={dtype}"))
-    K, m = tr.K, tr.m
+    K, m = tr.K, tr.control_dim
     while int(tr.updates[0] + 1) % tr.policy_delay:  # the checked update has an actor step
         tr.step(10**9)
     theta0, theta_hat0 = tr.theta.detach().clone(), tr.theta_hat.clone()
@@ -425,7 +426,7 @@ def check_agreement(name: str, dtype: str) -> bool:
     finally:
         td3_mod.fused_terms_and_grad = SENT.orig_fused
         del tr.replay.sample, tr.opt_actor.step
-    hs = tr._hot_state
+    hs = tr._inputs
     xi = hs.at(hs.target_xi, hs.row(tr.streams.pos))[0]  # the row this step used
     if not {"batch", "kw", "g_phi"} <= cap.keys():
         loud(f"{name} {dtype}: the checked step did not update the critics and the actor "

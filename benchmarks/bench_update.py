@@ -41,8 +41,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from pirl_cli import problem  # noqa: E402
 from pirl_cli.config import validate_train  # noqa: E402
+from pirl_cli.dqn import DQNTrainer  # noqa: E402
 from pirl_cli.model import EnsembleMLP  # noqa: E402
-from pirl_cli.trainer import Trainer, train  # noqa: E402
+from pirl_cli.trainer import build_trainer, train  # noqa: E402
 
 
 def out(name: str, value) -> None:
@@ -162,9 +163,9 @@ def interleaved(contenders: dict, steps: dict, reps: int) -> dict[str, list[floa
     return times
 
 
-def ours(K: int) -> Trainer:
+def ours(K: int) -> DQNTrainer:
     cfg = compose_cfg(f"num_seeds={K}")
-    tr = Trainer(cfg, validate_train(cfg))
+    tr = build_trainer(cfg)
     for _ in range(int(cfg.algorithm.learning_starts) + 20):  # every later step updates
         tr.step(10**9)
     return tr
@@ -249,8 +250,8 @@ def compile_experiment(K: int = 8, reps: int = 5, n: int = 50) -> None:
     from pirl_cli.losses import augmented_directions, fused_terms_and_grad
 
     tr = ours(K)
-    hs = tr._hot()
-    ws, th, system = hs.ws, hs.theta, tr.system
+    inputs = tr._step_inputs()
+    ws, th, system = inputs.workspace, inputs.theta, tr.system
     nB, nP, nD = tr.nB, tr.nP, tr.nD
     g = torch.Generator().manual_seed(0)
     s_B, s_P, s_D = (torch.rand(K, m, 3, generator=g) for m in (nB, nP, nD))

@@ -1,7 +1,9 @@
 """The training job: ``train(cfg, run_dir) -> results``.
 
-It builds the algorithm's ensemble run (DQN-PIRL, :mod:`pirl_cli.dqn`), resumes it from a
-checkpoint if asked, steps it until every member has done ``episodes``, and writes on the way:
+It reads the config once into the typed settings of its algorithm (:mod:`pirl_cli.settings`),
+builds that algorithm's ensemble run (DQN-PIRL, :mod:`pirl_cli.dqn`; TD3-PIRL,
+:mod:`pirl_cli.td3`), resumes it from a checkpoint if asked, steps it until every member has
+done ``episodes``, and writes on the way:
 
 - ``checkpoint.h5`` and ``metrics.h5`` every ``checkpoint_every`` episodes of the slowest
   member and at the end (a periodic checkpoint holds every member where it is, with every
@@ -36,24 +38,38 @@ from .checkpoint import (
     save_checkpoint,
     save_metrics,
 )
-from .config import ConfigError, resolved_yaml, validate_train
+from .config import ConfigError, resolved_yaml
 from .dqn import DQNTrainer
-from .ensemble import LOSS_TERMS, NonFiniteLoss, member_slice, stack_members
+from .ensemble import LOSS_TERMS, EnsembleRun, NonFiniteLoss, member_slice, stack_members
 from .errors import one_line
+from .settings import DQNSettings, TD3Settings, train_settings
 from .storage import METRIC_COLUMNS, arrays_to_records, common_episodes, records_to_arrays
 
-__all__ = ["METRIC_COLUMNS", "NonFiniteLoss", "Trainer", "load_checkpoint", "train"]
+__all__ = ["METRIC_COLUMNS", "NonFiniteLoss", "Trainer", "build_trainer", "load_checkpoint",
+           "train"]
 
-Trainer = DQNTrainer  # DQN-PIRL (the default family); TD3Trainer for algorithm.family=td3
 
-
-def trainer_class(cfg: DictConfig):
-    """The ensemble run of the config's algorithm family."""
-    if cfg.algorithm.get("family", "dqn") == "td3":
+def trainer_class(settings: DQNSettings | TD3Settings) -> type[EnsembleRun]:
+    """The ensemble run of the settings' algorithm family."""
+    if isinstance(settings, TD3Settings):
         from .td3 import TD3Trainer
 
         return TD3Trainer
     return DQNTrainer
+
+
+def build_trainer(cfg: DictConfig, system=None) -> EnsembleRun:
+    """The fresh ensemble run of a training config: checked and read once
+    (:func:`pirl_cli.settings.train_settings`; ``system`` replaces ``cfg.system``), then built
+    by its algorithm family. ConfigError, one line, on a bad config."""
+    settings = train_settings(cfg, system)
+    return trainer_class(settings)(settings)
+
+
+def Trainer(cfg: DictConfig, derived: dict | None = None) -> EnsembleRun:  # noqa: N802
+    """The earlier entry point ``Trainer(cfg, validate_train(cfg))``: :func:`build_trainer`
+    with the system of ``derived`` (a test's own system), for the callers that still use it."""
+    return build_trainer(cfg, None if derived is None else derived["system"])
 
 
 def _mean(a: np.ndarray) -> float:
@@ -71,7 +87,7 @@ class _Snapshots:
     does not depend on when the run was interrupted.
     """
 
-    def __init__(self, trainer: DQNTrainer, episodes: list[int], run_dir: Path,
+    def __init__(self, trainer: EnsembleRun, episodes: list[int], run_dir: Path,
                  config_yaml: str, resumed_from: Path | None):
         done = trainer.episodes_done.tolist()
         # a resumed run only takes the snapshots its members have not all passed
@@ -134,7 +150,7 @@ class _Snapshots:
 
 
 def prepare(cfg: DictConfig, overrides: list[str] | None = None
-            ) -> tuple[DictConfig, DQNTrainer]:
+            ) -> tuple[DictConfig, EnsembleRun]:
     """The validated config and the trainer of a run, restored from ``cfg.resume`` if set (the
     checkpoint's config with the overrides checked against it, its state and records):
     everything that can fail on bad input, before anything is written. ConfigError or
@@ -143,9 +159,9 @@ def prepare(cfg: DictConfig, overrides: list[str] | None = None
     if cfg.resume:
         ckpt_cfg, ckpt_tree = load_checkpoint(cfg.resume)
         cfg = merge_resume(cfg, ckpt_cfg, overrides or [])
-    derived = validate_train(cfg)
+    settings = train_settings(cfg)
     torch.set_num_threads(int(cfg.threads))
-    trainer = trainer_class(cfg)(cfg, derived)
+    trainer = trainer_class(settings)(settings)
     if ckpt_tree is not None:
         try:
             trainer.load(ckpt_tree)
@@ -165,7 +181,7 @@ def prepare(cfg: DictConfig, overrides: list[str] | None = None
 
 
 def train(cfg: DictConfig, run_dir: str | Path, overrides: list[str] | None = None,
-          on_progress: Callable[[DQNTrainer], None] | None = None) -> dict:
+          on_progress: Callable[[EnsembleRun], None] | None = None) -> dict:
     """Train per ``cfg`` into ``run_dir``; return a summary (paths, counts, final metrics)."""
     t0 = time.perf_counter()
     run_dir = Path(run_dir)
@@ -256,7 +272,7 @@ def _as_tensors(tree: dict) -> dict:
             for k, v in tree.items() if not isinstance(v, str)}
 
 
-def _tables(trainer: DQNTrainer) -> tuple[dict, np.ndarray]:
+def _tables(trainer: EnsembleRun) -> tuple[dict, np.ndarray]:
     arrays = records_to_arrays(trainer.records)
     counts = arrays.pop("counts")
     return arrays, counts

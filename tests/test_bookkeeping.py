@@ -13,8 +13,7 @@ import pytest
 import torch
 from conftest import ConstantDrift, make_cfg
 
-from pirl_cli.config import validate_train
-from pirl_cli.trainer import Trainer, train
+from pirl_cli.trainer import build_trainer, train
 
 # a run long enough to pass learning_starts, the epsilon schedule (to eps_min after ~300
 # steps) and part of the cosine learning-rate schedule
@@ -122,13 +121,14 @@ def test_a_finished_member_is_frozen():
     """Once member k has its episodes it takes no environment step, no replay write, no
     update and no random draw, until every member is done."""
     cfg = make_cfg(*BASE, "num_seeds=2", "seed=0", "tau_D=0.5")
-    tr = Trainer(cfg, validate_train(cfg))
+    tr = build_trainer(cfg)
     episodes = 8
     while not bool((tr.episodes_done >= episodes).any()):
         tr.step(episodes)
     k = int(torch.nonzero(tr.episodes_done >= episodes)[0])
     frozen = {name: v.clone() for name, v in (
-        ("x", tr.x[k]), ("n", tr.n[k]), ("size", tr.replay.size[k]), ("ptr", tr.replay.ptr[k]),
+        ("x", tr.x[k]), ("n", tr.steps_left[k]), ("size", tr.replay.size[k]),
+        ("ptr", tr.replay.ptr[k]),
         ("ep_return", tr.ep_return[k]), ("ep_length", tr.ep_length[k]),
         ("theta", tr.theta[k].detach()), ("epsilon", tr.epsilon[k]))}
     pos = copy.copy(tr.streams.pos)
@@ -138,7 +138,7 @@ def test_a_finished_member_is_frozen():
         tr.step(episodes)
         steps += 1
     assert steps > 0, "both members finished in the same step; pick another seed"
-    now = {"x": tr.x[k], "n": tr.n[k], "size": tr.replay.size[k], "ptr": tr.replay.ptr[k],
+    now = {"x": tr.x[k], "n": tr.steps_left[k], "size": tr.replay.size[k], "ptr": tr.replay.ptr[k],
            "ep_return": tr.ep_return[k], "ep_length": tr.ep_length[k],
            "theta": tr.theta[k].detach(), "epsilon": tr.epsilon[k]}
     for name, v in frozen.items():
@@ -177,8 +177,7 @@ def test_a_start_outside_the_safe_set_is_an_unsafe_episode():
     drift pulls unsafe starts back into C, so an unchecked start would go on."""
     cfg = make_cfg(*BASE, "num_seeds=1", "tau_D=0.5")
     system = ConstantDrift(c=-5.0, x2_0=0.0, omega_D=[[0.0, 0.0], [0.6, 1.4]])
-    derived = {**validate_train(cfg), "system": system}
-    tr = Trainer(cfg, derived)
+    tr = build_trainer(cfg, system)
     episodes = 40
     while int(tr.episodes_done.min()) < episodes:
         tr.step(episodes)

@@ -107,3 +107,22 @@ def test_systems_report_experiments_are_the_documented_defaults():
     from pirl_cli.systems_report import EXPERIMENTS
 
     assert set(EXPERIMENTS) == set(SYSTEM_EXPERIMENTS)
+
+
+def test_train_settings_are_the_typed_reading_of_the_config():
+    """The trainers' settings (issue 21): one frozen dataclass per algorithm family, read once
+    from the validated config."""
+    import dataclasses
+
+    from pirl_cli.settings import DQNSettings, TD3Settings, train_settings
+
+    s = train_settings(make_cfg("tau_D=1.0", "num_seeds=3", "seed=4"))
+    assert isinstance(s, DQNSettings) and not isinstance(s, TD3Settings)
+    assert s.seeds == (4, 5, 6) and s.lam == 1e-2 and s.data_steps == 10
+    assert s.boundary_all_actions and s.batch_pde == 128 and s.lr_final == 1e-5
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        s.lam = 0.0  # type: ignore[misc]
+    t = train_settings(make_cfg("algorithm=td3_pirl"))
+    assert isinstance(t, TD3Settings) and t.target_min and t.presquash_penalty == 1.0
+    with pytest.raises(ConfigError, match="algorithm.policy_delay"):
+        train_settings(make_cfg("algorithm=td3_pirl", "algorithm.policy_delay=0"))

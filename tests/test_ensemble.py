@@ -10,9 +10,9 @@ import pytest
 import torch
 from hydra import compose, initialize_config_module
 
-from pirl_cli.config import validate_train
 from pirl_cli.dqn import DQNTrainer as Trainer
 from pirl_cli.optim import MaskedAdam
+from pirl_cli.trainer import build_trainer
 
 EPISODES = 40
 # past learning_starts, the epsilon schedule (eps_min after ~150 steps) and part of the cosine
@@ -26,7 +26,7 @@ def _trainer(*overrides: str) -> Trainer:
     with initialize_config_module("pirl_cli.conf", version_base="1.3"):
         cfg = compose("config", overrides=[*SCHEDULES, *overrides])
     torch.set_num_threads(1)
-    return Trainer(cfg, validate_train(cfg))
+    return build_trainer(cfg)
 
 
 def _run(episodes: int, *overrides: str) -> Trainer:

@@ -17,8 +17,8 @@ from pirl_cli.config import validate_train
 from pirl_cli.critic import Critic, TD3Critic
 from pirl_cli.losses import fused_terms_and_grad
 from pirl_cli.model import EnsembleMLP
-from pirl_cli.td3 import TD3Trainer, squash
-from pirl_cli.trainer import train
+from pirl_cli.td3 import squash
+from pirl_cli.trainer import build_trainer, train
 
 pytestmark = pytest.mark.filterwarnings("ignore:.*torch.jit.script.*:DeprecationWarning")
 DT = torch.float64
@@ -118,7 +118,7 @@ BASE = ("algorithm=td3_pirl", "progress=false", "checkpoint_every=1000",
 
 def _run(*overrides, episodes=30):
     cfg = make_cfg(*BASE, *overrides)
-    tr = TD3Trainer(cfg, validate_train(cfg))
+    tr = build_trainer(cfg)
     while int(tr.episodes_done.min()) < episodes:
         tr.step(episodes)
     return tr
@@ -225,10 +225,9 @@ def test_presquash_penalty_is_zero_inside_z_max_and_pulls_saturated_actors_back(
     """The actor loss is ``-mean Q_1(s, pi(s))`` while ``|z| <= z_max``; beyond it the penalty
     ``beta mean relu(|z| - z_max)^2`` is added, and its gradient lowers ``|z|`` (where tanh is
     flat and the critic's gradient through it has vanished)."""
-    tr = TD3Trainer(make_cfg(*BASE, "num_seeds=2", "algorithm.presquash_penalty=0.5",
-                             "algorithm.presquash_max=1.0"), validate_train(make_cfg(*BASE)))
-    tr_off = TD3Trainer(make_cfg(*BASE, "num_seeds=2", "algorithm.presquash_penalty=0"),
-                        validate_train(make_cfg(*BASE)))
+    tr = build_trainer(make_cfg(*BASE, "num_seeds=2", "algorithm.presquash_penalty=0.5",
+                                "algorithm.presquash_max=1.0"))
+    tr_off = build_trainer(make_cfg(*BASE, "num_seeds=2", "algorithm.presquash_penalty=0"))
     s = torch.cat((torch.rand(2, 50, 1), torch.rand(2, 50, 2) * 4 - 2), -1)
     theta = tr.theta.detach()[:2]
     phi = tr.phi.detach().clone()
