@@ -1,6 +1,9 @@
 # pirl's primary config. Every key here can be overridden on the command line:
 #   pirl train system=beard tau_D=1.0 lam=5e-3 seed=3
-# Types are checked against the structured schema in pirl_cli/config.py.
+# Types are checked against the structured schema in pirl_cli/config.py (PirlConfig), which
+# holds every default. The values below equal those defaults: they are repeated on purpose, as
+# the one-page list of a run's keys with what each means (tau_D, lam and mu are interpolations,
+# which the schema does not hold).
 defaults:
   - pirl_schema
   - system: beard

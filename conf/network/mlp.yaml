@@ -1,5 +1,5 @@
-# Q-network: [h, x] -> Q(s, a) for every action. Paper: 3 hidden layers of 32, tanh.
-hidden: [32, 32, 32]
-activation: tanh    # tanh | sin | softplus (needs a second derivative for the PDE loss)
-normalize_inputs: false  # true: map [0, tau] x omega_P (and the control box) onto [-1, 1]
-                         # per input, folded into the first layer (pirl_cli.model.InputMap)
+# Q-network: [h, x] -> Q(s, a) for every action. The paper's: 3 hidden layers of 32, tanh,
+# inputs as they are -- the schema's defaults (pirl_cli/config.py NetworkConfig: hidden,
+# activation, normalize_inputs, with what each means), so this preset sets nothing.
+# Override them as network.hidden=[64,64,64], network.activation=sin,
+# network.normalize_inputs=true.
