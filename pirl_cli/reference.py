@@ -33,7 +33,8 @@ def cache_dir(given: str | Path | None = None) -> Path:
     import os
 
     return Path(given or os.environ.get(CACHE_ENV) or DEFAULT_CACHE)
-def _threads(cfg: DictConfig) -> None:
+def set_threads(cfg: DictConfig) -> None:
+    """``torch.set_num_threads(cfg.threads)`` where the job's config sets it (checked)."""
     if cfg.get("threads") is not None:
         if int(cfg.threads) < 1:
             raise ConfigError(f"threads={cfg.threads!r} is invalid: need a positive integer")
@@ -152,7 +153,7 @@ def policies_from_cfg(cfg: DictConfig, overrides: list[str], generator: torch.Ge
 def run_montecarlo(cfg: DictConfig, run_dir: str | Path, overrides: list[str]) -> dict:
     """The ``pirl montecarlo`` job."""
     t0 = time.perf_counter()
-    _threads(cfg)
+    set_threads(cfg)
     if not float(cfg.tau) > 0:
         raise ConfigError(f"tau={cfg.tau!r} is invalid: the outlook horizon must be > 0")
     if int(cfg.paths) < 1:

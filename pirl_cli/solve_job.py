@@ -30,7 +30,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from . import dp, montecarlo
 from .config import ConfigError, build_system, whole_steps
-from .reference import _threads, cache_dir
+from .reference import cache_dir, set_threads
 
 MAX_STATE_DIM = 3
 CROSS_CHECK_COUNT = 6  # states of the Monte Carlo cross-check
@@ -189,7 +189,7 @@ def _kwargs(cfg: DictConfig) -> dict:
 def run_solve(cfg: DictConfig, run_dir: str | Path) -> dict:
     """The ``pirl solve`` job."""
     t0 = time.perf_counter()
-    _threads(cfg)
+    set_threads(cfg)
     system = validate_solve(cfg)
     n_steps = whole_steps(float(cfg.tau), system.dt, "tau")
     kwargs = _kwargs(cfg)

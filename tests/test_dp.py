@@ -428,7 +428,7 @@ def test_save_load_and_cache(beard, tmp_path, monkeypatch):
     assert torch.equal(loaded.value(3, x), sol.value(3, x))
     assert torch.allclose(loaded.q_values(3, x), sol.q_values(3, x), atol=0, rtol=0)
     # reused, not recomputed
-    monkeypatch.setattr(dp, "solve", lambda *a, **k: pytest.fail("recomputed"))
+    monkeypatch.setattr("pirl_cli.dp.storage.solve", lambda *a, **k: pytest.fail("recomputed"))
     again = dp.solve_cached(beard, 3, cache_dir=tmp_path, **kw)
     np.testing.assert_array_equal(again.V, sol.V)
     monkeypatch.undo()

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from .solution import DPSolution
+from .solver import solve
 
 
 def settings_key(settings: dict) -> str:
@@ -89,9 +90,6 @@ def solve_cached(system, n_steps: int, *, cache_dir: str | os.PathLike,
                 return sol
         except (OSError, KeyError, ValueError):
             pass  # unreadable or stale: recompute and overwrite
-    import importlib
-
-    pkg = importlib.import_module(__package__)  # through the package (tests replace solve)
-    sol = pkg.solve(system, n_steps, progress=progress, **settings)
+    sol = solve(system, n_steps, progress=progress, **settings)
     save_solution(path, sol)
     return sol
