@@ -323,13 +323,14 @@ def _rel(a: torch.Tensor, b: torch.Tensor) -> float:
     return float((a - b).abs().max() / b.abs().max().clamp(min=1e-30))
 
 
-def _naive_grad_layout(net: nn.Module) -> torch.Tensor:
-    """The naive network's gradients in ``theta``'s layout (per layer ``W [in, out]``, ``b``)."""
+def _naive_grad_layout(net: nn.Module, model) -> torch.Tensor:
+    """The naive network's gradients in ``theta``'s layout (per layer ``W [in, out]``, ``b``,
+    placed into the aligned layout of ``model``'s flat parameters)."""
     parts = []
     for m in net:
         if isinstance(m, nn.Linear):
             parts += [m.weight.grad.T.reshape(-1), m.bias.grad]
-    return torch.cat(parts)
+    return model.from_dense(torch.cat(parts)[None])[0]
 
 
 def _load_naive(net: nn.Module, model: EnsembleMLP, theta: torch.Tensor) -> None:
@@ -404,7 +405,7 @@ def check_agreement(name: str, tr: DQNTrainer, naive: Naive) -> bool:
             net.zero_grad()
             (tD + tr.lam * tP + tr.mu * tB).backward()
             results[f"naive_{key}"] = (torch.stack((tD, tP, tB)).detach(),
-                                       _naive_grad_layout(net))
+                                       _naive_grad_layout(net, model))
         results["ref"] = ref
     ref_t, ref_g = results["ref"]
     out(f"{name}_check_terms_data_pde_boundary",
