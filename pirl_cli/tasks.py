@@ -157,8 +157,9 @@ def run_task(task_name: str, args: list[str]) -> list[dict]:
     fd, results_file = tempfile.mkstemp(prefix="pirl-results-", suffix=".jsonl",
                                         dir=results_dir)
     os.close(fd)
-    if results_dir is not None:
-        extra.append(f"+hydra.job.env_set.{RESULTS_ENV}={results_file}")
+    # named in the job's own config (Hydra sets it in the job's process), not only inherited:
+    # a launcher's reused workers (joblib's loky pool) keep the environment of an earlier sweep
+    extra.append(f"+hydra.job.env_set.{RESULTS_ENV}={results_file}")
     old_argv, old_env = sys.argv, os.environ.get(RESULTS_ENV)
     os.environ[RESULTS_ENV] = results_file
     sys.argv = [f"pirl-{task_name}", *hydra_argv(args, extra)]

@@ -391,3 +391,18 @@ def test_missing_extra_only_for_missing_modules(monkeypatch):
     assert missing_extra("ray") == ("hydra/launcher=ray needs the ray extra (ray is not "
                                     "installed): pip install 'pirl-cli[ray]'")
     assert missing_extra("submitit_slurm") is None
+
+
+def test_two_joblib_sweeps_in_one_process_return_every_run(tmp_path):
+    """The campaigns (reproduce, systems) run several sweeps through run_task in one process;
+    joblib's reused workers must report each sweep's runs to that sweep (a results file named
+    in the job's config, not only inherited from the environment of the first sweep)."""
+    from pirl_cli.tasks import run_task
+
+    common = ["-m", "seed=0,1", "episodes=1", "tau=0.5", "tau_D=0.5", "progress=false",
+              "hydra/launcher=joblib", "hydra.launcher.n_jobs=2"]
+    first = run_task("train", [*common, f"hydra.sweep.dir={tmp_path / 'a'}"])
+    second = run_task("train", [*common, f"hydra.sweep.dir={tmp_path / 'b'}"])
+    assert [Path(d["run_dir"]).parent.name for d in first] == ["a", "a"]
+    assert [Path(d["run_dir"]).parent.name for d in second] == ["b", "b"]
+    assert all("error" not in d for d in first + second)
