@@ -32,8 +32,8 @@ from hydra import compose, initialize_config_module
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from pirl_cli.dqn import DQNTrainer  # noqa: E402
-from pirl_cli.trainer import build_trainer  # noqa: E402
+from pirl_cli.jobs.train import build_trainer  # noqa: E402
+from pirl_cli.learn.dqn import DQNTrainer  # noqa: E402
 
 
 def out(name: str, value) -> None:

@@ -9,7 +9,8 @@ For every system (``system=<name>``, the tuned default ``algorithm=pirl`` with i
   ``bench_update.py``'s ``Naive`` to any system: one ``torch.nn.Sequential`` ``1 + n -> hidden
   -> A``, ``torch.optim.Adam``, one environment step (reach-avoid semantics where the system is
   reach-avoid) and one gradient step per update, a replay memory, ``S_P`` and ``S_B`` from
-  :func:`pirl_cli.problem.pde_points` / :func:`~pirl_cli.problem.boundary_points`, the PDE
+  :func:`pirl_cli.learn.problem.pde_points` / :func:`~pirl_cli.learn.problem.boundary_points`, the
+  PDE
   residual ``-dQ/dh + dQ/dx . f(x, a*) + 1/2 sum_j sigma_j^T Hess_x Q sigma_j`` by autograd double
   backward (one Hessian-vector product per noise column ``sigma_j`` of ``sigma(x, a*)``, with
   ``create_graph=True``), the boundary loss over every action;
@@ -19,12 +20,13 @@ For every system (``system=<name>``, the tuned default ``algorithm=pirl`` with i
 
 On the way it checks, per system, that
 
-- our path is the fused one: ``Trainer.step`` calls :func:`pirl_cli.losses.fused_terms_and_grad`
+- our path is the fused one: ``Trainer.step`` calls
+:func:`pirl_cli.learn.losses.fused_terms_and_grad`
   once per update and never the reference implementations (``loss_terms``, ``pde_residual``,
   ``EnsembleMLP.jet``, sentinels that count and call through; they stay in place while timing);
 - the three implementations compute the same mathematics on one batch of the system's own
   ``S_D`` (from the naive replay memory), ``S_P``, ``S_B``: the fused function, the autograd
-  reference :func:`pirl_cli.losses.loss_terms` and the naive update's loss (with the trainer's
+  reference :func:`pirl_cli.learn.losses.loss_terms` and the naive update's loss (with the trainer's
   weights), terms and gradients, in float64 (tight) and the fused one in float32 (the training
   dtype; loose); for a diagonal sigma also the naive per-entry trace of ``bench_update.py``.
 
@@ -51,13 +53,14 @@ from torch import nn
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-import pirl_cli.dqn as dqn_mod  # noqa: E402
-import pirl_cli.losses as losses_mod  # noqa: E402
-from pirl_cli import problem  # noqa: E402
+import pirl_cli.learn.dqn as dqn_mod  # noqa: E402
+import pirl_cli.learn.losses as losses_mod  # noqa: E402
 from pirl_cli.config import validate_train  # noqa: E402
-from pirl_cli.dqn import DQNTrainer  # noqa: E402
-from pirl_cli.model import ACTIVATIONS, EnsembleMLP, JetWorkspace  # noqa: E402
-from pirl_cli.trainer import build_trainer  # noqa: E402
+from pirl_cli.jobs.train import build_trainer  # noqa: E402
+from pirl_cli.learn import problem  # noqa: E402
+from pirl_cli.learn.dqn import DQNTrainer  # noqa: E402
+from pirl_cli.learn.model import ACTIVATIONS, EnsembleMLP  # noqa: E402
+from pirl_cli.learn.workspace import JetWorkspace  # noqa: E402
 
 SYSTEMS = ["beard", "interval", "reach1d", "pendulum", "dubins", "dubins_reach", "cartpole"]
 # the tuned default's sizes (64 data / 128 PDE / 64 boundary), spelled out
@@ -84,7 +87,7 @@ def compose_cfg(system: str, *overrides: str):
 
 # --- sentinels: training must take the fused path -------------------------------------------
 class Sentinels:
-    """Counting call-through wrappers: ``fused`` on the hot path (``pirl_cli.dqn``'s name),
+    """Counting call-through wrappers: ``fused`` on the hot path (``pirl_cli.learn.dqn``'s name),
     ``JetWorkspace.backward``; and the reference implementations that training must never call.
     """
 
@@ -376,7 +379,7 @@ def check_agreement(name: str, tr: DQNTrainer, naive: Naive) -> bool:
                 a_B = None if all_B else model(b["s_B"]).argmax(-1)
         y_D = y64.to(dtype)
         # ours: the fused function on a fresh workspace, as the trainer calls it
-        ws = model.workspace(nB, nP, nD, w, True)
+        ws = JetWorkspace(model, nB, nP, nD, w, True)
         ws.s_BP.copy_(torch.cat((b["s_B"], b["s_P"]), dim=1))
         ws.s_env.zero_()
         q_g = ws.greedy(th)

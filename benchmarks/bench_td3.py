@@ -20,14 +20,14 @@ with its sizes: 64 data / 128 PDE / 64 boundary points) it times
   mu L_B)(Q_i)``; every ``policy_delay``-th update one Adam step of the actor on
   ``-mean Q_1(s, pi(s))`` (``loss.backward()``, as the reference TD3 code) and the soft
   update (``eta``) of the three target networks;
-- ``ours_K1``, ``ours_K8``: :meth:`pirl_cli.td3.TD3Trainer.step` (environment step + update of
+- ``ours_K1``, ``ours_K8``: :meth:`pirl_cli.learn.td3.TD3Trainer.step` (environment step + update of
   K members at once), reported per update per seed (step time / K), after ``learning_starts``
   (every timed step updates) and a warm-up.
 
 On the way it checks, per system, that
 
 - our path is the fused one: every ``TD3Trainer.step`` makes one update per member through
-  :func:`pirl_cli.losses.fused_terms_and_grad` (one call) and never calls the reference
+  :func:`pirl_cli.learn.losses.fused_terms_and_grad` (one call) and never calls the reference
   implementations (``loss_terms``, ``pde_residual``, ``EnsembleMLP.jet``);
 - the naive update and ours compute the same mathematics on one update of our trainer (K = 1):
   its sampled batch (replay sample, ``S_P``, ``S_B`` with their box actions, target noise) and
@@ -63,13 +63,13 @@ from torch import nn
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-import pirl_cli.losses as losses_mod  # noqa: E402
-import pirl_cli.td3 as td3_mod  # noqa: E402
-from pirl_cli import problem  # noqa: E402
+import pirl_cli.learn.losses as losses_mod  # noqa: E402
+import pirl_cli.learn.td3 as td3_mod  # noqa: E402
 from pirl_cli.config import validate_train  # noqa: E402
-from pirl_cli.model import ACTIVATIONS, EnsembleMLP  # noqa: E402
-from pirl_cli.td3 import TD3Trainer  # noqa: E402
-from pirl_cli.trainer import build_trainer  # noqa: E402
+from pirl_cli.jobs.train import build_trainer  # noqa: E402
+from pirl_cli.learn import problem  # noqa: E402
+from pirl_cli.learn.model import ACTIVATIONS, EnsembleMLP  # noqa: E402
+from pirl_cli.learn.td3 import TD3Trainer  # noqa: E402
 
 SYSTEMS = ["beard"]
 # td3_pirl's default sizes (those of the tuned DQN-PIRL default: 64 data / 128 PDE / 64
@@ -284,8 +284,8 @@ def ours(name: str, K: int, *overrides: str) -> TD3Trainer:
 
 
 class Sentinels:
-    """Counting call-through wrappers: ``fused`` (``pirl_cli.td3``'s name, on the hot path) and
-    the reference implementations that training must never call."""
+    """Counting call-through wrappers: ``fused`` (``pirl_cli.learn.td3``'s name, on the hot path)
+    and the reference implementations that training must never call."""
 
     REFERENCE = ("loss_terms", "pde_residual", "EnsembleMLP.jet")
 

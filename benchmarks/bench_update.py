@@ -11,13 +11,13 @@ the medians.
   step: one ``torch.nn.Sequential`` (3 -> 32 -> 32 -> 32 -> 5, tanh), ``torch.optim.Adam``, the
   PDE residual by autograd double backward with one ``autograd.grad`` call per Hessian-diagonal
   entry (valid for the paper's diagonal sigma), 64/64/64 points, 5 actions.
-- ``ours_K{1,8,32}``: ``Trainer.step`` of ``pirl_cli.trainer`` (environment step + update for K
+- ``ours_K{1,8,32}``: ``Trainer.step`` of ``pirl_cli.jobs.train`` (environment step + update for K
   members at once), the same sizes.
-- ``train_K8``: ``pirl_cli.trainer.train`` end to end (Trainer construction, checkpoint and
+- ``train_K8``: ``pirl_cli.jobs.train.train`` end to end (Trainer construction, checkpoint and
   metrics writing included) with ``num_seeds=8`` for E and 2E episodes (cost linear in episodes).
-- ``mc_*``: ``pirl_cli.montecarlo.safety_probability`` of the nominal controller, 10^4 starts
+- ``mc_*``: ``pirl_cli.truth.montecarlo.safety_probability`` of the nominal controller, 10^4 starts
   (the paper's 100 x 100 grid) x 100 paths x 20 steps.
-- ``dp_*``: ``pirl_cli.dp.solve(system, 20)``, the exact reference.
+- ``dp_*``: ``pirl_cli.truth.dp.solve(system, 20)``, the exact reference.
 - ``--compile``: also times ``torch.compile`` of a buffer-free version of our update (the
   experiment behind not shipping a compile option: see the printed ``compile_*`` lines).
 """
@@ -39,11 +39,11 @@ from torch import Tensor, nn
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from pirl_cli import problem  # noqa: E402
 from pirl_cli.config import validate_train  # noqa: E402
-from pirl_cli.dqn import DQNTrainer  # noqa: E402
-from pirl_cli.model import EnsembleMLP  # noqa: E402
-from pirl_cli.trainer import build_trainer, train  # noqa: E402
+from pirl_cli.jobs.train import build_trainer, train  # noqa: E402
+from pirl_cli.learn import problem  # noqa: E402
+from pirl_cli.learn.dqn import DQNTrainer  # noqa: E402
+from pirl_cli.learn.model import EnsembleMLP  # noqa: E402
 
 
 def out(name: str, value) -> None:
@@ -183,7 +183,7 @@ def functional_update(model: EnsembleMLP, theta: Tensor, s_B, s_P, s_D, v, dirs_
                       a_D, y_D, target_B, lam: float, mu: float):
     """Our update without buffers or in-place ops (what ``torch.compile`` can take): the same
     forward-mode jet with the combined row ``c = t_v + S/2`` and the same reverse pass as
-    :class:`pirl_cli.model.JetWorkspace`. Returns ``(terms [K, 4], grad [K, P])``."""
+    :class:`pirl_cli.learn.workspace.JetWorkspace`. Returns ``(terms [K, 4], grad [K, P])``."""
     act = model.act
     K, nB, nP, nD = s_B.shape[0], s_B.shape[1], s_P.shape[1], s_D.shape[1]
     w = dirs_t.shape[1]
@@ -247,7 +247,7 @@ def functional_update(model: EnsembleMLP, theta: Tensor, s_B, s_P, s_D, v, dirs_
 
 
 def compile_experiment(K: int = 8, reps: int = 5, n: int = 50) -> None:
-    from pirl_cli.losses import augmented_directions, fused_terms_and_grad
+    from pirl_cli.learn.losses import augmented_directions, fused_terms_and_grad
 
     tr = ours(K)
     inputs = tr._step_inputs()
@@ -344,7 +344,7 @@ def main() -> None:
     if not opt.skip_mc_dp:
         system = trainers[1].system
         try:
-            from pirl_cli.montecarlo import nominal_policy, safety_probability
+            from pirl_cli.truth.montecarlo import nominal_policy, safety_probability
         except ImportError as exc:
             out("mc_skipped", repr(str(exc)))
         else:
@@ -359,7 +359,7 @@ def main() -> None:
             out("mc_path_steps_per_second", starts.shape[0] * 100 * 20 / dt)
             out("mc_mean_p", float(p.mean()))
         try:
-            from pirl_cli import dp
+            from pirl_cli.truth import dp
         except ImportError as exc:
             out("dp_skipped", repr(str(exc)))
         else:

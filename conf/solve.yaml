@@ -1,5 +1,5 @@
 # `pirl solve`: the exact maximal safety (or reach-avoid) probability by backward dynamic
-# programming, for any system with at most 3 state coordinates (pirl_cli/dp/; 4-D and up: use
+# programming, for any system with at most 3 state coordinates (pirl_cli/truth/dp/; 4-D and up: use
 # `pirl montecarlo`). Writes solution.h5, the value on every evaluation set of the system
 # (--json: mean_<set> and sets.<set>), a figure of the policy set, the closed form where the
 # system has one, and with convergence=true the refinement report and a Monte Carlo check.

@@ -1,6 +1,6 @@
 """pirl: Physics-Informed RL for maximal safety probability estimation."""
 
-from . import blas as _blas
+from pirl_cli import blas as _blas
 
 # before anything of pirl imports torch: MKL's strict reproducibility mode (pirl_cli/blas.py)
 _blas.set_env_default()

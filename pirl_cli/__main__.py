@@ -1,5 +1,5 @@
 """``python -m pirl_cli`` is the ``pirl`` command."""
 
-from .cli import app
+from pirl_cli.cli import app
 
 app()

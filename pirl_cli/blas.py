@@ -13,7 +13,7 @@ MKL reads ``MKL_CBWR`` when it first runs, so :mod:`pirl_cli` sets it (unless th
 before anything imports torch; :func:`ensure_strict` then checks the mode through MKL's own
 query and, where torch was imported and MKL initialised before pirl (a user's script that
 imports torch first), sets it through MKL's service call. The second half of the promise
-(every member's slice of a batched buffer 64-byte aligned) is in :mod:`pirl_cli.model`.
+(every member's slice of a batched buffer 64-byte aligned) is in :mod:`pirl_cli.learn.model`.
 """
 
 from __future__ import annotations

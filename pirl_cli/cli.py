@@ -1,7 +1,7 @@
 """The ``pirl`` command line: a thin Typer layer that wires configs to the library.
 
 Commands that produce runs (``train``, ``montecarlo``, ``solve``) forward their arguments to a
-real ``@hydra.main`` task (see :mod:`pirl_cli.tasks`), so Hydra's multirun (``-m``), launchers
+real ``@hydra.main`` task (see :mod:`pirl_cli.jobs.tasks`), so Hydra's multirun (``-m``), launchers
 (``hydra/launcher=joblib``), ``--cfg job``, ``hydra.run.dir=...`` and its output layout all work.
 Before launching, the overrides are composed once with Hydra's compose API and validated, so a
 typo fails at once with a one-line message and exit code 2, before any run directory exists.
@@ -16,7 +16,7 @@ from pathlib import Path
 
 import typer
 
-from .errors import UserError, fail
+from pirl_cli.errors import UserError, fail
 
 app = typer.Typer(
     add_completion=False,
@@ -52,9 +52,9 @@ def _json_default(o: object):
 
 
 def _forward(task_name: str, args: list[str], as_json: bool) -> None:
-    """Run the Hydra task ``task_name`` with ``args`` (:func:`pirl_cli.tasks.run_task`) and
+    """Run the Hydra task ``task_name`` with ``args`` (:func:`pirl_cli.jobs.tasks.run_task`) and
     report its jobs' results: one JSON document with ``--json``, errors on stderr."""
-    from . import tasks
+    from pirl_cli.jobs import tasks
 
     try:
         docs = tasks.run_task(task_name, args)
@@ -98,7 +98,7 @@ def evaluate(
     Prints the critic's estimate max_a Q([tau, x], a) on the paper's 10x10 grid per member and
     writes evaluation.h5 beside the checkpoint. Settings: tau (default: the checkpoint's).
     """
-    from .evaluate import evaluate_checkpoint, parse_settings, print_evaluation
+    from pirl_cli.jobs.evaluate import evaluate_checkpoint, parse_settings, print_evaluation
 
     try:
         settings = parse_settings(list(ctx.args))
@@ -153,8 +153,8 @@ def compare(
     return, and the evaluation metrics of `pirl evaluate`. Writes comparison.h5,
     comparison.md and learning_curves.png into out (default outputs/compare/DATE/TIME).
     """
-    from .compare import compare as run_compare
-    from .compare import print_comparison
+    from pirl_cli.reports.compare import compare as run_compare
+    from pirl_cli.reports.compare import print_comparison
 
     paths = [a for a in ctx.args if "=" not in a]
     settings = dict(a.split("=", 1) for a in ctx.args if "=" in a)
@@ -192,9 +192,9 @@ def reproduce(
     paths_maps, n_jobs, window, launcher (a hydra/launcher choice; default joblib); any other
     KEY=VALUE is a Hydra override for every training run (e.g. system.sigma=0.25).
     """
-    from . import tasks
-    from .reproduce import Settings
-    from .reproduce import reproduce as run_reproduce
+    from pirl_cli.jobs import tasks
+    from pirl_cli.reports.reproduce import Settings
+    from pirl_cli.reports.reproduce import reproduce as run_reproduce
 
     ints = ("seeds", "seed", "episodes", "paths", "paths_paper100", "paths_maps", "n_jobs",
             "window")
@@ -251,8 +251,8 @@ def systems(
     other systems in out/REPORT.md, for a rerun of some); any other KEY=VALUE is a Hydra
     override for every training run. `make controls` compares the algorithms (issue 13).
     """
-    from .systems_report import EXPERIMENTS, Settings
-    from .systems_report import run as run_systems
+    from pirl_cli.reports.systems import EXPERIMENTS, Settings
+    from pirl_cli.reports.systems import run as run_systems
 
     ints = ("seeds", "seed", "episodes", "paths", "paths_policy", "n_jobs")
     settings = dict(a.split("=", 1) for a in ctx.args if "=" in a)
@@ -288,7 +288,7 @@ def systems(
             if getattr(s, key) < (0 if key == "seed" else 1):
                 raise ValueError(f"{key}={val!r} is invalid: need a positive integer")
         s.extra = tuple(f"{k}={v}" for k, v in settings.items())
-        from . import tasks
+        from pirl_cli.jobs import tasks
 
         tasks.prevalidate("train", ["-m", f"+experiment={','.join(s.systems)}", *s.extra,
                                     *([f"algorithm={','.join(s.algorithms)}"]

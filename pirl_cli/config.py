@@ -12,12 +12,12 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
+import torch
 from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig, OmegaConf
 
-
-class ConfigError(Exception):
-    """A bad setting; the message is one line saying what was wrong and how to fix it."""
+from pirl_cli.errors import ConfigError  # noqa: F401  (defined there, used here)
+from pirl_cli.learn.settings import DQNSettings, TD3Settings
 
 
 # The schema of conf/config.yaml, and the one place of every default. A default is what a key
@@ -31,13 +31,13 @@ class NetworkConfig:
     hidden: list[int] = field(default_factory=lambda: [32, 32, 32])  # the paper: 3 x 32
     activation: str = "tanh"  # tanh | sin | softplus (needs a second derivative: the PDE loss)
     # true: map [0, tau] x omega_P (and the control box) onto [-1, 1] per input, folded into
-    # the first layer (pirl_cli.model.InputMap)
+    # the first layer (pirl_cli.learn.model.InputMap)
     normalize_inputs: bool = False
 
 
 @dataclass
 class AlgorithmConfig:
-    """Every algorithm's keys (DQN-PIRL and TD3-PIRL; :mod:`pirl_cli.settings` reads each
+    """Every algorithm's keys (DQN-PIRL and TD3-PIRL; :mod:`pirl_cli.learn.settings` reads each
     family's typed settings from them)."""
 
     name: str = "pirl"
@@ -104,7 +104,7 @@ def register_schema() -> None:
 
 register_schema()
 
-# The paper's lambda for each data horizon (DESIGN 3); between the tabulated horizons we
+# The paper's lambda for each data horizon (docs/design.md §3); between the tabulated horizons we
 # interpolate linearly, outside them we clamp (documented in the README).
 PAPER_LAMBDA = ((1.0, 3e-3), (1.5, 5e-3), (2.0, 1e-2))
 
@@ -142,7 +142,7 @@ def build_system(cfg_system: Any):
     """Instantiate ``cfg.system`` (``_target_``) with a one-line error on failure."""
     from hydra.utils import instantiate
 
-    from .systems.base import System
+    from pirl_cli.systems.base import System
 
     if cfg_system is None or "_target_" not in cfg_system:
         raise ConfigError("system is not set: choose one with system=beard")
@@ -234,7 +234,7 @@ def validate_system(system) -> None:
 def validate_train(cfg: DictConfig, system=None) -> dict:
     """Check a training config (a ConfigError, one line, naming the key); return the values it
     derives: ``{"system", "n_tau", "n_tau_D", "lam"}`` (``system``, when given, replaces
-    ``cfg.system``). The trainers take :func:`pirl_cli.settings.train_settings`, the typed
+    ``cfg.system``). The trainers take :func:`train_settings`, the typed
     reading of the same config; this dict serves the callers that need only these values."""
     if system is None:
         system = build_system(cfg.system)
@@ -261,7 +261,7 @@ def validate_train(cfg: DictConfig, system=None) -> dict:
     a = cfg.algorithm
     _need(a.reward in ("sparse", "shaped"), "algorithm.reward", a.reward, "use sparse or shaped")
     if a.reward == "shaped":  # reward shaping needs a safe set to shape on (not reach-avoid)
-        from .problem import check_shaping
+        from pirl_cli.learn.problem import check_shaping
 
         check_shaping(system)
     _need(a.lr > 0, "algorithm.lr", a.lr, "the learning rate must be > 0")
@@ -305,7 +305,7 @@ def validate_train(cfg: DictConfig, system=None) -> dict:
     net = cfg.network
     _need(len(net.hidden) >= 1 and all(h >= 1 for h in net.hidden), "network.hidden",
           list(net.hidden), "need a non-empty list of positive widths")
-    from .model import ACTIVATIONS
+    from pirl_cli.learn.model import ACTIVATIONS
 
     _need(net.activation in ACTIVATIONS, "network.activation", net.activation,
           f"choose from {sorted(ACTIVATIONS)}")
@@ -329,3 +329,53 @@ def resolved_yaml(cfg: DictConfig, **updates: Any) -> str:
     c = OmegaConf.to_container(cfg, resolve=True)
     c.update(updates)
     return OmegaConf.to_yaml(OmegaConf.create(c))
+
+
+def train_settings(cfg: DictConfig, system=None
+                   ) -> DQNSettings | TD3Settings:
+    """Check ``cfg`` (:func:`validate_train`) and read it into the settings of
+    its algorithm family. ``system`` replaces ``cfg.system`` (tests with their own systems)."""
+    derived = validate_train(cfg, system)
+    a, net = cfg.algorithm, cfg.network
+    common = dict(
+        system=derived["system"],
+        seeds=tuple(int(cfg.seed) + k for k in range(int(cfg.num_seeds))),
+        dtype=getattr(torch, cfg.dtype),
+        tau=float(cfg.tau),
+        data_steps=derived["n_tau_D"],
+        lam=float(derived["lam"]),
+        mu=float(cfg.mu),
+        hidden=tuple(int(h) for h in net.hidden),
+        activation=str(net.activation),
+        normalize_inputs=bool(net.normalize_inputs),
+        lr=float(a.lr),
+        lr_final=None if a.lr_final is None else float(a.lr_final),
+        lr_decay_episodes=int(a.lr_decay_episodes),
+        eta=float(a.eta),
+        replay_capacity=int(a.replay_capacity),
+        batch_data=int(a.batch_data),
+        batch_pde=int(a.batch_pde),
+        batch_boundary=int(a.batch_boundary),
+        learning_starts=int(a.learning_starts),
+        eps_start=float(a.eps_start),
+        eps_decay=float(a.eps_decay),
+        eps_min=float(a.eps_min),
+        boundary_eps=float(a.boundary_eps),
+        boundary_lateral=float(a.boundary_lateral),
+        shaped_reward=a.reward == "shaped",
+        shaping_c=float(a.shaping_c),
+    )
+    if a.family == "td3":
+        return TD3Settings(
+            **common,
+            actor_lr=float(a.actor_lr),
+            policy_delay=int(a.policy_delay),
+            explore_noise=float(a.explore_noise),
+            target_noise=float(a.target_noise),
+            target_noise_clip=float(a.target_noise_clip),
+            target_min=a.target_q == "min",
+            presquash_penalty=float(a.presquash_penalty),
+            presquash_max=float(a.presquash_max),
+        )
+    return DQNSettings(**common, boundary_all_actions=a.boundary_actions == "all",
+                       double_q=bool(a.double_q))

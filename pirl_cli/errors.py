@@ -4,8 +4,14 @@ from __future__ import annotations
 
 import sys
 
-from .config import ConfigError
-from .storage import StorageError
+
+class ConfigError(Exception):
+    """A bad setting; the message is one line saying what was wrong and how to fix it."""
+
+
+class StorageError(Exception):
+    """A file that cannot be used: missing, not HDF5, another tool's, or another version."""
+
 
 UserError = (ConfigError, StorageError, ValueError)
 

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .systems.base import System
+from pirl_cli.systems.base import System
 
 
 def save_figure(fig, path: str | os.PathLike) -> Path:
@@ -48,7 +48,7 @@ def plot_safety_map(
 ) -> Path:
     """Heatmap of a safety-probability grid, colour scale fixed to ``[0, 1]``, with a colorbar.
 
-    ``grid[i][j]`` is the value at ``(x1[j], x2[i])`` (as :func:`pirl_cli.montecarlo.to_grid`
+    ``grid[i][j]`` is the value at ``(x1[j], x2[i])`` (as :func:`pirl_cli.truth.montecarlo.to_grid`
     returns it). With a 2-D ``system`` and ``vector_field``, the drift ``f(x, 0)`` is overlaid as
     red arrows on an ``arrows x arrows`` grid (paper Fig. 1). The format follows the suffix of
     ``path`` (``.png``, ``.pdf``, ``.svg``, ...). Returns the path written.

@@ -12,7 +12,7 @@ Checkpoint (``checkpoint.h5``), format ``pirl-checkpoint`` version :data:`FORMAT
 - ``target/theta [K, P]`` (target network, flat), ``optim/{m,v,t}`` (Adam moments, step counts);
 - ``replay/*``, ``rng/*`` (generators, chunks, one position per member), ``env/*``,
   ``counters/*``: the rest of the training state, member axis first on every dataset, so that a
-  resumed run continues exactly and one member can be cut out (see :mod:`pirl_cli.ensemble`);
+  resumed run continues exactly and one member can be cut out (see :mod:`pirl_cli.learn.ensemble`);
 - ``episodes [K]``: episodes completed per member;
 - ``metrics/``: every member's episode records, laid out as in ``metrics.h5``.
 
@@ -39,7 +39,8 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from . import __version__
+from pirl_cli import __version__
+from pirl_cli.errors import StorageError
 
 FORMAT_VERSION = 2
 READABLE_VERSIONS = (1, 2)  # versions whose weights and metrics are read (1: not resumable)
@@ -48,10 +49,6 @@ METRICS_FORMAT = "pirl-metrics"
 METRIC_COLUMNS = ("return", "safe", "length", "epsilon", "loss_data", "loss_pde",
                   "loss_boundary", "loss_total", "updates")
 INT_COLUMNS = ("length", "updates")
-
-
-class StorageError(Exception):
-    """A file that cannot be used: missing, not HDF5, another tool's, or another version."""
 
 
 def _temp_beside(path: Path) -> str:

@@ -4,7 +4,8 @@ Two halves, each tested on its own:
 
 - MKL's strict CNR mode (pirl_cli/blas.py): the project's batched products give the same bits
   wherever their output starts (each of 16 float offsets of a buffer);
-- the aligned layout (pirl_cli/model.py, ``ALIGN``): every member's block of every batched buffer
+- the aligned layout (pirl_cli/learn/model.py, ``ALIGN``): every member's block of every batched
+buffer
   starts on a multiple of 16 elements, so even without strict mode (``MKL_CBWR=AUTO``, in a
   subprocess that leaves MKL in its default mode) member k's products see what a standalone
   run's (offset 0) see.
@@ -25,7 +26,8 @@ import pytest
 import torch
 
 from pirl_cli import blas
-from pirl_cli.model import ALIGN, EnsembleMLP, aligned
+from pirl_cli.learn.model import ALIGN, EnsembleMLP, aligned
+from pirl_cli.learn.workspace import JetWorkspace
 
 sys.path.insert(0, os.path.dirname(__file__))
 
@@ -75,7 +77,7 @@ def test_every_members_block_is_aligned(sizes):
     assert net.num_params % ALIGN == 0
     assert all(off % ALIGN == 0 for off, _, _ in net._shapes)
     assert all(o % ALIGN == 0 for o in net._bias_offsets)
-    ws = net.workspace(n_B, n_P, n_D, w, with_pde=n_P > 0)
+    ws = JetWorkspace(net, n_B, n_P, n_D, w, with_pde=n_P > 0)
     assert ws.G % ALIGN == 0 and (ws.R - ws.G) % ALIGN == 0 and ws.G == aligned(ws.E + 1)
     tensors = [*ws.acts, *ws.zg, *ws.zj, *[g for g in ws.gin if g is not None], *ws.gz,
                ws.grad, *[lv.in_greedy for lv in ws.layer_views],
@@ -123,7 +125,7 @@ def test_thread_count_changes_no_bit(tmp_path):
     import numpy as np
     from conftest import make_cfg
 
-    from pirl_cli.trainer import train
+    from pirl_cli.jobs.train import train
 
     base = ("progress=false", "num_seeds=2", "seed=3", "episodes=12", "tau_D=1.0",
             "algorithm.learning_starts=16")
@@ -152,7 +154,7 @@ def test_resume_of_a_checkpoint_in_the_old_back_to_back_layout(tmp_path):
     import numpy as np
     from conftest import make_cfg
 
-    from pirl_cli.trainer import train
+    from pirl_cli.jobs.train import train
 
     base = ("progress=false", "num_seeds=2", "seed=8", "tau_D=1.0",
             "algorithm.learning_starts=16")

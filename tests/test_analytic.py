@@ -1,10 +1,11 @@
-"""Closed-form continuous-time ground truth (pirl_cli.analytic) against independent references.
+"""Closed-form continuous-time ground truth (pirl_cli.systems.analytic) against independent
+references.
 
 Every reference here is computed without the eigen-series or the first-passage formula: finite
 differences of the HJB (with the max over the control taken at every step, not assumed
 bang-bang) and of the backward Kolmogorov equation, the classical Brownian-motion exit series
 (cosines and images), a finite-difference eigenvalue, Monte Carlo, and an exact DP of the Euler
-chain whose gap to the continuous value must shrink like ``sqrt(dt)`` (DESIGN 9.2).
+chain whose gap to the continuous value must shrink like ``sqrt(dt)`` (docs/design.md §9.2).
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ from scipy.linalg import solve_banded, solveh_banded
 from scipy.optimize import curve_fit
 from scipy.special import ndtr
 
-from pirl_cli import analytic as an
+from pirl_cli.systems import analytic as an
 
 # -zeta(1/2) / sqrt(2 pi): discrete monitoring at steps dt acts like moving the barrier out by
 # BETA sigma sqrt(dt) (Broadie, Glasserman & Kou 1997).

@@ -13,7 +13,7 @@ import pytest
 import torch
 from conftest import ConstantDrift, make_cfg
 
-from pirl_cli.trainer import build_trainer, train
+from pirl_cli.jobs.train import build_trainer, train
 
 # a run long enough to pass learning_starts, the epsilon schedule (to eps_min after ~300
 # steps) and part of the cosine learning-rate schedule
@@ -197,7 +197,7 @@ def test_a_start_outside_the_safe_set_is_an_unsafe_episode():
         if bool(unsafe_start[idx]):
             assert (ret, safe, length) == (0.0, 0.0, 1), (i, recs[i])
     # the same states under Monte Carlo: probability 0 from an unsafe start
-    from pirl_cli.montecarlo import constant_policy, safety_probability
+    from pirl_cli.truth.montecarlo import constant_policy, safety_probability
 
     p, _ = safety_probability(system, constant_policy(system, 0.0),
                               torch.tensor([[0.0, 1.2], [0.0, 0.7]]), 2, 10,
@@ -215,7 +215,7 @@ ODD_SETS = ("+system.evaluation.sets.odd110={grid: [[-1.2, 1.2, 11], [-0.9, 0.9,
 def test_evaluation_streams_are_per_member(tmp_path):
     """Member k of an ensemble gets exactly the Monte Carlo numbers of its standalone run, on
     sets of 110 and 10001 states, after training that did update (past learning_starts)."""
-    from pirl_cli.evaluate import evaluate_checkpoint
+    from pirl_cli.jobs.evaluate import evaluate_checkpoint
 
     _train(tmp_path / "ens", "num_seeds=2", "seed=6", "episodes=12", "tau_D=1.0", *ODD_SETS)
     _train(tmp_path / "solo", "num_seeds=1", "seed=7", "episodes=12", "tau_D=1.0", *ODD_SETS)
@@ -234,7 +234,7 @@ def test_evaluation_streams_are_per_member(tmp_path):
 
 def test_reproduce_takes_system_and_horizon_from_the_runs(tmp_path):
     from pirl_cli.config import ConfigError
-    from pirl_cli.reproduce import runs_setup
+    from pirl_cli.reports.reproduce import runs_setup
 
     _train(tmp_path / "a", "episodes=1", "tau_D=0.5", "tau=1.0", "system.sigma=0.3")
     _train(tmp_path / "b", "episodes=1", "tau_D=0.5", "tau=1.0", "system.sigma=0.3")

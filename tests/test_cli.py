@@ -10,8 +10,8 @@ import pytest
 import torch
 from conftest import run_cli
 
-from pirl_cli.critic import Critic
-from pirl_cli.trainer import METRIC_COLUMNS
+from pirl_cli.jobs.critic import Critic
+from pirl_cli.jobs.train import METRIC_COLUMNS
 
 
 @pytest.fixture(scope="module")
@@ -100,7 +100,7 @@ def test_cfg_job_prints_config(args):
 
 
 def test_hydra_argv_puts_flags_first():
-    from pirl_cli.tasks import hydra_argv
+    from pirl_cli.jobs.tasks import hydra_argv
 
     assert hydra_argv(["a=1", "--cfg", "job", "-m", "b=2"], ["x=1"]) == [
         "--cfg", "job", "-m", "a=1", "b=2", "x=1"]

@@ -7,8 +7,8 @@ import json
 import numpy as np
 from conftest import make_cfg, run_cli
 
-from pirl_cli.compare import moving_mean
-from pirl_cli.trainer import train
+from pirl_cli.jobs.train import train
+from pirl_cli.reports.compare import moving_mean
 
 
 def test_moving_mean():
@@ -48,8 +48,8 @@ def test_mean_std_median_over_seeds_on_synthetic_runs(tmp_path):
     ensemble row is over the group's runs."""
     import h5py
 
-    from pirl_cli.checkpoint import save_metrics
     from pirl_cli.config import resolved_yaml
+    from pirl_cli.jobs.checkpoint import save_metrics
     from pirl_cli.storage import atomic_h5, stamp
 
     # group A: two runs of 2 members; unsafe episodes per member 1, 3 | 0, 4

@@ -104,7 +104,7 @@ def test_every_experiment_config_composes_and_validates(name):
 
 
 def test_systems_report_experiments_are_the_documented_defaults():
-    from pirl_cli.systems_report import EXPERIMENTS
+    from pirl_cli.reports.systems import EXPERIMENTS
 
     assert set(EXPERIMENTS) == set(SYSTEM_EXPERIMENTS)
 
@@ -114,7 +114,8 @@ def test_train_settings_are_the_typed_reading_of_the_config():
     from the validated config."""
     import dataclasses
 
-    from pirl_cli.settings import DQNSettings, TD3Settings, train_settings
+    from pirl_cli.config import train_settings
+    from pirl_cli.learn.settings import DQNSettings, TD3Settings
 
     s = train_settings(make_cfg("tau_D=1.0", "num_seeds=3", "seed=4"))
     assert isinstance(s, DQNSettings) and not isinstance(s, TD3Settings)

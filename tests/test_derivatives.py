@@ -1,4 +1,5 @@
-"""Exactness of the one-pass derivatives and of the hand-written reverse pass (DESIGN 1.2, 6).
+"""Exactness of the one-pass derivatives and of the hand-written reverse pass (docs/design.md §1.2,
+6).
 
 References are computed the slow, obvious way: ``torch.func`` Jacobians/Hessians per member and
 point, and a naive autograd double backward (per-entry Hessian rows with ``create_graph``) for
@@ -12,8 +13,9 @@ import pytest
 import torch
 from torch.func import hessian, jacfwd
 
-from pirl_cli.losses import augmented_directions, fused_terms_and_grad, loss_terms
-from pirl_cli.model import EnsembleMLP
+from pirl_cli.learn.losses import augmented_directions, fused_terms_and_grad, loss_terms
+from pirl_cli.learn.model import EnsembleMLP
+from pirl_cli.learn.workspace import JetWorkspace
 from pirl_cli.systems.base import System
 
 # torch.func's functorch layer calls the deprecated torch.jit.script internally (torch 2.13)
@@ -113,10 +115,10 @@ def test_jet_matches_torch_func(act):
 def _workspace_pass(net, system, bt):
     """The fused workspace's greedy and jet passes on a batch: ``(Q greedy, the same by the
     plain forward, Q(S_D), W_P)``."""
-    from pirl_cli.losses import residual_inputs
+    from pirl_cli.learn.losses import residual_inputs
 
     K, nB = bt["s_B"].shape[:2]
-    ws = net.workspace(nB, bt["s_P"].shape[1], bt["s_D"].shape[1], system.noise_dim)
+    ws = JetWorkspace(net, nB, bt["s_P"].shape[1], bt["s_D"].shape[1], system.noise_dim)
     s_env = torch.rand(K, 3, dtype=DT)
     ws.s_BP.copy_(torch.cat((bt["s_B"], bt["s_P"]), dim=1))
     ws.s_env.copy_(s_env)
@@ -186,7 +188,7 @@ def _naive_loss(net, system, bt, lam, mu, detach_hessian=False):
 
 def _fused(net, system, bt, lam, mu, with_pde=True):
     K, nB = net.K, bt["s_B"].shape[1]
-    ws = net.workspace(nB, bt["s_P"].shape[1], bt["s_D"].shape[1], system.noise_dim, with_pde)
+    ws = JetWorkspace(net, nB, bt["s_P"].shape[1], bt["s_D"].shape[1], system.noise_dim, with_pde)
     ws.s_BP.copy_(torch.cat((bt["s_B"], bt["s_P"]), 1) if with_pde else bt["s_B"])
     ws.s_env.copy_(torch.zeros(K, 3, dtype=DT))
     theta = net.theta.detach()

@@ -13,10 +13,10 @@ import torch
 from scipy.integrate import solve_ivp
 from scipy.special import ndtr
 
-from pirl_cli import dp
-from pirl_cli import montecarlo as mc
 from pirl_cli.systems import Beard
 from pirl_cli.systems.base import System
+from pirl_cli.truth import dp
+from pirl_cli.truth import montecarlo as mc
 
 N = 20  # tau = 2 with dt = 0.1
 SQRT_2PI = math.sqrt(2 * math.pi)
@@ -428,7 +428,8 @@ def test_save_load_and_cache(beard, tmp_path, monkeypatch):
     assert torch.equal(loaded.value(3, x), sol.value(3, x))
     assert torch.allclose(loaded.q_values(3, x), sol.q_values(3, x), atol=0, rtol=0)
     # reused, not recomputed
-    monkeypatch.setattr("pirl_cli.dp.storage.solve", lambda *a, **k: pytest.fail("recomputed"))
+    monkeypatch.setattr("pirl_cli.truth.dp.storage.solve",
+                        lambda *a, **k: pytest.fail("recomputed"))
     again = dp.solve_cached(beard, 3, cache_dir=tmp_path, **kw)
     np.testing.assert_array_equal(again.V, sol.V)
     monkeypatch.undo()

@@ -13,9 +13,9 @@ import pytest
 import torch
 from test_dp_systems import Point2, Ring
 
-from pirl_cli import dp
-from pirl_cli.dp import solver
-from pirl_cli.solve_job import boundary_check
+from pirl_cli.jobs.solve import boundary_check
+from pirl_cli.truth import dp
+from pirl_cli.truth.dp import tables
 
 N = 10
 
@@ -33,7 +33,7 @@ def reference(point):
 
 def _plain(monkeypatch):
     """The method before: no sub-cell refinement (and, at the call, no lookahead)."""
-    monkeypatch.setattr(solver, "SUBCELL_RATIO", 1e9)
+    monkeypatch.setattr(tables, "SUBCELL_RATIO", 1e9)
 
 
 def test_boundary_sets_name_every_boundary():
@@ -64,11 +64,11 @@ def test_subcell_refinement_settings_and_nesting(point, monkeypatch):
     assert [ax.n for ax in fine] == [151, 151]
     # the fine grid nests the coarse one, and the prolonged table is the same interpolant
     g = torch.from_numpy(sol.V[2])
-    gf = solver.prolong(g, prol)
+    gf = tables.prolong(g, prol)
     assert torch.equal(gf[::5, ::5], g)
     x = (torch.rand(500, 2, generator=torch.Generator().manual_seed(3), dtype=torch.float64)
          * 2.9 - 1.45)
-    from pirl_cli.dp.grid import gather_eval, linear_part
+    from pirl_cli.truth.dp.grid import gather_eval, linear_part
 
     coarse = gather_eval(g, [linear_part(ax, x[:, i]) for i, ax in enumerate(sol._axes())])
     finer = gather_eval(gf, [linear_part(ax, x[:, i]) for i, ax in enumerate(fine)])

@@ -15,11 +15,11 @@ import pytest
 import torch
 from omegaconf import OmegaConf
 
-from pirl_cli import analytic as an
-from pirl_cli import dp
-from pirl_cli import montecarlo as mc
 from pirl_cli.config import ConfigError, build_system
+from pirl_cli.systems import analytic as an
 from pirl_cli.systems.base import System
+from pirl_cli.truth import dp
+from pirl_cli.truth import montecarlo as mc
 
 # -zeta(1/2) / sqrt(2 pi): discrete monitoring at steps dt acts like moving the barrier out by
 # BETA sigma sqrt(dt) (Broadie, Glasserman & Kou 1997); as in tests/test_analytic.py
@@ -223,7 +223,7 @@ def test_reach1d_mc_of_greedy_policy():
 
 
 def test_closed_form_systems_report_closed_form(tmp_path):
-    from pirl_cli.solve_job import closed_form_check
+    from pirl_cli.jobs.solve import closed_form_check
 
     system = _system("interval")
     sol = dp.solve(system, 10)
@@ -403,7 +403,7 @@ def test_action_noise_exact_scheme_per_level():
 # limits
 # ------------------------------------------------------------------------------------------
 def test_four_dimensions_refused():
-    from pirl_cli.solve_job import validate_solve
+    from pirl_cli.jobs.solve import validate_solve
 
     with pytest.raises(ValueError, match="state dimension 1..3"):
         dp.solve(Box4(), 2)

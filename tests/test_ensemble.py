@@ -10,9 +10,9 @@ import pytest
 import torch
 from hydra import compose, initialize_config_module
 
-from pirl_cli.dqn import DQNTrainer as Trainer
-from pirl_cli.optim import MaskedAdam
-from pirl_cli.trainer import build_trainer
+from pirl_cli.jobs.train import build_trainer
+from pirl_cli.learn.dqn import DQNTrainer as Trainer
+from pirl_cli.learn.optim import MaskedAdam
 
 EPISODES = 40
 # past learning_starts, the epsilon schedule (eps_min after ~150 steps) and part of the cosine
@@ -93,7 +93,7 @@ def test_members_statistically_like_standalone_starts():
 
 @pytest.mark.parametrize("fused", [True, False])
 def test_masked_adam_is_torch_adam_per_member(fused, monkeypatch):
-    import pirl_cli.optim as optim
+    import pirl_cli.learn.optim as optim
 
     if fused and not optim._FUSED:
         pytest.skip("torch has no fused CPU Adam")

@@ -12,12 +12,12 @@ import pytest
 import torch
 from conftest import make_cfg, run_cli
 
-from pirl_cli import dp
-from pirl_cli.critic import Critic
-from pirl_cli.evaluate import calibration, evaluate_checkpoint
-from pirl_cli.montecarlo import safety_probability
-from pirl_cli.rng import derived_generator
-from pirl_cli.trainer import train
+from pirl_cli.jobs.critic import Critic
+from pirl_cli.jobs.evaluate import calibration, evaluate_checkpoint
+from pirl_cli.jobs.train import train
+from pirl_cli.learn.rng import derived_generator
+from pirl_cli.truth import dp
+from pirl_cli.truth.montecarlo import safety_probability
 
 KW = dict(paths=40, paths_paper100=2, seed=5)
 # evaluation sets of 110 and 10001 states: sizes that are not multiples of 16 (before the

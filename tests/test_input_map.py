@@ -26,10 +26,11 @@ from test_derivatives import (
     _workspace_pass,
 )
 
-from pirl_cli.critic import Critic
-from pirl_cli.losses import augmented_directions
-from pirl_cli.model import EnsembleMLP, InputMap
-from pirl_cli.trainer import train
+from pirl_cli.jobs.critic import Critic
+from pirl_cli.jobs.train import train
+from pirl_cli.learn.losses import augmented_directions
+from pirl_cli.learn.model import EnsembleMLP, InputMap
+from pirl_cli.learn.workspace import JetWorkspace
 
 pytestmark = pytest.mark.filterwarnings("ignore:.*torch.jit.script.*:DeprecationWarning")
 
@@ -106,7 +107,7 @@ def test_workspace_follows_in_place_parameter_steps():
     place, the cached views see it; a folded copy must too)."""
     net, system = _mapped_net("tanh"), _system()
     bt = _batch(2, 3, 4, 2, system.num_actions)
-    ws = net.workspace(2, 4, 3, system.noise_dim)
+    ws = JetWorkspace(net, 2, 4, 3, system.noise_dim)
     ws.s_BP.copy_(torch.cat((bt["s_B"], bt["s_P"]), dim=1))
     theta = net.theta.detach()
     ws.greedy(theta)

@@ -24,8 +24,8 @@ import pytest
 from conftest import REPO, make_cfg, run_cli
 
 from pirl_cli.config import ConfigError
-from pirl_cli.launchers import EXTRAS, SubmititJob, missing_extra
-from pirl_cli.trainer import train
+from pirl_cli.jobs.launchers import EXTRAS, SubmititJob, missing_extra
+from pirl_cli.jobs.train import train
 
 
 def _installed(*modules: str) -> bool:
@@ -385,7 +385,7 @@ def test_launcher_without_its_extra_is_one_line_exit_2(tmp_path, command, launch
 
 def test_missing_extra_only_for_missing_modules(monkeypatch):
     assert missing_extra("joblib") is None and missing_extra("basic") is None
-    import pirl_cli.launchers as launchers
+    import pirl_cli.jobs.launchers as launchers
 
     monkeypatch.setattr(launchers, "_installed", lambda m: m != "ray")
     assert missing_extra("ray") == ("hydra/launcher=ray needs the ray extra (ray is not "

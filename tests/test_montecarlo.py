@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 import torch
 
-from pirl_cli import dp
-from pirl_cli import montecarlo as mc
-from pirl_cli.evalsets import custom_grid, grid_set, sample_set
 from pirl_cli.systems import Beard
 from pirl_cli.systems.base import System
+from pirl_cli.systems.evalsets import custom_grid, grid_set, sample_set
+from pirl_cli.truth import dp
+from pirl_cli.truth import montecarlo as mc
 
 
 class Drift2D(System):

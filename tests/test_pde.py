@@ -1,4 +1,5 @@
-"""The PDE residual W_P against a Q-function in closed form (DESIGN 1.2, pitfalls of DESIGN 6).
+"""The PDE residual W_P against a Q-function in closed form (docs/design.md §1.2, pitfalls of
+docs/design.md §6).
 
 A network with one hidden tanh unit is ``Q_a(s) = c_a tanh(w.s + b) + d_a``; with
 ``t = tanh(w.s + b)`` its derivatives are by hand ``dQ/ds = c_a (1 - t^2) w`` and
@@ -10,8 +11,8 @@ from __future__ import annotations
 
 import torch
 
-from pirl_cli.losses import pde_residual
-from pirl_cli.model import EnsembleMLP
+from pirl_cli.learn.losses import pde_residual
+from pirl_cli.learn.model import EnsembleMLP
 from pirl_cli.systems import Beard
 
 
@@ -94,7 +95,7 @@ def test_action_value_not_index_in_drift():
 def test_td_target_plain_and_double():
     """``r + max_a Qhat(s', a)``; double DQN values the online network's argmax with Qhat;
     a terminal ``s'`` gives ``y = r`` in both."""
-    from pirl_cli.losses import td_target
+    from pirl_cli.learn.losses import td_target
 
     q_hat = torch.tensor([[[1.0, 5.0], [3.0, 2.0], [4.0, 7.0]]])
     q_on = torch.tensor([[[9.0, 0.0], [0.0, 9.0], [0.0, 1.0]]])

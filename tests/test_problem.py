@@ -1,4 +1,4 @@
-"""Episode bookkeeping of the augmented problem (DESIGN 1.1) and the PINN samplers."""
+"""Episode bookkeeping of the augmented problem (docs/design.md §1.1) and the PINN samplers."""
 
 from __future__ import annotations
 
@@ -8,11 +8,11 @@ import pytest
 import torch
 from conftest import ConstantDrift, make_cfg
 
-from pirl_cli import problem
 from pirl_cli.config import ConfigError, validate_train, whole_steps
-from pirl_cli.rng import MemberStreams
+from pirl_cli.jobs.train import Trainer
+from pirl_cli.learn import problem
+from pirl_cli.learn.rng import MemberStreams
 from pirl_cli.systems import Beard
-from pirl_cli.trainer import Trainer
 
 
 def _trainer(system, *overrides):

@@ -5,10 +5,10 @@ import numpy as np
 import pytest
 import torch
 
-from pirl_cli import dp
-from pirl_cli.montecarlo import constant_policy, safety_probability
-from pirl_cli.regret import regret_decomposition
 from pirl_cli.systems.beard import Beard
+from pirl_cli.truth import dp
+from pirl_cli.truth.montecarlo import constant_policy, safety_probability
+from pirl_cli.truth.regret import regret_decomposition
 
 N = 6
 

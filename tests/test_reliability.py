@@ -19,8 +19,8 @@ from hypothesis import strategies as st
 from typer.testing import CliRunner
 
 from pirl_cli.cli import app
-from pirl_cli.critic import Critic
-from pirl_cli.trainer import NonFiniteLoss, train
+from pirl_cli.jobs.critic import Critic
+from pirl_cli.jobs.train import NonFiniteLoss, train
 
 
 def _table(path):

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from conftest import run_cli
 
-from pirl_cli.reproduce import Settings, sweep_overrides, targets
-from pirl_cli.reproduce_report import fig4_table, per_seed_table
+from pirl_cli.reports.reproduce import Settings, sweep_overrides, targets
+from pirl_cli.reports.reproduce_report import fig4_table, per_seed_table
 
 
 def _row(algo="pirl", tau_D=1.0, gaps=(0.001, 0.003, 0.0005), ens_gap=0.0008):

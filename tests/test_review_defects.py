@@ -13,15 +13,16 @@ import pytest
 import torch
 from conftest import make_cfg, run_cli
 
-from pirl_cli import dp, problem
 from pirl_cli.config import ConfigError, validate_train
-from pirl_cli.evaluate import evaluate_checkpoint
-from pirl_cli.montecarlo import constant_policy, safety_probability
-from pirl_cli.regret import q_at, regret_decomposition
+from pirl_cli.jobs.evaluate import evaluate_checkpoint
+from pirl_cli.jobs.train import train
+from pirl_cli.learn import problem
 from pirl_cli.systems.base import System
 from pirl_cli.systems.beard import Beard
 from pirl_cli.systems.interval import Interval
-from pirl_cli.trainer import train
+from pirl_cli.truth import dp
+from pirl_cli.truth.montecarlo import constant_policy, safety_probability
+from pirl_cli.truth.regret import q_at, regret_decomposition
 
 N = 6
 
@@ -226,8 +227,8 @@ def test_montecarlo_of_a_checkpoint_equals_evaluate_on_the_same_set(tmp_path, in
 # --- 4. evaluation Monte Carlo in float64 -------------------------------------------------------
 def test_evaluate_runs_its_monte_carlo_in_float64(interval_ckpt):
     """It ran in float32 (safety_probability's former default) while the docs said float64."""
-    from pirl_cli.critic import Critic
-    from pirl_cli.rng import derived_generator
+    from pirl_cli.jobs.critic import Critic
+    from pirl_cli.learn.rng import derived_generator
 
     ev = evaluate_checkpoint(interval_ckpt, paths=30, paths_policy=5, exact=False)
     critic = Critic.load(interval_ckpt)

@@ -20,11 +20,11 @@ from conftest import run_cli
 from omegaconf import OmegaConf
 from typer.testing import CliRunner
 
-from pirl_cli import dp
 from pirl_cli.cli import app
 from pirl_cli.config import ConfigError, build_system
-from pirl_cli.solve_job import cross_check, validate_solve
+from pirl_cli.jobs.solve import cross_check, validate_solve
 from pirl_cli.systems.base import System
+from pirl_cli.truth import dp
 
 CONF = Path(__file__).resolve().parent.parent / "conf" / "system"
 N = 20  # tau = 2 at dt = 0.1
@@ -305,8 +305,8 @@ def test_evaluate_references_the_control_grid(tmp_path, noisy):
     set, which then charges it the finite action set's loss."""
     from conftest import make_cfg
 
-    from pirl_cli.evaluate import TD3_CONTROL_LEVELS, evaluate_checkpoint
-    from pirl_cli.trainer import train
+    from pirl_cli.jobs.evaluate import TD3_CONTROL_LEVELS, evaluate_checkpoint
+    from pirl_cli.jobs.train import train
 
     s, sols = noisy
     tiny = ["system=interval", "system.control_noise=0.5", "tau=2.0", "episodes=4",

@@ -3,7 +3,7 @@
 Every dynamics check is against something computed independently of the system's ``drift``:
 the energy of the undamped pendulum, the cart-pole's equations re-derived from its Lagrangian
 (a 2x2 mass-matrix solve), the exact straight-line motion of the unicycle, and the closed forms
-of :mod:`pirl_cli.analytic` evaluated directly.
+of :mod:`pirl_cli.systems.analytic` evaluated directly.
 """
 
 from __future__ import annotations
@@ -17,8 +17,7 @@ from conftest import make_cfg
 from hydra.utils import instantiate
 
 import pirl_cli.config  # noqa: F401  (registers the config schema that conf/config.yaml needs)
-from pirl_cli import analytic
-from pirl_cli.systems import CartPole, Dubins, Interval, Pendulum, Reach1D, System
+from pirl_cli.systems import CartPole, Dubins, Interval, Pendulum, Reach1D, System, analytic
 from pirl_cli.systems.planar import Planar
 
 torch.set_num_threads(1)
@@ -259,7 +258,7 @@ def test_signed_distances_are_distances(systems):
 
 
 def test_dp_sees_box_safe_sets(systems):
-    from pirl_cli.dp import safe_box
+    from pirl_cli.truth.dp import safe_box
 
     assert safe_box(systems["interval"]) == [[-1.0, 1.0]]
     assert safe_box(systems["pendulum"]) == [[-0.6, 0.6], [-math.inf, math.inf]]

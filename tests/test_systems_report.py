@@ -9,7 +9,7 @@ import json
 import pytest
 from conftest import run_cli
 
-from pirl_cli.systems_report import Settings, _name, policy_paths, train_overrides
+from pirl_cli.reports.systems import Settings, _name, policy_paths, train_overrides
 
 
 def test_train_overrides_sweep_experiments_and_algorithms(tmp_path):
@@ -62,7 +62,7 @@ def _fake_row(name: str, mse: float) -> dict:
 def test_merge_keeps_the_other_systems_rows_and_pictures(tmp_path):
     """``merge=true``: a rerun of some systems replaces their rows and pictures and keeps the
     others' verbatim; without it the report has the new rows only."""
-    from pirl_cli.systems_report import kept_from, write_report
+    from pirl_cli.reports.systems import kept_from, write_report
 
     s = Settings(out=tmp_path, systems=("interval", "dubins", "dubins_reach"))
     old = [_fake_row("interval", 0.1), _fake_row("dubins", 0.2), _fake_row("dubins_reach", 0.3)]

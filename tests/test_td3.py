@@ -14,11 +14,12 @@ from test_derivatives import TwistedNoise
 from torch.func import hessian, jacfwd
 
 from pirl_cli.config import validate_train
-from pirl_cli.critic import Critic, TD3Critic
-from pirl_cli.losses import fused_terms_and_grad
-from pirl_cli.model import EnsembleMLP
-from pirl_cli.td3 import squash
-from pirl_cli.trainer import build_trainer, train
+from pirl_cli.jobs.critic import Critic, TD3Critic
+from pirl_cli.jobs.train import build_trainer, train
+from pirl_cli.learn.losses import fused_terms_and_grad
+from pirl_cli.learn.model import EnsembleMLP
+from pirl_cli.learn.td3 import squash
+from pirl_cli.learn.workspace import JetWorkspace
 
 pytestmark = pytest.mark.filterwarnings("ignore:.*torch.jit.script.*:DeprecationWarning")
 DT = torch.float64
@@ -73,7 +74,7 @@ def _reference(net, system, bt, lam, mu):
 
 def _fused(net, system, bt, lam, mu):
     K, nD, nP, nB = net.K, bt["s_D"].shape[1], bt["s_P"].shape[1], bt["s_B"].shape[1]
-    ws = net.workspace(nB, nP, nD, system.noise_dim, True)
+    ws = JetWorkspace(net, nB, nP, nD, system.noise_dim, True)
     ws.s_BP.copy_(torch.cat((bt["s_B"], torch.cat((bt["s_P"], bt["u_P"]), -1)), 1))
     theta = net.theta.detach()
     ws.greedy(theta)
@@ -195,7 +196,7 @@ def test_actor_controls_stay_in_the_box_and_evaluate_simulates_the_actor(tmp_pat
     critic.value_of = "mean"
     ens = critic.ensemble_actions(0.7, x[:5])
     assert all(any(torch.allclose(ens[b], a[k, b]) for k in range(2)) for b in range(5))
-    from pirl_cli.evaluate import evaluate_checkpoint
+    from pirl_cli.jobs.evaluate import evaluate_checkpoint
 
     res = evaluate_checkpoint(tmp_path / "r" / "checkpoint.h5", paths=20, paths_policy=2,
                               exact=False)

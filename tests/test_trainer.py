@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from conftest import make_cfg
 
-from pirl_cli.trainer import train
+from pirl_cli.jobs.train import train
 
 
 def _metrics(tmp, *overrides):
@@ -40,7 +40,7 @@ def test_a_short_ensemble_learns_the_safety_probability(tmp_path):
     exact Psi* and a near-optimal ensemble policy. Bounds about twice what seeds 0-3 gave
     (ensemble MSE 0.013, worst member 0.030, ensemble gap -0.0006); this test uses seeds
     100-103, outside the tuning seeds and the report's."""
-    from pirl_cli.evaluate import evaluate_checkpoint
+    from pirl_cli.jobs.evaluate import evaluate_checkpoint
 
     train(make_cfg("progress=false", "num_seeds=4", "seed=100", "episodes=1500",
                    "algorithm.lr_decay_episodes=1500"), tmp_path)
@@ -59,7 +59,7 @@ def test_a_checkpoint_saved_before_later_keys_existed_loads_and_resumes(tmp_path
     import h5py
     from omegaconf import OmegaConf
 
-    from pirl_cli.critic import Critic
+    from pirl_cli.jobs.critic import Critic
 
     train(make_cfg("progress=false", "episodes=3", "tau_D=0.5", "algorithm.learning_starts=8"),
           tmp_path / "a")

@@ -10,7 +10,7 @@ omega_P: [[-1.5, 1.5], [-0.9, 0.9]]
 omega_B:
   - [[-1.5, 1.5], [1.0, 1.0]]
   - [[-1.5, 1.5], [-1.0, -1.0]]
-# evaluation sets (pirl_cli/evalsets.py): the critic is compared with MC of its policy on the
+# evaluation sets (pirl_cli/systems/evalsets.py): the critic is compared with MC of its policy on the
 # paper's 10x10 grid (Fig. 4a), the policy's grid mean with Psi*'s on the 100x100 grid (Fig. 1)
 evaluation:
   critic: eval10

@@ -1,5 +1,5 @@
 # 1-D safety (issue 12, system 1): dX = u dt + sigma sqrt(1 + c u^2) dW, safe set (-L, L).
-# With control_noise c = 0 Psi* has a closed form (pirl_cli.analytic.interval_safety).
+# With control_noise c = 0 Psi* has a closed form (pirl_cli.systems.analytic.interval_safety).
 # Any field can be overridden: system.sigma=0.5 system.control_noise=0.5 system.dt=0.05
 _target_: pirl_cli.systems.interval.Interval
 name: interval

@@ -1,6 +1,6 @@
 # 1-D reach (issue 12, system 2): dX = u dt + sigma dW, target T = {x >= target}, C = R.
 # Psi* under the optimal u = max(actions) is a first-passage probability
-# (pirl_cli.analytic.first_passage_probability). Override: system.target=1.5 system.sigma=0.5
+# (pirl_cli.systems.analytic.first_passage_probability). Override: system.target=1.5 system.sigma=0.5
 _target_: pirl_cli.systems.reach1d.Reach1D
 name: reach1d
 problem: reach_avoid

@@ -1,4 +1,4 @@
-"""The controlled SDE ``dX = f(X,U) dt + sigma(X,U) dW`` and its problem (DESIGN 1, 9, 10).
+"""The controlled SDE ``dX = f(X,U) dt + sigma(X,U) dW`` and its problem (docs/design.md §1, 9, 10).
 
 A :class:`System` owns everything that is physics and everything a solver asks of it: drift,
 diffusion, the safe set ``C`` (and, for reach-avoid, the target set ``T``) as signed distances,
@@ -26,7 +26,7 @@ from collections.abc import Mapping, Sequence
 
 import torch
 
-from ..evalsets import EvalSet, build_set
+from pirl_cli.systems.evalsets import EvalSet, build_set
 
 PROBLEMS = ("safety", "reach_avoid")
 
@@ -110,7 +110,7 @@ class System:
         control_box: ``[[lo, hi], ...]`` per input (default: the actions' range).
         action_levels: values per input of the default action grid.
         evaluation: ``{critic: NAME, policy: NAME, sets: {NAME: spec}}`` (see
-            :mod:`pirl_cli.evalsets`).
+            :mod:`pirl_cli.systems.evalsets`).
         state_names: a name per coordinate for tables and plots.
     """
 
@@ -244,7 +244,7 @@ class System:
 
     def closed_form(self, t: float, x: torch.Tensor) -> torch.Tensor:
         """The continuous-time ``Psi*(t, x)`` where one is known; optional. (It is the limit
-        ``dt -> 0`` of the chain's value, not the chain's value: DESIGN 9.2.)"""
+        ``dt -> 0`` of the chain's value, not the chain's value: docs/design.md §9.2.)"""
         raise NotImplementedError(f"system {self.name!r} has no closed form")
 
     @property
@@ -284,7 +284,7 @@ class System:
             return (d > 0).to(x.dtype)
         return torch.clamp(d / eps, 0.0, 1.0)
 
-    # --- reward shaping (DESIGN 3's baseline) -------------------------------------------
+    # --- reward shaping (docs/design.md §3's baseline) -------------------------------------------
     def shaping(self, x: torch.Tensor) -> torch.Tensor:
         """The shaping term ``phi(x)`` of ``algorithm=reward_shaping`` (``r + c phi(x)`` on
         non-terminal steps): ``s (2 - s)`` with ``s = clip(d(x) / d_max, 0, 1)`` the signed
@@ -342,7 +342,8 @@ class System:
             noise = (self.diffusion(x, u) @ xi.unsqueeze(-1)).squeeze(-1)
         return self.wrap(x + self.dt * self.drift(x, u) + (self.dt ** 0.5) * noise)
 
-    # --- boundary points (DESIGN 3: S_B) ---------------------------------------------------
+    # --- boundary points (docs/design.md §3: S_B)
+    # ---------------------------------------------------
     def lateral_points(self, u: torch.Tensor) -> torch.Tensor:
         """Points on ``dC`` (value 0) from uniforms ``u [..., n + 1]``: on ``omega_B``."""
         if self.omega_B is None:

@@ -1,4 +1,4 @@
-"""The paper's system (DESIGN section 2; Beard 1997).
+"""The paper's system (docs/design.md §2; Beard 1997).
 
 ``f(x,u) = [-x1^3 - x2, x1 + x2 + u]``, ``sigma = diag(s, s)`` with ``s = 0.2``,
 safe set ``C = {|x2| < 1}``.
@@ -10,7 +10,7 @@ from collections.abc import Mapping, Sequence
 
 import torch
 
-from .base import System
+from pirl_cli.systems.base import System
 
 # the paper's evaluation grids: Fig. 4a's 10x10 (critic vs MC) and Fig. 1's 100x100
 PAPER_EVALUATION = {
@@ -68,8 +68,8 @@ class Beard(System):
         return 1.0 - x[..., 1].abs()
 
     def shaping(self, x: torch.Tensor) -> torch.Tensor:
-        """The paper's shaping term ``1 - x2^2`` (DESIGN 3), written as always (the default of
-        :meth:`System.shaping` equals it in exact arithmetic, not in its rounding)."""
+        """The paper's shaping term ``1 - x2^2`` (docs/design.md §3), written as always (the
+        default of :meth:`System.shaping` equals it in exact arithmetic, not in its rounding)."""
         return 1.0 - x[..., 1] ** 2
 
     def nominal(self, x: torch.Tensor) -> torch.Tensor:

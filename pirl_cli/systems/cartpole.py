@@ -28,8 +28,8 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 import torch
 
-from .base import System
-from .interval import _floats
+from pirl_cli.systems.base import System
+from pirl_cli.systems.interval import _floats
 
 THETA_12DEG = 12 * 2 * math.pi / 360  # Gymnasium's theta_threshold_radians
 

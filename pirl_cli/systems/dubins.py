@@ -25,9 +25,9 @@ from collections.abc import Mapping, Sequence
 
 import torch
 
-from .arena import Arena
-from .base import System
-from .interval import _floats
+from pirl_cli.systems.arena import Arena
+from pirl_cli.systems.base import System
+from pirl_cli.systems.interval import _floats
 
 _SLICES = {
     "slice_psi0": {"grid": [[-2.0, 2.0, 21], [-2.0, 2.0, 21], 0.0]},

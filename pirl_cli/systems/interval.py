@@ -2,8 +2,8 @@
 
 ``sigma(u) = sigma * sqrt(1 + c u^2)`` with ``c = control_noise`` (default 0: additive noise).
 With ``c = 0`` the continuous-time optimum is bang-bang towards the centre and ``Psi*`` has the
-closed form :func:`pirl_cli.analytic.interval_safety`; with ``c > 0`` large controls add noise,
-the diffusion depends on ``u`` and there is no closed form (nor a constant ``sigma_diag``).
+closed form :func:`pirl_cli.systems.analytic.interval_safety`; with ``c > 0`` large controls add
+noise, the diffusion depends on ``u`` and there is no closed form (nor a constant ``sigma_diag``).
 See docs/systems/SYSTEMS.md.
 """
 
@@ -15,8 +15,8 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 import torch
 
-from .. import analytic
-from .base import System
+from pirl_cli.systems import analytic
+from pirl_cli.systems.base import System
 
 DEFAULT_EVALUATION = {
     "critic": "grid19",

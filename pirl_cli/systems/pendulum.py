@@ -20,8 +20,8 @@ from collections.abc import Mapping, Sequence
 
 import torch
 
-from .base import System
-from .interval import _floats
+from pirl_cli.systems.base import System
+from pirl_cli.systems.interval import _floats
 
 DEFAULT_EVALUATION = {
     "critic": "grid11",

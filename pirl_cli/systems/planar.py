@@ -24,9 +24,9 @@ from collections.abc import Mapping, Sequence
 
 import torch
 
-from .arena import Arena
-from .base import System
-from .interval import _floats
+from pirl_cli.systems.arena import Arena
+from pirl_cli.systems.base import System
+from pirl_cli.systems.interval import _floats
 
 DEFAULT_EVALUATION = {
     "critic": "grid21",

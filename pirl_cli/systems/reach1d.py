@@ -4,8 +4,8 @@ The safe set is the whole real line (``signed_distance`` is the constant :data:`
 no lateral boundary and nothing is ever unsafe); the problem is ``reach_avoid``: the value is
 ``P[exists k <= N: X_k >= a]``. The reach probability increases in ``x``, so the optimal control
 is the largest action ``u = max(actions)`` everywhere and ``Psi*`` is the first-passage
-probability of drifted Brownian motion (:func:`pirl_cli.analytic.first_passage_probability`).
-See docs/systems/SYSTEMS.md.
+probability of drifted Brownian motion
+(:func:`pirl_cli.systems.analytic.first_passage_probability`). See docs/systems/SYSTEMS.md.
 """
 
 from __future__ import annotations
@@ -16,9 +16,9 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 import torch
 
-from .. import analytic
-from .base import System
-from .interval import _floats
+from pirl_cli.systems import analytic
+from pirl_cli.systems.base import System
+from pirl_cli.systems.interval import _floats
 
 FAR = 1.0e6  # signed distance to the (empty) unsafe set: everywhere safe
 

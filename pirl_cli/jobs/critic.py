@@ -1,0 +1,266 @@
+"""A trained critic loaded from a checkpoint: per member its value estimate and greedy policy,
+and the ensemble of the K members, for either algorithm family.
+
+- DQN-PIRL (:class:`DQNCritic`): ``Q([h, x], a)`` over the finite action set; the value is
+  ``max_a Q``, the policy greedy; the ensemble's policy is greedy on the members' mean ``Q``.
+- TD3-PIRL (:class:`TD3Critic`): twin critics ``Q_i([h, x, a])`` and an actor ``pi``; the value
+  is ``Q([h, x], pi([h, x]))`` (the minimum of the twins, or their mean:
+  ``algorithm.value``), the policy the actor; the ensemble's policy takes, among the members'
+  controls ``pi_k(s)``, the one with the highest mean value over the members (greedy on the
+  mean Q over those candidates).
+
+The common interface: ``value(h, x) [K, B]``, ``actions(h, x) [K, B, m]``, the ensemble's
+``ensemble_actions(h, x) [B, m]`` and ``ensemble_q_value(h, x) [B]`` (the members' mean Q at
+those controls), ``policy(k)`` / ``policy("ensemble")``.
+
+Depends on storage, config, systems and model only (not on the trainer), so evaluation,
+Monte Carlo and comparison can read checkpoints without pulling in training code.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+from omegaconf import DictConfig
+
+from pirl_cli.config import ConfigError, build_system, with_defaults
+from pirl_cli.errors import one_line
+from pirl_cli.learn.model import EnsembleMLP, padded_outputs, run_input_map, theta_from_weights
+from pirl_cli.storage import (
+    CHECKPOINT_FORMAT,
+    READABLE_VERSIONS,
+    StorageError,
+    open_pirl_file,
+    read_config,
+    read_tree,
+)
+from pirl_cli.systems.base import System
+from pirl_cli.truth.montecarlo import Policy
+
+
+def _inputs(h, x: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    x = x.to(dtype)
+    h = torch.as_tensor(h, dtype=dtype).expand(x.shape[0])
+    return torch.cat((h[:, None], x), dim=-1)
+
+
+class Critic:
+    """The K members of one checkpoint (use :meth:`load`)."""
+
+    def __init__(self, cfg: DictConfig, system: System, seeds: list[int],
+                 episodes: np.ndarray, path: Path):
+        self.cfg, self.system = cfg, system
+        self.seeds, self.episodes, self.path = seeds, episodes, path
+
+    @property
+    def K(self) -> int:
+        return len(self.seeds)
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return getattr(torch, str(self.cfg.dtype))
+
+    @property
+    def family(self) -> str:
+        return str(self.cfg.algorithm.family)
+
+    @classmethod
+    def load(cls, path: str | Path) -> Critic:
+        """The critic of a checkpoint (format version 1 or 2); StorageError, one line, for a
+        missing, foreign, incomplete or inconsistent file."""
+        path = Path(path)
+        with open_pirl_file(path, CHECKPOINT_FORMAT, READABLE_VERSIONS) as f:
+            cfg = read_config(f)
+            try:  # keys added since the checkpoint was saved take their defaults
+                cfg = with_defaults(cfg)
+            except Exception as exc:  # a saved value of the wrong type
+                raise StorageError(f"{path}: its config does not match the schema "
+                                   f"({one_line(exc)})") from None
+            try:
+                seeds = [int(s) for s in np.asarray(f.attrs["seeds"]).ravel()]
+                weights = read_tree(f["weights"])
+                actor = read_tree(f["actor"]) if "actor" in f else None
+                episodes = np.asarray(f["episodes"][()])
+            except (KeyError, ValueError, TypeError) as exc:
+                raise StorageError(f"{path}: checkpoint is incomplete ({exc})") from None
+        try:
+            system = build_system(cfg.system)
+        except ConfigError as exc:
+            raise StorageError(f"{path}: {exc}") from None
+        family = str(cfg.algorithm.family)
+        try:
+            if episodes.shape != (len(seeds),):
+                raise ValueError(f"episodes has shape {episodes.shape} for {len(seeds)} seeds")
+            if family == "td3":
+                if actor is None:
+                    raise KeyError("actor")
+                return TD3Critic(cfg, system, seeds, episodes, path, weights, actor)
+            return DQNCritic(cfg, system, seeds, episodes, path, weights)
+        except (KeyError, ValueError, TypeError, AttributeError, RuntimeError) as exc:
+            raise StorageError(f"{path}: weights do not match the saved network/system config "
+                               f"({one_line(exc)})") from None
+
+    # the interface (see the module docstring)
+    def value(self, h, x: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+    def actions(self, h, x: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+    def ensemble_actions(self, h, x: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+    def ensemble_q_value(self, h, x: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+    def policy(self, member: int | str) -> Policy:
+        """Member ``k``'s policy, or the ensemble's (``"ensemble"``), as
+        ``(n_remaining [B], x [B, n]) -> u [B, m]``."""
+        dt, dtype = self.system.dt, self.dtype
+
+        def pol(n_remaining: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+            h = n_remaining.to(dtype) * dt  # as the trainer computes the network input
+            with torch.no_grad():
+                if member == "ensemble":
+                    return self._ensemble_actions_h(h, x).to(x.dtype)
+                return self._actions_h(h, x, member).to(x.dtype)
+
+        return pol
+
+    def _actions_h(self, h: torch.Tensor, x: torch.Tensor, member: int) -> torch.Tensor:
+        raise NotImplementedError
+
+    def _ensemble_actions_h(self, h: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+
+def _model(cfg, system: System, in_dim: int, out_dim: int, members: int,
+           control: bool = False) -> EnsembleMLP:
+    gens = [torch.Generator().manual_seed(0) for _ in range(members)]
+    m = EnsembleMLP(in_dim, list(cfg.network.hidden), out_dim, str(cfg.network.activation),
+                    gens, dtype=getattr(torch, str(cfg.dtype)),
+                    input_map=run_input_map(cfg, system, float(cfg.tau), control))
+    m.requires_grad_(False)
+    return m
+
+
+class DQNCritic(Critic):
+    """``Q([h, x], .)`` over the finite action set, per member."""
+
+    def __init__(self, cfg, system, seeds, episodes, path, weights: dict):
+        super().__init__(cfg, system, seeds, episodes, path)
+        self.model = _model(cfg, system, 1 + system.state_dim, system.num_actions, len(seeds))
+        with torch.no_grad():
+            self.model.theta.copy_(theta_from_weights(weights, self.model))
+
+    def q(self, h, x: torch.Tensor, member: int | None = None) -> torch.Tensor:
+        """``Q([h, x], .)``: ``x [B, n]`` -> ``[K, B, A]`` (or ``[B, A]`` for one member)."""
+        s = _inputs(h, x, self.model.theta.dtype)
+        if member is None:
+            return self.model(s.unsqueeze(0).expand(self.K, -1, -1))
+        return self.model(s.unsqueeze(0), self.model.theta[member:member + 1])[0]
+
+    def ensemble_q(self, h, x: torch.Tensor) -> torch.Tensor:
+        """The members' mean ``Q([h, x], .)``: ``[B, A]``."""
+        return self.q(h, x).mean(0)
+
+    def value(self, h, x):
+        return self.q(h, x).max(dim=-1).values
+
+    def actions(self, h, x):
+        return self.system.actions.to(self.model.theta.dtype)[self.q(h, x).argmax(-1)]
+
+    def ensemble_actions(self, h, x):
+        return self.system.actions.to(self.model.theta.dtype)[self.ensemble_q(h, x).argmax(-1)]
+
+    def ensemble_q_value(self, h, x):
+        return self.ensemble_q(h, x).max(-1).values
+
+    def _q_h(self, h: torch.Tensor, x: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
+        dtype = self.model.theta.dtype
+        s = torch.cat((h.to(dtype)[:, None], x.to(dtype)), dim=-1)
+        return self.model(s.unsqueeze(0).expand(theta.shape[0], -1, -1), theta)
+
+    def _actions_h(self, h, x, member):
+        q = self._q_h(h, x, self.model.theta[member:member + 1])[0]
+        return self.system.actions.to(q.dtype)[q.argmax(-1)]  # ties: the lowest index
+
+    def _ensemble_actions_h(self, h, x):
+        q = self._q_h(h, x, self.model.theta).mean(0)
+        return self.system.actions.to(q.dtype)[q.argmax(-1)]
+
+
+class TD3Critic(Critic):
+    """Twin critics ``Q_i([h, x, a])`` and an actor ``pi([h, x])`` per member."""
+
+    def __init__(self, cfg, system, seeds, episodes, path, weights: dict, actor: dict):
+        super().__init__(cfg, system, seeds, episodes, path)
+        K, n, m = len(seeds), system.state_dim, system.control_dim
+        self.critic = _model(cfg, system, 1 + n + m, padded_outputs(1), 2 * K, control=True)
+        self.actor = _model(cfg, system, 1 + n, padded_outputs(m), K)
+        self.m = m
+        flat = {}
+        for i in range(self.critic.num_layers):
+            W = torch.as_tensor(np.asarray(weights[f"layer{i}"]["W"]))
+            b = torch.as_tensor(np.asarray(weights[f"layer{i}"]["b"]))
+            if W.ndim < 2 or W.shape[:2] != (K, 2):
+                raise ValueError(f"critic layer{i} has shape {tuple(W.shape)}, expected "
+                                 f"[{K}, 2, ...] (member, twin)")
+            flat[f"layer{i}"] = {"W": W.transpose(0, 1).reshape(2 * K, *W.shape[2:]),
+                                 "b": b.transpose(0, 1).reshape(2 * K, *b.shape[2:])}
+        with torch.no_grad():
+            self.critic.theta.copy_(theta_from_weights(flat, self.critic))
+            self.actor.theta.copy_(theta_from_weights(actor, self.actor))
+        box = system.control_box.to(self.actor.theta.dtype)
+        self.centre, self.half = (box[:, 1] + box[:, 0]) / 2, (box[:, 1] - box[:, 0]) / 2
+        self.value_of = str(cfg.algorithm.value)
+
+    def _pi(self, s: torch.Tensor) -> torch.Tensor:
+        """``[K, B, m]`` for ``s [B, 1 + n]``."""
+        z = self.actor(s.unsqueeze(0).expand(self.K, -1, -1))[..., :self.m]
+        return self.centre + self.half * torch.tanh(z)
+
+    def _q(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        """Every member's value of controls ``a [K, B, m]`` at ``s [B, 1 + n]``: ``[K, B]``."""
+        inp = torch.cat((s.unsqueeze(0).expand(self.K, -1, -1), a), -1)
+        q = self.critic(torch.cat((inp, inp)))[..., 0].view(2, self.K, -1)
+        return q.min(0).values if self.value_of == "min" else q.mean(0)
+
+    def value(self, h, x):
+        s = _inputs(h, x, self.actor.theta.dtype)
+        return self._q(s, self._pi(s))
+
+    def actions(self, h, x):
+        return self._pi(_inputs(h, x, self.actor.theta.dtype))
+
+    def _candidates(self, s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The members' controls at ``s`` and the members' mean value of each: ``[K, B, m]``,
+        ``[K, B]`` (candidate ``c``, state ``b``)."""
+        pis = self._pi(s)  # [K(candidate), B, m]
+        vals = torch.stack([self._q(s, pis[c].expand(self.K, -1, -1)).mean(0)
+                            for c in range(self.K)])
+        return pis, vals
+
+    def ensemble_actions(self, h, x):
+        s = _inputs(h, x, self.actor.theta.dtype)
+        pis, vals = self._candidates(s)
+        return pis.gather(0, vals.argmax(0)[None, :, None].expand(1, -1, pis.shape[-1]))[0]
+
+    def ensemble_q_value(self, h, x):
+        return self._candidates(_inputs(h, x, self.actor.theta.dtype))[1].max(0).values
+
+    def _s(self, h, x):
+        dtype = self.actor.theta.dtype
+        return torch.cat((h.to(dtype)[:, None], x.to(dtype)), dim=-1)
+
+    def _actions_h(self, h, x, member):
+        s = self._s(h, x)
+        z = self.actor(s.unsqueeze(0), self.actor.theta[member:member + 1])[0][..., :self.m]
+        return self.centre + self.half * torch.tanh(z)
+
+    def _ensemble_actions_h(self, h, x):
+        s = self._s(h, x)
+        pis, vals = self._candidates(s)
+        return pis.gather(0, vals.argmax(0)[None, :, None].expand(1, -1, pis.shape[-1]))[0]

@@ -1,0 +1,474 @@
+"""``pirl evaluate``: a checkpoint's critic and policy against Monte Carlo and the exact DP
+(docs/design.md §4-5), on the system's evaluation sets (:mod:`pirl_cli.systems.evalsets`).
+
+Two sets, named in the system's YAML (``evaluation.critic`` and ``evaluation.policy``; on beard
+the paper's 10x10 and 100x100 grids, ``eval10`` and ``paper100``), or given as settings
+``critic_set=NAME policy_set=NAME``. For every member:
+
+- on the critic set: the critic's estimate ``max_a Q([tau, x], a)`` and the greedy-action map;
+  the Monte Carlo probability of the critic's greedy policy (``paths`` per start); the exact
+  ``Psi*`` (DP, cached) when the system allows it; ``mse_critic_vs_mc`` (the paper's Fig. 4a
+  metric), ``mse_critic_vs_exact`` and ``mse_policy_mc_vs_exact``, each with the standard error
+  of the MC noise in it (delta method: ``SE^2 = sum_i (2 d_i se_i)^2 / n^2``) and the noise floor
+  ``mean(se_i^2)`` that an MSE against MC can never go below;
+- on the policy set: the policy's mean probability next to ``Psi*``'s, and their difference
+  ``optimality_gap_<set>`` (exact minus policy; positive up to MC noise). These keys carry the
+  set's name: ``policy_mc_mean_paper100``, ``exact_mean_paper100``, ... on beard.
+
+Every member's Monte Carlo paths come from streams derived from (evaluation seed, the member's
+training seed, the set's name), so member ``k`` of an ensemble gets exactly the numbers of its
+standalone run. For ``K > 1`` the *ensemble* is assessed the same way: its critic is the mean
+over members of their estimates ``max_a Q_k``, with the spread (standard deviation, ddof = 1,
+and min/max per state) as an uncertainty band; its policy is greedy with respect to the
+members' mean ``Q``; with the exact solution, a calibration of the bands on the policy set
+(:func:`calibration`, ``calibration.png``).
+
+``--json`` writes every grid as ``{"axes": [[...], ...], "values": nested}`` (axis order,
+:meth:`EvalSet.to_json`), a sample set as ``{"points": [...], "values": [...]}``. Results go to
+``evaluation.h5`` beside the checkpoint (atomically) and to a rich table or one JSON document.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+import yaml
+from omegaconf import OmegaConf
+
+from pirl_cli.config import ConfigError, whole_steps
+from pirl_cli.jobs.critic import Critic
+from pirl_cli.jobs.montecarlo import exact_solution
+from pirl_cli.learn.rng import derived_generator
+from pirl_cli.storage import atomic_h5, stamp
+from pirl_cli.systems.evalsets import EvalSet, mean_se
+from pirl_cli.truth.montecarlo import safety_probability
+from pirl_cli.truth.regret import regret_decomposition
+
+EVAL_FORMAT = "pirl-evaluation"
+SETTINGS = {"tau": None, "paths": 1000, "paths_policy": 100, "seed": 0,
+            "integrator": "euler", "mc": True, "exact": True, "cache_dir": None,
+            "regret_paths": 0, "critic_set": None, "policy_set": None, "control_levels": None}
+# the exact reference of a TD3 checkpoint (control_levels=null): the DP over this many values per
+# control input over the control box, its continuous-control optimum up to that grid
+TD3_CONTROL_LEVELS = 11
+ALIASES = {"paths_paper100": "paths_policy"}  # the paper's name on beard
+GRID_KEYS = ("critic_grid", "greedy_action_grid", "policy_mc_grid", "policy_mc_se_grid",
+             "exact_grid")
+ENSEMBLE_GRID_KEYS = ("critic_std_grid", "critic_min_grid", "critic_max_grid",
+                      "critic_max_mean_q_grid")
+CALIBRATION_LEVELS = (0.5, 0.68, 0.8, 0.9, 0.95)
+CRITIC_KEYS = ("critic_mean", "policy_mc_mean", "exact_mean", "mse_critic_vs_mc",
+               "mse_critic_vs_mc_se", "mse_critic_vs_exact", "mse_policy_mc_vs_exact",
+               "mse_policy_mc_vs_exact_se", "regret_sum", "regret_sum_se")
+
+
+def summary_keys(policy_set: str) -> tuple[str, ...]:
+    """The scalar keys of a member's result (one value per member in ``evaluation.h5``)."""
+    return (*CRITIC_KEYS[:8], f"policy_mc_mean_{policy_set}", f"policy_mc_mean_{policy_set}_se",
+            f"exact_mean_{policy_set}", f"optimality_gap_{policy_set}",
+            f"advantage_over_baseline_{policy_set}", *CRITIC_KEYS[8:])
+
+
+def parse_settings(args: list[str]) -> dict:
+    """``key=value`` strings -> settings dict; unknown keys and bad values are ConfigErrors."""
+    out = dict(SETTINGS)
+    for a in args:
+        if "=" not in a:
+            raise ConfigError(f"unexpected argument {a!r}; settings are key=value "
+                              f"(keys: {', '.join(SETTINGS)})")
+        key, val = a.split("=", 1)
+        key = ALIASES.get(key, key)
+        if key not in SETTINGS:
+            raise ConfigError(f"unknown setting {key!r}; allowed: {', '.join(SETTINGS)}")
+        try:  # YAML, as on Hydra's command line: true/false, numbers, null
+            out[key] = yaml.safe_load(val) if val else None
+        except yaml.YAMLError:
+            raise ConfigError(f"{key}={val!r} cannot be parsed") from None
+    casts = {"tau": float, "paths": int, "paths_policy": int, "seed": int,
+             "integrator": str, "mc": bool, "exact": bool, "cache_dir": str,
+             "regret_paths": int, "critic_set": str, "policy_set": str, "control_levels": int}
+    for key, cast in casts.items():
+        if out[key] is None:
+            continue
+        if cast is bool and not isinstance(out[key], bool):
+            raise ConfigError(f"{key}={out[key]!r} is invalid: use true or false")
+        try:
+            out[key] = cast(out[key])
+        except (TypeError, ValueError):
+            raise ConfigError(f"{key}={out[key]!r} is invalid: need a {cast.__name__}") from None
+    for key in ("paths", "paths_policy"):
+        if out[key] < 1:
+            raise ConfigError(f"{key}={out[key]} is invalid: need at least 1 path per start")
+    if out["control_levels"] is not None and out["control_levels"] < 2:
+        raise ConfigError(f"control_levels={out['control_levels']} is invalid: need an integer "
+                          f">= 2 (values per control input over the control box), or null")
+    if out["regret_paths"] < 0:
+        raise ConfigError(f"regret_paths={out['regret_paths']} is invalid: need 0 (off) or "
+                          f"the number of paths per start of the regret decomposition")
+    return out
+
+
+def mse_with_se(est: np.ndarray, mc: np.ndarray, se: np.ndarray) -> tuple[float, float, float]:
+    """``(mean (est - mc)^2, its MC standard error, noise floor mean(se^2))``."""
+    d = (np.asarray(est) - np.asarray(mc)).ravel()
+    se = np.asarray(se).ravel()
+    return (float(np.mean(d**2)), float(np.sqrt(np.sum((2 * d * se) ** 2)) / d.size),
+            float(np.mean(se**2)))
+
+
+class _Context:
+    """What every estimator of one checkpoint is assessed against."""
+
+    def __init__(self, system, n_steps: int, cs: EvalSet, ps: EvalSet, sol, paths: int,
+                 paths_policy: int, integrator: str, mc: bool, regret_paths: int):
+        self.system, self.n_steps, self.cs, self.ps, self.sol = system, n_steps, cs, ps, sol
+        self.paths, self.paths_policy, self.integrator = paths, paths_policy, integrator
+        self.mc, self.regret_paths = mc, regret_paths
+        self.exact_c = sol.value(n_steps, cs.starts).double().numpy() if sol is not None \
+            else None
+        self.exact_p = sol.value(n_steps, ps.starts).double().numpy() if sol is not None \
+            else None
+
+
+def _assess(ctx: _Context, policy, critic: np.ndarray, actions: np.ndarray, key: tuple) -> dict:
+    """The numbers of one estimator: its critic on the critic set ``[S]``, its policy's
+    controls there ``[S, m]`` and the policy, against Monte Carlo of that policy and ``Psi*``.
+
+    ``key`` names the estimator's random streams (:func:`pirl_cli.learn.rng.derived_generator`): the
+    Monte Carlo on each set and the regret paths each get their own, so a member's numbers
+    depend on nothing but its weights and the evaluation seed. Per-start arrays are kept flat
+    (``[S]``); :func:`_to_json` turns them into the set's layout.
+    """
+    system, cs, ps = ctx.system, ctx.cs, ctx.ps
+    # the control map: [S] for one input, [m, S] (one map per input) for several
+    m = {"critic_grid": critic, "critic_mean": float(critic.mean()),
+         "greedy_action_grid": actions[:, 0] if actions.shape[1] == 1 else actions.T}
+    if ctx.exact_c is not None:
+        m["exact_grid"] = ctx.exact_c
+        m["exact_mean"] = float(ctx.exact_c.mean())
+        m["mse_critic_vs_exact"] = float(np.mean((critic - ctx.exact_c) ** 2))
+        m[f"exact_mean_{ps.name}"] = float(ctx.exact_p.mean())
+    if ctx.mc:
+        p, se = safety_probability(system, policy, cs.starts, ctx.n_steps, ctx.paths,
+                                   integrator=ctx.integrator,
+                                   generator=derived_generator(*key, cs.name))
+        m["policy_mc_grid"], m["policy_mc_se_grid"] = p, se
+        m["policy_mc_mean"] = float(p.mean())
+        (m["mse_critic_vs_mc"], m["mse_critic_vs_mc_se"],
+         m["mc_noise_floor"]) = mse_with_se(critic, p, se)
+        pp, sep = safety_probability(system, policy, ps.starts, ctx.n_steps, ctx.paths_policy,
+                                     integrator=ctx.integrator,
+                                     generator=derived_generator(*key, ps.name))
+        m[f"policy_mc_mean_{ps.name}"] = float(pp.mean())
+        m[f"policy_mc_mean_{ps.name}_se"] = mean_se(sep)
+        if ctx.exact_c is not None:
+            (m["mse_policy_mc_vs_exact"], m["mse_policy_mc_vs_exact_se"],
+             _) = mse_with_se(p, ctx.exact_c, se)
+            m[f"optimality_gap_{ps.name}"] = (m[f"exact_mean_{ps.name}"]
+                                              - m[f"policy_mc_mean_{ps.name}"])
+    if ctx.regret_paths > 0 and ctx.sol is not None and ctx.integrator == "euler":
+        per_step, _, rse = regret_decomposition(system, policy, ctx.sol, ps.starts,
+                                                ctx.regret_paths,
+                                                generator=derived_generator(*key, "regret"))
+        m["regret_by_step"] = per_step.tolist()  # index k: N - k steps to go
+        m["regret_sum"] = float(per_step.sum())
+        m["regret_sum_se"] = rse
+    return m
+
+
+def calibration(values: np.ndarray, exact: np.ndarray, levels=CALIBRATION_LEVELS) -> dict:
+    """How often the exact value lies inside the members' uncertainty bands.
+
+    ``values [K, S]`` (members' estimates at S states), ``exact [S]``. Two bands per state:
+
+    - ``[min_k, max_k]``: if the exact value is the median of the members' error distribution
+      (unbiased members with symmetric errors), all K estimates fall on one side of it with
+      probability ``2 * 2^-K``, so it lies inside with probability ``1 - 2^(1 - K)``
+      (``band_nominal``);
+    - the Student-t interval of the ensemble mean, ``mean +- t_{K-1, (1 + p) / 2} s / sqrt(K)``
+      (``s`` the standard deviation over members, ddof = 1) for each nominal level ``p``: its
+      coverage is ``p`` if the members are unbiased, independent, normal estimates; below ``p``
+      where they share a bias.
+    """
+    from scipy.stats import t as student_t
+
+    K = values.shape[0]
+    lo, hi = values.min(0), values.max(0)
+    mean, sd = values.mean(0), values.std(0, ddof=1)
+    cover = []
+    for p in levels:
+        half = float(student_t.ppf(0.5 * (1.0 + p), K - 1)) * sd / np.sqrt(K)
+        cover.append(float(np.mean(np.abs(exact - mean) <= half)))
+    return {"levels": list(levels), "coverage": cover,
+            "band_coverage": float(np.mean((exact >= lo) & (exact <= hi))),
+            "band_nominal": 1.0 - 2.0 ** (1 - K), "points": int(exact.size)}
+
+
+def evaluate_checkpoint(checkpoint: str | Path, tau: float | None = None, paths: int = 1000,
+                        paths_policy: int = 100, seed: int = 0, integrator: str = "euler",
+                        mc: bool = True, exact: bool = True, cache_dir: str | None = None,
+                        regret_paths: int = 0, critic_set: str | None = None,
+                        policy_set: str | None = None, paths_paper100: int | None = None,
+                        control_levels: int | None = None) -> dict:
+    """Evaluate every member of ``checkpoint`` and, for ``K > 1``, the ensemble; write
+    ``evaluation.h5`` (and ``calibration.png``) beside it; return the results.
+
+    ``regret_paths > 0`` adds the regret decomposition of each greedy policy on the policy set
+    (:mod:`pirl_cli.truth.regret`; Euler and an exact solution needed): where, in steps to go, the
+    policy's gap to ``Psi*`` arises. It is taken against the DP's controls (a grid with
+    ``control_levels``): a policy's control is matched to them by value, and one that is not
+    among them (a TD3 actor's) is assessed by ``Q*`` at that control.
+    ``paths_paper100`` is the old name of ``paths_policy``.
+
+    The exact reference ``Psi*`` is the DP over the system's actions, or over a grid of
+    ``control_levels`` values per input over its control box (``pirl solve control_levels=L``);
+    ``None``: the system's actions for a DQN checkpoint, :data:`TD3_CONTROL_LEVELS` for a TD3
+    one (whose actor chooses from the whole box, so the finite set's optimum is not its bound).
+    Set it on a DQN checkpoint to measure its loss to the continuous optimum.
+    """
+    if paths_paper100 is not None:
+        paths_policy = paths_paper100
+    critic = Critic.load(checkpoint)
+    system = critic.system
+    tau = float(critic.cfg.tau) if tau is None else float(tau)
+    if not tau > 0:
+        raise ConfigError(f"tau={tau!r} is invalid: the outlook horizon must be > 0")
+    n_steps = whole_steps(tau, system.dt, "tau")
+    names = system.eval_names()
+    try:
+        cs = system.eval_set(critic_set or names[0])
+        ps = system.eval_set(policy_set or names[1])
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+    sol = None
+    if control_levels is None and critic.family == "td3":
+        control_levels = TD3_CONTROL_LEVELS
+    if exact and system.state_dim <= 3:
+        try:
+            sol = exact_solution(system, n_steps, integrator, cache_dir,
+                                 control_levels=control_levels)
+        except (ValueError, NotImplementedError) as exc:  # e.g. a safe set DP cannot grid
+            exact_note = f"no exact solution: {exc}"
+        else:
+            exact_note = "dp" if control_levels is None else \
+                f"dp over {control_levels} control levels per input"
+    else:
+        exact_note = "not requested" if not exact else "state dimension > 3"
+    ctx = _Context(system, n_steps, cs, ps, sol, paths, paths_policy, integrator, mc,
+                   regret_paths)
+    with torch.no_grad():
+        value = critic.value(tau, cs.starts).double().numpy()  # [K, S]
+        actions = critic.actions(tau, cs.starts).double().numpy()  # [K, S, m]
+    members = []
+    for k in range(critic.K):
+        m = {"member": k, "seed": critic.seeds[k], "episodes": int(critic.episodes[k])}
+        m.update(_assess(ctx, critic.policy(k), value[k], actions[k],
+                         ("mc", seed, "member", critic.seeds[k])))
+        members.append(m)
+    ensemble = _ensemble(critic, ctx, tau, value, seed, members) if critic.K > 1 else None
+    baseline = _baseline(ctx, seed, [*members, *([ensemble] if ensemble else [])])
+    result = {
+        "checkpoint": str(checkpoint),
+        "system": system.name,
+        "problem": system.problem,
+        "tau": tau,
+        "n_steps": n_steps,
+        "integrator": integrator,
+        "paths": paths if mc else 0,
+        "paths_policy": paths_policy if mc else 0,
+        "critic_set": cs.describe(),
+        "policy_set": ps.describe(),
+        "exact": exact_note,
+        "control_levels": control_levels,
+        "seed": seed,
+    }
+    if baseline is not None:
+        result["baseline"] = baseline
+    out = Path(checkpoint).with_name("evaluation.h5")
+    _write_evaluation(out, critic, result, members, ensemble, cs, ps)
+    members = [_to_json(m, cs) for m in members]
+    if critic.K == 1:
+        result.update(members[0])
+    else:
+        result["members"] = members
+        result["ensemble"] = _to_json(ensemble, cs)
+    result["evaluation_file"] = str(out)
+    if ensemble is not None and "calibration" in ensemble:
+        result["figures"] = [str(plot_calibration(Path(checkpoint).with_name("calibration.png"),
+                                                  ensemble["calibration"], critic.K))]
+    return result
+
+
+def _baseline(ctx: _Context, seed: int, estimators: list[dict]) -> dict | None:
+    """Monte Carlo of the system's baseline controller (``nominal``) on the policy set, and each
+    estimator's advantage over it (the target where no exact solution exists: cart-pole)."""
+    if not ctx.mc or not ctx.system.has_nominal:
+        return None
+    from pirl_cli.truth.montecarlo import nominal_policy
+
+    ps = ctx.ps
+    p, se = safety_probability(ctx.system, nominal_policy(ctx.system), ps.starts, ctx.n_steps,
+                               ctx.paths_policy, integrator=ctx.integrator,
+                               generator=derived_generator("mc", seed, "nominal", ps.name))
+    b = {"controller": "nominal", f"policy_mc_mean_{ps.name}": float(p.mean()),
+         f"policy_mc_mean_{ps.name}_se": mean_se(se)}
+    for m in estimators:
+        m[f"advantage_over_baseline_{ps.name}"] = (m[f"policy_mc_mean_{ps.name}"]
+                                                   - b[f"policy_mc_mean_{ps.name}"])
+    return b
+
+
+def _to_json(m: dict, cs: EvalSet) -> dict:
+    """A result with its per-start arrays in the critic set's layout."""
+    return {k: cs.to_json(v) if k in GRID_KEYS or k in ENSEMBLE_GRID_KEYS else v
+            for k, v in m.items()}
+
+
+def _ensemble(critic, ctx: _Context, tau, value, seed, members) -> dict:
+    """The ensemble as one estimator: the members' mean critic with its spread, and the greedy
+    policy of the members' mean Q, assessed exactly like a member (:func:`_assess`)."""
+    starts = ctx.cs.starts
+    with torch.no_grad():
+        acts = critic.ensemble_actions(tau, starts).double().numpy()
+        q_mean = critic.ensemble_q_value(tau, starts).double().numpy()
+    e = {"members": critic.K, "seeds": list(critic.seeds)}
+    e.update(_assess(ctx, critic.policy("ensemble"), value.mean(0), acts,
+                     ("mc", seed, "ensemble", *critic.seeds)))
+    e["critic_std_grid"] = value.std(0, ddof=1)
+    e["critic_min_grid"] = value.min(0)
+    e["critic_max_grid"] = value.max(0)
+    e["critic_max_mean_q_grid"] = q_mean
+    if ctx.sol is not None:
+        e["band_coverage"] = float(np.mean((ctx.exact_c >= value.min(0))
+                                           & (ctx.exact_c <= value.max(0))))
+        with torch.no_grad():
+            vp = critic.value(tau, ctx.ps.starts).double().numpy()
+        e["calibration"] = calibration(vp, ctx.exact_p)
+    # the average member, next to the ensemble (the "better than a typical member" claim)
+    e["member_average"] = {k: float(np.mean([m[k] for m in members]))
+                           for k in summary_keys(ctx.ps.name) if k in members[0]}
+    return e
+
+
+def _write_evaluation(out: Path, critic, result: dict, members: list[dict],
+                      ensemble: dict | None, cs: EvalSet, ps: EvalSet) -> None:
+    """``evaluation.h5``: per-member arrays ``[K, *set shape]`` (axis order), one value per
+    member of every summary key (read by ``pirl compare``), the ensemble's, and the sets."""
+    with atomic_h5(out) as f:
+        stamp(f, EVAL_FORMAT, OmegaConf.to_yaml(critic.cfg))
+        for key in ("checkpoint", "tau", "integrator", "paths", "paths_policy", "exact",
+                    "seed", "problem"):
+            f.attrs[key] = result[key]
+        f.attrs["control_levels"] = -1 if result["control_levels"] is None else \
+            int(result["control_levels"])  # -1: the system's actions
+        f.attrs["critic_set"], f.attrs["policy_set"] = cs.name, ps.name
+        for s in (cs, ps):
+            g = f.require_group(f"sets/{s.name}")
+            g.create_dataset("starts", data=s.starts.numpy(), track_times=False)
+            for i, a in enumerate(s.axes):
+                g.create_dataset(f"axis{i}", data=a, track_times=False)
+            g.attrs["dims"] = np.asarray(s.dims, dtype=np.int64)
+        f.create_dataset("seeds", data=np.asarray(critic.seeds), track_times=False)
+        for key in GRID_KEYS:
+            if key in members[0]:
+                f.create_dataset(key, data=np.stack([cs.reshape(m[key]) for m in members]),
+                                 track_times=False)
+        if "regret_by_step" in members[0]:
+            f.create_dataset("regret_by_step", data=np.asarray(
+                [m["regret_by_step"] for m in members]), track_times=False)
+        g = f.create_group("summary")  # one value per member, read by `pirl compare`
+        for key in summary_keys(ps.name):
+            if key in members[0]:
+                g.create_dataset(key, data=np.asarray([m[key] for m in members], dtype=float),
+                                 track_times=False)
+        if ensemble is not None:
+            ge = f.create_group("ensemble")
+            for key in (*GRID_KEYS, *ENSEMBLE_GRID_KEYS):
+                if key in ensemble:
+                    ge.create_dataset(key, data=cs.reshape(ensemble[key]), track_times=False)
+            gs = ge.create_group("summary")
+            for key in (*summary_keys(ps.name), "band_coverage"):
+                if key in ensemble:
+                    gs.create_dataset(key, data=float(ensemble[key]), track_times=False)
+            if "calibration" in ensemble:
+                c = ensemble["calibration"]
+                gc = ge.create_group("calibration")
+                for key in ("levels", "coverage"):
+                    gc.create_dataset(key, data=np.asarray(c[key]), track_times=False)
+                for key in ("band_coverage", "band_nominal", "points"):
+                    gc.attrs[key] = c[key]
+
+
+def plot_calibration(path: Path, cal: dict, K: int) -> Path:
+    """Nominal against observed coverage of the ensemble's bands (the policy set)."""
+    from matplotlib.figure import Figure
+
+    from pirl_cli.plots import save_figure
+
+    fig = Figure(figsize=(4.6, 4.2))
+    ax = fig.add_subplot(1, 1, 1)
+    ax.plot([0, 1], [0, 1], color="grey", ls="--", lw=1, label="calibrated")
+    ax.plot(cal["levels"], cal["coverage"], "o-", label=f"mean ± t·s/√{K}")
+    ax.plot([cal["band_nominal"]], [cal["band_coverage"]], "s", color="C3",
+            label=f"[min, max] of {K} members")
+    ax.set_xlabel("nominal coverage")
+    ax.set_ylabel("fraction of states with Psi* inside")
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, 1)
+    ax.set_title(f"ensemble calibration ({cal['points']} states)")
+    ax.legend(fontsize=8, loc="upper left")
+    return save_figure(fig, path)
+
+
+def print_evaluation(result: dict) -> None:
+    """A rich table: one column per member, then the ensemble (its critic the members' mean,
+    its policy greedy on their mean Q)."""
+    from rich.console import Console
+    from rich.table import Table
+
+    members = result.get("members") or [result]
+    ens = result.get("ensemble")
+    cs, ps = result["critic_set"]["name"], result["policy_set"]["name"]
+    table = Table(title=f"pirl evaluate: {result['system']} ({result['problem']}), "
+                        f"tau={result['tau']}, {result['integrator']}; critic set {cs} (MC "
+                        f"{result['paths']} paths), policy set {ps} (MC "
+                        f"{result['paths_policy']} paths)")
+    cols = [("critic mean", "critic_mean", "{:.4f}"),
+            ("policy MC mean", "policy_mc_mean", "{:.4f}"),
+            ("exact mean", "exact_mean", "{:.4f}"),
+            ("MSE critic-MC", "mse_critic_vs_mc", "{:.2e}"),
+            ("MSE critic-exact", "mse_critic_vs_exact", "{:.2e}"),
+            ("MSE MC-exact", "mse_policy_mc_vs_exact", "{:.2e}"),
+            (f"policy {ps}", f"policy_mc_mean_{ps}", "{:.4f}"),
+            (f"exact {ps}", f"exact_mean_{ps}", "{:.4f}"),
+            (f"gap {ps}", f"optimality_gap_{ps}", "{:+.4f}"),
+            ("over baseline", f"advantage_over_baseline_{ps}", "{:+.4f}"),
+            ("gap by regret", "regret_sum", "{:+.4f}")]
+    # one row per metric, one column per member: fits a terminal for up to ~8 members
+    table.add_column("metric")
+    for m in members:
+        table.add_column(f"member {m['member']} (seed {m['seed']})", justify="right")
+    if ens is not None:
+        table.add_column("ensemble", justify="right", style="bold")
+    for head, key, fmt in cols:
+        cells = [fmt.format(m[key]) if key in m else "—" for m in members]
+        if ens is not None:
+            cells.append(fmt.format(ens[key]) if key in ens else "—")
+        table.add_row(head, *cells)
+    console = Console()
+    console.print(table)
+    m0 = members[0]
+    if "mse_critic_vs_mc_se" in m0:
+        console.print(f"MC standard errors (member 0): MSE critic-MC +- "
+                      f"{m0['mse_critic_vs_mc_se']:.1e} (noise floor {m0['mc_noise_floor']:.1e})"
+                      f"; policy {ps} mean +- {m0[f'policy_mc_mean_{ps}_se']:.1e}")
+    if ens is not None and "calibration" in ens:
+        c = ens["calibration"]
+        console.print(f"ensemble band: Psi* inside the members' \\[min, max] at "
+                      f"{c['band_coverage']:.0%} of {ps} (nominal {c['band_nominal']:.0%}); "
+                      f"mean +- t s/sqrt(K) at 90%: {c['coverage'][c['levels'].index(0.9)]:.0%}")
+    console.print(f"exact: {result['exact']}; written: {result['evaluation_file']}")
+    for f in result.get("figures", []):
+        console.print(f"written: {f}")

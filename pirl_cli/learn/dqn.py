@@ -1,0 +1,209 @@
+"""DQN-PIRL: Algorithm 1 (DQN integrated with PINN) for an ensemble of K independent members.
+
+One global step, for every member that still has episodes to do (members are independent runs
+with seeds ``seed + k``; nothing couples them but the batched arithmetic; a member that is done
+is frozen, see :mod:`pirl_cli.learn.ensemble`):
+
+1. advance each stepping member's stream to its next row of uniforms (:mod:`pirl_cli.learn.rng`);
+2. reset members whose episode ended: ``n = N_D``, ``x ~ U(Omega_D)``; a start that is already
+   absorbing (outside the safe set, or in the target) has its value, so its one transition is
+   terminal with that reward (as Monte Carlo counts it);
+3. one no-grad forward of the online network at ``[S_B; S_P; s_k]``: the greedy action for the
+   environment and the greedy actions ``a*`` of the collocation points (held constant);
+4. epsilon-greedy action, one Euler--Maruyama step, reward, termination (:mod:`.problem`);
+5. store the transition; sample ``S_D`` from the member's replay memory;
+6. TD targets from the target network; ``L_D``, ``L_P``, ``L_B`` (:mod:`.losses`);
+7. one Adam step on ``L = L_D + lam L_P + mu L_B`` and the soft update of the target network,
+   for members that are still training and have ``learning_starts`` transitions.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from pirl_cli.learn.ensemble import EnsembleRun, StepInputs, common_chunk_inputs
+from pirl_cli.learn.losses import fused_terms_and_grad, td_target
+from pirl_cli.learn.model import EnsembleMLP, pad_rows, theta_from_weights
+from pirl_cli.learn.optim import MaskedAdam
+from pirl_cli.learn.replay import EnsembleReplay
+from pirl_cli.learn.settings import DQNSettings
+from pirl_cli.learn.workspace import JetWorkspace
+
+
+class DQNTrainer(EnsembleRun):
+    """The state of a DQN-PIRL ensemble run, its action choice and its update (the step loop:
+    :meth:`pirl_cli.learn.ensemble.EnsembleRun.step`; see the module docstring)."""
+
+    def __init__(self, settings: DQNSettings):
+        super().__init__(settings)
+        generators = self.member_generators()
+        K, system, dtype = self.K, self.system, self.dtype
+        n, w = system.state_dim, system.noise_dim
+        self.in_dim = 1 + n
+        self.model = EnsembleMLP(self.in_dim, list(settings.hidden), system.num_actions,
+                                 settings.activation, generators, dtype=dtype,
+                                 input_map=settings.input_map())
+        self.theta = self.model.theta
+        self.theta_hat = self.theta.detach().clone()
+        self.opt = MaskedAdam(self.theta, lr=settings.lr)
+        self.replay = EnsembleReplay(K, settings.replay_capacity, self.in_dim, dtype)
+        self._lay_out_row({"reset": n, "explore": 1, "action": 1, "noise": 2 * w,
+                           "replay": self.nD, "pde": self.nP * (1 + n),
+                           "boundary": self.nB * (2 + n)}, generators)
+        self.actions = system.actions.to(dtype)
+        self.A = system.num_actions
+        self.boundary_all = settings.boundary_all_actions
+        self.double_q = settings.double_q
+        self._set_lr()
+
+    def _set_lr(self) -> None:
+        self.opt.lr = self.lr_now()
+
+    # ------------------------------------------------------------------------------------
+    def _make_step_inputs(self) -> DQNStepInputs:
+        return DQNStepInputs(self)
+
+    def choose_action(self, inputs: DQNStepInputs, row):
+        """3. one no-grad forward at ``[S_B; S_P; s]``: the greedy action of every member and
+        the greedy actions ``a*`` of the collocation points (held constant); 4. epsilon-greedy.
+        """
+        workspace = inputs.workspace
+        # s = problem.to_input(steps_left, x, dt), written into the network's input rows
+        torch.mul(self.steps_left.to(self.dtype), self.system.dt, out=inputs.s_env_h)
+        inputs.s_env_x.copy_(self.x)
+        workspace.s_BP.copy_(inputs.at(inputs.s_BP, row))
+        q_greedy = workspace.greedy(inputs.theta)  # no gradient through the argmax
+        workspace.greedy_actions(q_greedy)
+        explore = inputs.at(inputs.explore_u, row) < self.epsilon
+        a = torch.where(explore, inputs.at(inputs.a_rand, row), workspace.a_env)
+        return workspace.s_env, a, self.actions[a]
+
+    def update(self, inputs: DQNStepInputs, row, upd: torch.Tensor, everyone: bool) -> None:
+        """5. sample ``S_D``; 6. the TD targets, ``L_D``, ``L_P``, ``L_B``; 7. one Adam step
+        and the soft update of the target network, for the members ``upd``."""
+        workspace = inputs.workspace
+        s_D, a_D, r_D, s2_D, done_D = self.replay.sample(inputs.at(inputs.replay_u, row))
+        # 6. TD target from the target network
+        q_online = (_forward(self.model, inputs.online_layers(self), s2_D) if self.double_q
+                    else None)
+        y_D = td_target(_forward(self.model, inputs.target_layers(self), s2_D), r_D, done_D,
+                        q_online)
+        terms, grad = fused_terms_and_grad(
+            workspace, self.system, inputs.theta, inputs.q_B, s_D=s_D, a_D=a_D, y_D=y_D,
+            s_P=inputs.s_P_rows, a_P=workspace.a_P if workspace.nc else None,
+            a_B=None if self.boundary_all else workspace.a_B,
+            target_B=inputs.at(inputs.target_B, row), lam=self.lam, mu=self.mu)
+        # 7. members are independent: the gradient of the sum is each member's own gradient
+        self.opt.step(grad, upd, everyone=everyone)
+        if everyone:
+            self.theta_hat.lerp_(inputs.theta, self.eta)
+            self.ep_loss += terms
+            self.ep_updates += 1
+            self.updates += 1
+        else:
+            w = (self.eta * upd.to(self.theta.dtype)).unsqueeze(-1)
+            self.theta_hat.lerp_(inputs.theta, w)
+            self.ep_loss += terms.double() * upd.to(torch.float64).unsqueeze(-1)
+            self.ep_updates += upd
+            self.updates += upd
+
+    # --- state for checkpoints ----------------------------------------------------------
+    def state(self) -> dict:
+        return {
+            "weights": self.weight_tree(),
+            "target": {"theta": self.theta_hat.clone()},
+            "optim": self.opt.state_dict(),
+            "replay": self.replay.state(),
+            "rng": self.streams.state(),
+            **self.env_state(),
+        }
+
+    def weight_tree(self) -> dict:
+        tree = {}
+        for i, (w, b) in enumerate(self.model.layers()):
+            tree[f"layer{i}"] = {"W": w.detach().clone(), "b": b.detach().squeeze(1).clone()}
+        return tree
+
+    def parameters(self) -> list[torch.Tensor]:
+        """Every parameter tensor ``[K, ...]`` whose finiteness a checkpoint requires."""
+        return [self.theta, self.theta_hat]
+
+    def load(self, st: dict) -> None:
+        with torch.no_grad():
+            self.theta.copy_(theta_from_weights(st["weights"], self.model))
+        # flat arrays of a checkpoint written before the aligned layout are re-laid out
+        theta_hat = self.model.from_dense(
+            torch.as_tensor(np.asarray(st["target"]["theta"]))).to(self.dtype)
+        if theta_hat.shape != self.theta.shape:
+            raise ValueError(f"target.theta has shape {tuple(theta_hat.shape)}, expected "
+                             f"{tuple(self.theta.shape)}")
+        self.theta_hat = theta_hat.clone()
+        self.opt.load_state_dict(
+            {k: self.model.from_dense(torch.as_tensor(np.asarray(v))) if k in ("m", "v")
+             else torch.as_tensor(np.asarray(v)) for k, v in st["optim"].items()})
+        self.replay.load(st["replay"])
+        self.streams.load(st["rng"])
+        self.load_env_state(st)
+
+
+# --- hot-path helpers (DQNTrainer.choose_action / DQNTrainer.update) ----------------------
+def _forward(model: EnsembleMLP, layers: list, s: torch.Tensor) -> torch.Tensor:
+    """``model(s, theta)`` from precomputed layer views of a ``theta`` that needs no grad (the
+    batch padded to aligned rows and trimmed, as in :meth:`EnsembleMLP.forward`)."""
+    B = s.shape[1]
+    a = pad_rows(s)
+    last = len(layers) - 1
+    for i, (w, b) in enumerate(layers):
+        a = torch.baddbmm(b, a, w)
+        if i < last:
+            a = model.act.phi(a)
+    return a if a.shape[1] == B else a[:, :B]
+
+
+class DQNStepInputs(StepInputs):
+    """The step inputs of DQN-PIRL (:class:`pirl_cli.learn.ensemble.StepInputs`: the per-step tables
+    of each member's chunk of uniforms, here with the random actions ``a_rand`` and the
+    boundary and collocation points ``s_BP`` stacked as the network's input rows), the network
+    workspace, and layer views of the (in-place updated) parameters."""
+
+    def __init__(self, tr: DQNTrainer):
+        super().__init__(tr, lambda b: _chunk_inputs(tr, b))
+        self.theta = tr.theta.detach()  # shares storage: sees the optimiser's in-place steps
+        self.workspace = ws = JetWorkspace(tr.model, tr.nB, tr.nP, tr.nD, tr.system.noise_dim,
+                                                 tr.with_pde)
+        self.s_env_h, self.s_env_x = ws.s_env[:, 0], ws.s_env[:, 1:]
+        self.q_B = ws.zg[-1][:, :tr.nB]
+        self.s_P_rows = ws.acts[0][:, ws.p0:ws.p1] if ws.nc else None
+        # views of the online parameters (shared storage: they see the optimiser's steps)
+        self._online_layers = tr.model.layers(self.theta)
+        self.folded = tr.model.input_map is not None  # then layer 0 is recomputed every time
+        self._hat_src, self._hat_layers = None, None
+
+    def online_layers(self, tr: DQNTrainer) -> list:
+        """What the online network applies (:meth:`EnsembleMLP.effective_layers`)."""
+        if self.folded:
+            return tr.model.effective_layers(self.theta)
+        return self._online_layers
+
+    def target_layers(self, tr: DQNTrainer) -> list:
+        """What the target network applies (views cached while ``theta_hat`` is the same
+        tensor: the soft update is in place)."""
+        if self.folded:
+            return tr.model.effective_layers(tr.theta_hat.detach())
+        if self._hat_src is not tr.theta_hat:  # load() replaces theta_hat
+            self._hat_src = tr.theta_hat
+            self._hat_layers = tr.model.layers(tr.theta_hat.detach())
+        return self._hat_layers
+
+
+def _chunk_inputs(tr: DQNTrainer, b: torch.Tensor) -> dict[str, torch.Tensor]:
+    """One member's per-step inputs from its chunk of uniforms ``b [C, row]``."""
+    out = common_chunk_inputs(tr, b)
+    s_B = out.pop("s_B")
+    if tr.with_pde:
+        s_B = torch.cat((s_B, out.pop("s_P")), dim=1)
+    out["a_rand"] = torch.clamp((b[:, tr.slices["action"]].squeeze(-1) * tr.A).long(),
+                                max=tr.A - 1)
+    out["s_BP"] = s_B
+    return out

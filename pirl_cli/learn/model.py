@@ -1,0 +1,354 @@
+"""The Q-network: an ensemble of K independent MLPs ``s = [h, x] -> Q(s, .)`` and its derivatives.
+
+Parameters are stacked along a leading member axis (``W_l: [K, in, out]``, ``b_l: [K, 1, out]``)
+so one ``torch.bmm`` evaluates all K members at once; member ``k`` is initialised from its own
+generator exactly as a standalone (K = 1) network of the same seed would be.
+
+Derivatives by forward-mode (Taylor) propagation through the layers. For ``z = a W + b`` and
+``y = phi(z)``, a first-order tangent ``t`` and the *sum* ``S`` of the second-order tangents of
+the directions ``sigma_1..sigma_w``:
+
+    t_z = t_a W,              t_y = phi'(z) t_z,
+    S_z = S_a W,              S_y = phi'(z) S_z + phi''(z) sum_j (t_{j,z})^2.
+
+``S`` is linear in itself, so the trace ``sum_j sigma_j^T (d2Q/ds2) sigma_j`` needs one
+second-order row per point, not ``w`` (the "forward Laplacian"). All tangent rows share the
+layer's matmul with the primal rows. The result is exact (no finite differences).
+
+Two implementations:
+
+- :meth:`EnsembleMLP.jet` -- plain torch ops, differentiable by autograd (the reference path,
+  used by :func:`pirl_cli.learn.losses.loss_terms`; both by the tests only).
+- :class:`pirl_cli.learn.workspace.JetWorkspace` -- the training hot path: preallocated row
+  buffers, the greedy forward and the PDE jet sharing one buffer, the PDE residual carried as
+  one combined row
+  ``c = t_v + S / 2`` per point (``c_y = phi' c_z + phi''/2 sum_j t_j^2``, so the output row is
+  ``W_P`` for every action), and a hand-written reverse pass (the adjoints of the recurrences
+  above; ``phi'''`` enters through ``d phi''/dz``). It is checked against autograd in
+  ``tests/test_derivatives.py``.
+
+No output squashing: a sigmoid would flatten gradients near 0 and 1 (docs/design.md §6).
+
+Input normalisation (``network.normalize_inputs``, :class:`InputMap`): the network sees
+``s' = (s - c) * r`` (``c`` the centre, ``r = 2 / width`` of the sampling box, so ``s'`` spans
+``[-1, 1]`` per coordinate). The map is folded into the first layer, ``W_0' = diag(r) W_0``,
+``b_0' = b_0 - c W_0'``, so every path (forward, the jet, the workspace) runs unchanged on raw
+``s`` and raw tangents: a tangent row has no bias, so it gets ``t W_0' = (t r) W_0``, exactly the
+chain rule of ``s -> s'``. The parameters stay ``(W_0, b_0)``; the workspace's reverse pass maps
+its gradients back: ``dL/dW_0 = diag(r) (dL/dW_0' - c^T dL/db_0')``, ``dL/db_0 = dL/db_0'``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+Tensor = torch.Tensor
+
+
+@dataclass(frozen=True)
+class Activation:
+    """``phi`` and its first three derivatives, written in terms of ``z`` and ``y = phi(z)``."""
+
+    phi: Callable[[Tensor], Tensor]
+    d1: Callable[[Tensor, Tensor], Tensor]  # (z, y) -> phi'(z)
+    d2: Callable[[Tensor, Tensor, Tensor], Tensor]  # (z, y, phi') -> phi''(z)
+    d3: Callable[[Tensor, Tensor, Tensor, Tensor], Tensor]  # (z, y, phi', phi'') -> phi'''
+
+    def derivs(self, z: Tensor, y: Tensor) -> tuple[Tensor, Tensor]:
+        d1 = self.d1(z, y)
+        return d1, self.d2(z, y, d1)
+
+
+# A network with one output (an actor-critic's Q([h, x, a]), an actor of one control input) gets
+# a spare output that no loss reads (so its weights never move). It was added when a member of a
+# TD3 ensemble differed from its standalone run with one output column; the cause was MKL's
+# alignment-dependent rounding (pirl_cli/blas.py), which strict mode and the aligned buffers
+# below now remove. It is kept so that runs and checkpoints keep their layout.
+MIN_OUTPUTS = 2
+
+
+def padded_outputs(n: int) -> int:
+    """The output width of a network with ``n`` outputs that are read (see MIN_OUTPUTS)."""
+    return max(int(n), MIN_OUTPUTS)
+
+
+# Every member's block of a batched buffer starts on a multiple of ALIGN elements (64 bytes in
+# float32), as a standalone run's block (offset 0) does: the row counts of the workspace's buffers,
+# of the batches through :meth:`EnsembleMLP.forward`, and the flat parameter layout are padded to
+# it (the padding is zeros, never read; outputs are trimmed). Why: MKL without its strict mode
+# rounds by the output pointer's alignment (pirl_cli/blas.py), and an elementwise op takes its
+# vector body or its scalar tail by an element's position (torch's sigmoid and softplus differ
+# between the two in the last bit); so member k's bits must not depend on where its block starts.
+ALIGN = 16
+
+
+def aligned(n: int) -> int:
+    """``n`` rounded up to a multiple of :data:`ALIGN`."""
+    return -(-int(n) // ALIGN) * ALIGN
+
+
+def pad_rows(s: Tensor) -> Tensor:
+    """``s [K, B, d]`` with zero rows appended up to ``aligned(B)`` rows (``s`` itself when
+    ``B`` is aligned)."""
+    K, B, d = s.shape
+    if B % ALIGN == 0:
+        return s
+    return torch.cat((s, s.new_zeros(K, aligned(B) - B, d)), dim=1)
+
+
+@dataclass(frozen=True)
+class InputMap:
+    """The affine input map ``s' = (s - shift) * scale`` (per input coordinate).
+
+    Why: the coordinates of a system's state can differ in range by orders of magnitude
+    (cart-pole: ``|theta| < 0.21`` against ``|x| < 2.4``), and a coordinate with a small range
+    barely moves a tanh unit at the default initialisation. Mapping every coordinate's sampling
+    range onto ``[-1, 1]`` is the standard remedy (the network then learns in those units).
+    """
+
+    shift: Tensor  # [d]
+    scale: Tensor  # [d]
+
+    @staticmethod
+    def from_bounds(lo: Sequence[float], hi: Sequence[float]) -> InputMap:
+        """The map of the box ``prod_i [lo_i, hi_i]`` onto ``[-1, 1]^d`` (a degenerate side
+        keeps scale 1)."""
+        lo_t = torch.as_tensor([float(v) for v in lo], dtype=torch.float64)
+        hi_t = torch.as_tensor([float(v) for v in hi], dtype=torch.float64)
+        width = hi_t - lo_t
+        scale = torch.where(width > 0, 2.0 / torch.where(width > 0, width, 1.0), 1.0)
+        return InputMap((lo_t + hi_t) / 2, scale)
+
+    def to(self, dtype: torch.dtype) -> InputMap:
+        return InputMap(self.shift.to(dtype), self.scale.to(dtype))
+
+    def fold(self, W: Tensor, b: Tensor) -> tuple[Tensor, Tensor]:
+        """``(W' = diag(scale) W, b' = b - shift W')`` for ``W [K, d, h]``, ``b [K, 1, h]``
+        (differentiable: autograd gives the parameters' gradients through it)."""
+        W_eff = W * self.scale[:, None]
+        return W_eff, b - torch.matmul(self.shift, W_eff).unsqueeze(1)
+
+ACTIVATIONS: dict[str, Activation] = {
+    # tanh' = 1 - y^2, tanh'' = -2 y tanh', tanh''' = tanh' (4 - 6 tanh')
+    "tanh": Activation(torch.tanh, lambda z, y: 1.0 - y * y, lambda z, y, d1: -2.0 * y * d1,
+                       lambda z, y, d1, d2: d1 * (4.0 - 6.0 * d1)),
+    "sin": Activation(torch.sin, lambda z, y: torch.cos(z), lambda z, y, d1: -y,
+                      lambda z, y, d1, d2: -d1),
+    # softplus' = sigmoid, softplus'' = s (1 - s), softplus''' = s (1 - s) (1 - 2 s)
+    "softplus": Activation(nn.functional.softplus, lambda z, y: torch.sigmoid(z),
+                           lambda z, y, d1: d1 * (1.0 - d1),
+                           lambda z, y, d1, d2: d2 * (1.0 - 2.0 * d1)),
+}
+
+
+def run_input_map(cfg, system, tau: float, control: bool = False) -> InputMap | None:
+    """A run's input map: :func:`pirl_cli.learn.problem.input_bounds` onto ``[-1, 1]`` when
+    ``network.normalize_inputs`` (absent from configs saved before it existed: off), else
+    None."""
+    if not bool(cfg.network.get("normalize_inputs", False)):
+        return None
+    from pirl_cli.learn.problem import input_bounds
+
+    return InputMap.from_bounds(*input_bounds(system, tau, control))
+
+
+class EnsembleMLP(nn.Module):
+    """K stacked MLPs ``in_dim -> hidden... -> out_dim`` with one flat parameter tensor.
+
+    All weights and biases of member ``k`` live in row ``k`` of ``theta [K, P]``; layers are views
+    of it. One flat tensor makes the optimiser step, the target-network soft update and the
+    checkpoint single operations, and lets a target network be just another ``[K, P]`` tensor
+    passed to :meth:`forward`.
+
+    Args:
+        in_dim: ``1 + state_dim`` (``[h, x]``).
+        hidden: hidden layer widths (paper: ``[32, 32, 32]``).
+        out_dim: number of actions.
+        activation: one of :data:`ACTIVATIONS`.
+        generators: one ``torch.Generator`` per member, used for the initialisation.
+        input_map: the affine map folded into the first layer (None: inputs as they are).
+    """
+
+    def __init__(
+        self,
+        in_dim: int,
+        hidden: Sequence[int],
+        out_dim: int,
+        activation: str,
+        generators: Sequence[torch.Generator],
+        dtype: torch.dtype = torch.float32,
+        input_map: InputMap | None = None,
+    ):
+        super().__init__()
+        if input_map is not None and tuple(input_map.shift.shape) != (int(in_dim),):
+            raise ValueError(f"the input map has {tuple(input_map.shift.shape)} coordinates, "
+                             f"the network {in_dim}")
+        self.input_map = None if input_map is None else input_map.to(dtype)
+        if activation not in ACTIVATIONS:
+            raise ValueError(
+                f"network.activation={activation!r} is unknown; choose from {sorted(ACTIVATIONS)}"
+            )
+        self.activation = activation
+        self.act = ACTIVATIONS[activation]
+        self._phi = self.act.phi
+        self.sizes = [int(in_dim), *[int(h) for h in hidden], int(out_dim)]
+        self.K = len(generators)
+        # layer l: W_l at theta[:, off : off + fan_in fan_out], b_l at theta[:, off_b : off_b +
+        # fan_out]; every part starts on a multiple of ALIGN (zeros between parts, never read)
+        self._shapes: list[tuple[int, int, int]] = []  # (offset of W, fan_in, fan_out)
+        self._bias_offsets: list[int] = []
+        off = 0
+        for fan_in, fan_out in zip(self.sizes[:-1], self.sizes[1:], strict=True):
+            self._shapes.append((off, fan_in, fan_out))
+            self._bias_offsets.append(aligned(off + fan_in * fan_out))
+            off = aligned(self._bias_offsets[-1] + fan_out)
+        self.num_params = off
+        # the layout of checkpoints written before the padding: the parts back to back
+        self.dense_params = sum(fi * fo + fo for _, fi, fo in self._shapes)
+        theta = torch.zeros(self.K, self.num_params, dtype=dtype)
+        for k, g in enumerate(generators):
+            for (off, fan_in, fan_out), off_b in zip(self._shapes, self._bias_offsets,
+                                                     strict=True):
+                # torch.nn.Linear's default init: U(-1/sqrt(fan_in), 1/sqrt(fan_in)) for W and
+                # b, drawn per member from that member's generator.
+                bound = 1.0 / math.sqrt(fan_in)
+                theta[k, off:off + fan_in * fan_out] = (
+                    torch.rand(fan_in * fan_out, generator=g, dtype=dtype) * 2 - 1) * bound
+                theta[k, off_b:off_b + fan_out] = (
+                    torch.rand(fan_out, generator=g, dtype=dtype) * 2 - 1) * bound
+        self.theta = nn.Parameter(theta)
+
+    @property
+    def num_layers(self) -> int:
+        return len(self._shapes)
+
+    def layers(self, theta: Tensor | None = None) -> list[tuple[Tensor, Tensor]]:
+        """``[(W [K, in, out], b [K, 1, out]), ...]`` as views of ``theta`` (default: own)."""
+        th = self.theta if theta is None else theta
+        K = th.shape[0]
+        out = []
+        for (off, fi, fo), off_b in zip(self._shapes, self._bias_offsets, strict=True):
+            w = th[:, off:off + fi * fo].view(K, fi, fo)
+            b = th[:, off_b:off_b + fo].view(K, 1, fo)
+            out.append((w, b))
+        return out
+
+    def from_dense(self, flat: Tensor) -> Tensor:
+        """A flat ``[K, P]`` array of a checkpoint (a target network, Adam's moments) in this
+        network's layout: as it is if it has :attr:`num_params` columns; scattered into the
+        aligned layout if it has the back-to-back layout of checkpoints written before the
+        padding (:attr:`dense_params` columns); ValueError otherwise."""
+        flat = torch.as_tensor(flat)
+        if flat.shape[-1] == self.num_params:
+            return flat
+        if flat.shape[-1] != self.dense_params:
+            raise ValueError(f"a flat parameter array has {flat.shape[-1]} columns, the network "
+                             f"needs {self.num_params}")
+        out = flat.new_zeros(*flat.shape[:-1], self.num_params)
+        src = 0
+        for (off, fi, fo), off_b in zip(self._shapes, self._bias_offsets, strict=True):
+            out[..., off:off + fi * fo] = flat[..., src:src + fi * fo]
+            out[..., off_b:off_b + fo] = flat[..., src + fi * fo:src + fi * fo + fo]
+            src += fi * fo + fo
+        return out
+
+    def effective_layers(self, theta: Tensor | None = None) -> list[tuple[Tensor, Tensor]]:
+        """:meth:`layers` with the input map folded into the first (a computed pair, not a view,
+        when there is a map; plain views otherwise): what the network applies to raw inputs."""
+        layers = self.layers(theta)
+        if self.input_map is not None:
+            layers[0] = self.input_map.fold(*layers[0])
+        return layers
+
+    def forward(self, s: Tensor, theta: Tensor | None = None) -> Tensor:
+        """``Q(s, .)`` for ``s [K, B, in_dim]`` -> ``[K, B, out_dim]`` (``theta`` default: own).
+
+        The batch is padded to ``aligned(B)`` rows and trimmed (see :data:`ALIGN`)."""
+        B = s.shape[1]
+        a = pad_rows(s)
+        layers = self.effective_layers(theta)
+        last = len(layers) - 1
+        for i, (w, b) in enumerate(layers):
+            a = torch.baddbmm(b, a, w)
+            if i < last:
+                a = self._phi(a)
+        return a if a.shape[1] == B else a[:, :B]
+
+    def jet(
+        self,
+        s_extra: Tensor,
+        s: Tensor,
+        v: Tensor,
+        dirs: Tensor,
+    ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """One pass for the PINN residual (autograd-differentiable reference implementation,
+        used by the tests only: training runs :class:`JetWorkspace`, pinned to this).
+
+        Args:
+            s_extra: ``[K, E, d]`` points where only ``Q`` is wanted (data and boundary batches).
+            s: ``[K, B, d]`` collocation points.
+            v: ``[K, B, d]`` first-order direction per point (``f~(s, a*)``).
+            dirs: ``[K, B, w, d]`` second-order directions (columns of ``sigma~(s, a*)``).
+
+        Returns:
+            ``(Q(s_extra), Q(s), dQ/ds . v, sum_j dirs_j^T d2Q/ds2 dirs_j)``, each ``[K, *, A]``.
+        """
+        K, E, d = s_extra.shape
+        B = s.shape[1]
+        w = dirs.shape[2]
+        P = E + B
+        # rows: primal (E + B) | t_v (B) | t_j (B w) | S (B, from layer 1 on: its input is 0)
+        rows = torch.cat((s_extra, s, v, dirs.reshape(K, B * w, d)), dim=1)
+        layers = self.effective_layers()
+        last = len(layers) - 1
+        for i, (wt, b) in enumerate(layers):
+            z = torch.bmm(rows, wt)
+            h = z.shape[-1]
+            if i == 0:
+                zp, zv, zt = z.split((P, B, B * w), dim=1)
+                zs = None
+            else:
+                zp, zv, zt, zs = z.split((P, B, B * w, B), dim=1)
+            zp = zp + b
+            if i == last:
+                break
+            y = self._phi(zp)
+            d1, d2 = self.act.derivs(zp, y)
+            dphi_c, d2c = d1[:, E:], d2[:, E:]
+            zt4 = zt.view(K, B, w, h)
+            ys = d2c * zt4.square().sum(dim=2)
+            if zs is not None:
+                ys = ys + dphi_c * zs
+            rows = torch.cat((y, dphi_c * zv, (dphi_c.unsqueeze(2) * zt4).view(K, B * w, h), ys),
+                             dim=1)
+        q_extra, q = zp.split((E, B), dim=1)
+        if zs is None:  # a network without hidden layers is linear: no second derivative
+            zs = torch.zeros_like(zv)
+        return q_extra, q, zv, zs
+
+
+def theta_from_weights(tree: dict, model: EnsembleMLP) -> Tensor:
+    """Flatten a checkpoint's ``weights/layer{i}/{W [K, in, out], b [K, out]}`` into
+    ``theta [K, P]`` for ``model``'s sizes; ValueError naming the first layer that does not
+    fit (a missing one is a KeyError)."""
+    import numpy as np
+
+    theta = torch.zeros(model.K, model.num_params, dtype=model.theta.dtype)
+    for i, ((off, fi, fo), off_b) in enumerate(zip(model._shapes, model._bias_offsets,
+                                                   strict=True)):
+        w = torch.as_tensor(np.asarray(tree[f"layer{i}"]["W"]))
+        b = torch.as_tensor(np.asarray(tree[f"layer{i}"]["b"]))
+        if tuple(w.shape) != (model.K, fi, fo) or tuple(b.shape) != (model.K, fo):
+            raise ValueError(f"layer{i} has shapes {tuple(w.shape)} and {tuple(b.shape)}, the "
+                             f"network needs [{model.K}, {fi}, {fo}] and [{model.K}, {fo}]")
+        theta[:, off:off + fi * fo] = w.reshape(w.shape[0], -1)
+        theta[:, off_b:off_b + fo] = b
+    if f"layer{len(model._shapes)}" in tree:
+        raise ValueError(f"the weights have more layers than the network's "
+                         f"{len(model._shapes)}")
+    return theta

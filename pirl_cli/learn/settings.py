@@ -1,0 +1,89 @@
+"""The typed settings a training run reads from its config, once (issue 21).
+
+The config is composed by Hydra against the schema of :mod:`pirl_cli.config` (whose dataclasses
+hold every default), checked by :func:`pirl_cli.config.validate_train`, and then read here into
+one frozen dataclass per algorithm family: :class:`DQNSettings` (DQN-PIRL,
+:mod:`pirl_cli.learn.dqn`)
+and :class:`TD3Settings` (TD3-PIRL, :mod:`pirl_cli.learn.td3`), both extending :class:`RunSettings`
+(what every ensemble run shares, :mod:`pirl_cli.learn.ensemble`). The trainers take these settings,
+never the config: no default lives here and no trainer reads a config key.
+
+    settings = train_settings(cfg)          # ConfigError (one line) on a bad config
+    trainer = trainer_class(settings)(settings)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from pirl_cli.systems.base import System
+
+
+@dataclass(frozen=True)
+class RunSettings:
+    """What every algorithm's ensemble run reads (:class:`pirl_cli.learn.ensemble.EnsembleRun`)."""
+
+    system: System
+    seeds: tuple[int, ...]  # member k: seed + k
+    dtype: torch.dtype
+    tau: float  # the outlook horizon (the PDE's time domain [0, tau])
+    data_steps: int  # N_D = tau_D / dt: the steps of an episode
+    lam: float  # the PDE-loss weight (the paper's value for tau_D resolved)
+    mu: float  # the boundary-loss weight
+    hidden: tuple[int, ...]
+    activation: str
+    normalize_inputs: bool
+    lr: float
+    lr_final: float | None  # None: a constant learning rate
+    lr_decay_episodes: int
+    eta: float  # the target networks' soft-update factor
+    replay_capacity: int
+    batch_data: int  # |S_D|
+    batch_pde: int  # |S_P|
+    batch_boundary: int  # |S_B|
+    learning_starts: int
+    eps_start: float
+    eps_decay: float
+    eps_min: float
+    boundary_eps: float
+    boundary_lateral: float
+    shaped_reward: bool  # algorithm.reward == "shaped" (DQN-PIRL only)
+    shaping_c: float
+
+    @property
+    def num_members(self) -> int:
+        return len(self.seeds)
+
+    def input_map(self, control: bool = False):
+        """The networks' input map (``network.normalize_inputs``), or None
+        (:func:`pirl_cli.learn.model.run_input_map`)."""
+        if not self.normalize_inputs:
+            return None
+        from pirl_cli.learn.model import InputMap
+        from pirl_cli.learn.problem import input_bounds
+
+        return InputMap.from_bounds(*input_bounds(self.system, self.tau, control))
+
+
+@dataclass(frozen=True)
+class DQNSettings(RunSettings):
+    """DQN-PIRL over the system's finite action set."""
+
+    boundary_all_actions: bool  # algorithm.boundary_actions == "all" (else greedy: Q(s, a*))
+    double_q: bool
+
+
+@dataclass(frozen=True)
+class TD3Settings(RunSettings):
+    """TD3-PIRL over the system's control box."""
+
+    actor_lr: float
+    policy_delay: int
+    explore_noise: float  # fractions of the box's half-width
+    target_noise: float
+    target_noise_clip: float
+    target_min: bool  # algorithm.target_q == "min" (else the twins' mean)
+    presquash_penalty: float
+    presquash_max: float

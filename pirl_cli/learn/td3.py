@@ -1,0 +1,303 @@
+"""TD3-PIRL: an actor-critic PIRL for continuous control boxes (issue 13), for an ensemble of K
+independent members, on the same footing as DQN-PIRL (:mod:`pirl_cli.learn.dqn`).
+
+Per member: an actor ``pi(s)``, an MLP ``[h, x] -> R^m`` squashed into the system's control box
+(``u = c + r tanh(z)``, centre ``c``, half-width ``r``), twin critics ``Q_1, Q_2([h, x, a])``
+and target copies of all three (Fujimoto et al. 2018, TD3). One global step, for every member
+still training (finished members are frozen, :mod:`pirl_cli.learn.ensemble`):
+
+1. advance each stepping member's stream to its next row of uniforms;
+2. reset members whose episode ended (an absorbing start: one terminal transition);
+3. the actor at the environment state and at the collocation points ``S_P`` (no gradient);
+4. exploration: with probability epsilon (the DQN's schedule) a uniform control from the box,
+   else ``pi(s) + N(0, (explore_noise r)^2)`` clipped to the box; one Euler--Maruyama step;
+5. store ``(s, a, r, s', done)`` (``a`` the control value); sample ``S_D``;
+6. the TD target with target-policy smoothing and clipped double Q:
+   ``a' = clip(pi_hat(s') + clip(eps, -c r, c r), box)``, ``eps ~ N(0, (target_noise r)^2)``,
+   ``y = r + (1 - done) min_i Qhat_i(s', a')`` (undiscounted; ``algorithm.target_q=mean``
+   takes the twins' mean instead: undiscounted, the min's downward bias adds up over the
+   ``N`` steps of an episode instead of fading with a discount);
+7. one Adam step of both critics on ``L = L_D + lam L_P + mu L_B``: ``L_P`` the PDE residual of
+   each critic at ``S_P`` with ``a* = pi(s)`` held constant (tangents zero on the action input:
+   the operator of the DQN variant, the 1/2 on the trace, the action value in the drift and
+   diffusion), ``L_B`` the boundary conditions at ``S_B`` on actions drawn uniformly from the box
+   (they hold for every action); computed by the same fused forward-mode workspace as the DQN
+   (:class:`pirl_cli.learn.workspace.JetWorkspace` with one output and inputs ``[h, x, a]``);
+8. every ``policy_delay``-th update of a member: one Adam step of its actor on
+   ``-mean Q_1(s, pi(s)) + beta mean relu(|z| - z_max)^2`` over ``S_D`` (autograd through
+   ``Q_1``'s input; ``z`` the actor's output before the squash, ``beta =
+   algorithm.presquash_penalty``, ``z_max = algorithm.presquash_max``), and the soft update of
+   the target actor and critics (``eta``). The penalty is zero while ``|z| <= z_max`` (``tanh(3)
+   = 0.995``: the box's edge stays reachable, as a bang-bang optimum needs). Without it an actor
+   that an early critic pushes into a corner of the box stays there: ``tanh'(z)`` vanishes, and
+   so does the critic's gradient through it (measured on planar: |z| of 5 to 16 at 95-100% of
+   the states, every member's policy a constant corner).
+
+The twin critics of the K members are one ensemble of 2K networks: rows ``0..K-1`` are the
+members' ``Q_1``, rows ``K..2K-1`` their ``Q_2`` (member ``k``'s generator draws its ``Q_1``, then
+its ``Q_2``, then its actor: the same numbers for any K). Checkpoints store them member-first,
+``[K, 2, ...]``. Each critic has a second, unused output (:data:`padded_outputs(1)`): a batched
+matrix product with a single output column takes a path whose rounding depends on the batch
+(here: the number of members), and a member must not depend on K. No loss reads the spare
+column, so its weights get zero gradients and never move.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from pirl_cli.learn import problem
+from pirl_cli.learn.ensemble import EnsembleRun, StepInputs, common_chunk_inputs
+from pirl_cli.learn.losses import fused_terms_and_grad
+from pirl_cli.learn.model import EnsembleMLP, padded_outputs, theta_from_weights
+from pirl_cli.learn.optim import MaskedAdam
+from pirl_cli.learn.replay import EnsembleReplay
+from pirl_cli.learn.rng import normals
+from pirl_cli.learn.settings import TD3Settings
+from pirl_cli.learn.workspace import JetWorkspace
+
+VALUES = ("min", "mean")
+
+
+def squash(z: torch.Tensor, centre: torch.Tensor, half: torch.Tensor) -> torch.Tensor:
+    """The actor's output into the control box: ``u = c + r tanh(z)``."""
+    return centre + half * torch.tanh(z)
+
+
+class TD3Trainer(EnsembleRun):
+    """The state of a TD3-PIRL ensemble run and its step (see the module docstring)."""
+
+    def __init__(self, settings: TD3Settings):
+        super().__init__(settings)
+        generators = self.member_generators()
+        K, system, dtype = self.K, self.system, self.dtype
+        n, w, m = system.state_dim, system.noise_dim, system.control_dim
+        self.state_dim, self.control_dim = n, m
+        self.s_dim, self.in_dim = 1 + n, 1 + n + m
+        hidden, act = list(settings.hidden), settings.activation
+        # twin critics: [Q_1 of every member | Q_2 of every member]; then the actors
+        self.critic = EnsembleMLP(self.in_dim, hidden, padded_outputs(1), act,
+                                  generators + generators, dtype=dtype,
+                                  input_map=settings.input_map(control=True))
+        self.actor = EnsembleMLP(self.s_dim, hidden, padded_outputs(m), act, generators,
+                                 dtype=dtype, input_map=settings.input_map())
+        self.theta = self.critic.theta  # [2K, P]
+        self.phi = self.actor.theta  # [K, P_a]
+        self.theta_hat = self.theta.detach().clone()
+        self.phi_hat = self.phi.detach().clone()
+        self.opt = MaskedAdam(self.theta, lr=settings.lr)
+        self.actor_lr = settings.actor_lr
+        self.opt_actor = MaskedAdam(self.phi, lr=self.actor_lr)
+        self.policy_delay = settings.policy_delay
+        self.target_min = settings.target_min
+        self.z_penalty = settings.presquash_penalty
+        self.z_max = settings.presquash_max
+        box = system.control_box.to(dtype)
+        self.lo, self.hi = box[:, 0], box[:, 1]
+        self.centre, self.half = (self.hi + self.lo) / 2, (self.hi - self.lo) / 2
+        self.explore_noise = settings.explore_noise
+        self.target_noise, self.target_clip = settings.target_noise, settings.target_noise_clip
+        self.replay = EnsembleReplay(K, settings.replay_capacity, self.s_dim, dtype,
+                                     action_dim=m)
+        self._lay_out_row({"reset": n, "explore": 1, "random_action": m, "explore_noise": 2 * m,
+                           "noise": 2 * w, "replay": self.nD, "pde": self.nP * (1 + n),
+                           "boundary": self.nB * (2 + n), "boundary_action": self.nB * m,
+                           "target_noise": self.nD * 2 * m}, generators)
+        self._set_lr()
+
+    def _set_lr(self) -> None:
+        """The cosine schedule of both critics (``lr``) and the actor (scaled to ``actor_lr``)."""
+        lr = self.lr_now()
+        if isinstance(lr, torch.Tensor):
+            self.opt.lr = torch.cat((lr, lr))
+            self.opt_actor.lr = lr * (self.actor_lr / self.lr)
+        else:
+            self.opt.lr, self.opt_actor.lr = lr, self.actor_lr
+
+    def parameters(self) -> list[torch.Tensor]:
+        return [self.theta.reshape(2, self.K, -1).transpose(0, 1), self.phi,
+                self.theta_hat.reshape(2, self.K, -1).transpose(0, 1), self.phi_hat]
+
+    # --- networks ------------------------------------------------------------------------
+    def act(self, phi: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
+        """``pi(s)`` for ``s [K, B, 1 + n]`` with actor parameters ``phi [K, P_a]``."""
+        return squash(self.actor(s, phi)[..., :self.control_dim], self.centre, self.half)
+
+    def q_pair(self, theta: torch.Tensor, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        """``[Q_1, Q_2]([s, a])``: ``[2, K, B]`` for ``s [K, B, 1 + n]``, ``a [K, B, m]``."""
+        inp = torch.cat((s, a), dim=-1)
+        return self.critic(torch.cat((inp, inp)), theta)[..., 0].view(2, self.K, -1)
+
+    def actor_loss(self, phi: torch.Tensor, theta_q1: torch.Tensor, s: torch.Tensor
+                   ) -> torch.Tensor:
+        """Each member's actor loss ``[K]``: ``-mean_s Q_1(s, pi(s)) + beta mean relu(|z| -
+        z_max)^2`` (``z`` the pre-squash output; step 8 of the module docstring)."""
+        z = self.actor(s, phi)[..., :self.control_dim]
+        pi = squash(z, self.centre, self.half)
+        loss = -self.critic(torch.cat((s, pi), -1), theta_q1)[..., 0].mean(-1)
+        if self.z_penalty > 0:  # keep the actor out of tanh's flat tails
+            excess = torch.relu(z.abs() - self.z_max)
+            loss = loss + self.z_penalty * excess.square().mean((-2, -1))
+        return loss
+
+    # --- the action choice and the update (the step loop: EnsembleRun.step) ---------------
+    def _make_step_inputs(self) -> TD3StepInputs:
+        return TD3StepInputs(self)
+
+    def choose_action(self, inputs: TD3StepInputs, row):
+        """3. the actor at the state and at the collocation points ``S_P`` (no gradient);
+        4. with probability epsilon a uniform control from the box, else ``pi(s)`` plus
+        Gaussian noise, clipped to the box."""
+        s_env = problem.to_input(self.steps_left, self.x, self.system.dt)
+        s_P = inputs.at(inputs.s_P, row) if self.with_pde else None
+        with torch.no_grad():  # 3. the actor at [s_env; S_P]
+            rows = s_env[:, None] if s_P is None else torch.cat((s_env[:, None], s_P), 1)
+            a_rows = self.act(self.phi.detach(), rows)
+        pi_env = a_rows[:, 0]
+        # the PDE loss holds a* = pi(s) of this step's collocation points constant
+        inputs.pde_points = s_P
+        inputs.pde_controls = a_rows[:, 1:] if s_P is not None else None
+        # 4. exploration: epsilon-uniform, else Gaussian noise on the actor's control
+        noisy = torch.clamp(pi_env + self.explore_noise * self.half
+                            * inputs.at(inputs.explore_xi, row), min=self.lo, max=self.hi)
+        explore = inputs.at(inputs.explore_u, row) < self.epsilon
+        a = torch.where(explore.unsqueeze(-1), inputs.at(inputs.a_rand, row), noisy)
+        return s_env, a, a
+
+    def update(self, inputs: TD3StepInputs, row, upd: torch.Tensor, everyone: bool) -> None:
+        """5. sample ``S_D``; 6. the TD target; 7. both critics; 8. the delayed actor and
+        target updates (the module docstring), for the members ``upd``."""
+        self._update(inputs, row, upd, inputs.pde_controls, inputs.pde_points)
+
+    def _update(self, inputs: TD3StepInputs, row, upd: torch.Tensor, u_P, s_P) -> None:
+        K = self.K
+        s_D, a_D, r_D, s2_D, done_D = self.replay.sample(inputs.at(inputs.replay_u, row))
+        with torch.no_grad():  # 6. the TD target
+            eps = torch.clamp(self.target_noise * self.half * inputs.at(inputs.target_xi, row),
+                              min=-self.target_clip * self.half,
+                              max=self.target_clip * self.half)
+            a2 = torch.clamp(self.act(self.phi_hat, s2_D) + eps, min=self.lo, max=self.hi)
+            q2_pair = self.q_pair(self.theta_hat, s2_D, a2)
+            q2 = q2_pair.min(0).values if self.target_min else q2_pair.mean(0)
+            y = torch.where(done_D, r_D, r_D + q2)
+        # 7. both critics: the fused PIRL update of the 2K-member ensemble
+        work = inputs.workspace
+        two = lambda t: torch.cat((t, t))  # noqa: E731  (each member's batch for both twins)
+        work.s_D.copy_(two(torch.cat((s_D, a_D), -1)))
+        work.s_BP[:, :self.nB].copy_(two(inputs.at(inputs.s_B, row)))
+        if s_P is not None:
+            work.s_BP[:, self.nB:].copy_(two(torch.cat((s_P, u_P), -1)))
+        work.greedy(inputs.theta)
+        terms, grad = fused_terms_and_grad(
+            work, self.system, inputs.theta, work.zg[-1][:, :self.nB], s_D=work.s_D,
+            a_D=inputs.zero_D, y_D=two(y),
+            s_P=work.acts[0][:, work.p0:work.p1] if work.nc else None,
+            a_P=inputs.zero_P if work.nc else None, a_B=inputs.zero_B,
+            target_B=two(inputs.at(inputs.target_B, row)),
+            lam=self.lam, mu=self.mu, u_P=two(u_P) if work.nc else None)
+        upd2 = two(upd)
+        self.opt.step(grad, upd2)
+        t = terms.double()
+        self.ep_loss += 0.5 * (t[:K] + t[K:]) * upd.to(torch.float64).unsqueeze(-1)
+        self.ep_updates += upd
+        self.updates += upd
+        # 8. delayed actor and target updates
+        due = upd & (self.updates % self.policy_delay == 0)
+        if bool(due.any()):
+            phi = self.phi
+            (g_phi,) = torch.autograd.grad(self.actor_loss(phi, inputs.theta[:K], s_D).sum(),
+                                           phi)
+            self.opt_actor.step(g_phi, due)
+            w = (self.eta * due.to(self.dtype)).unsqueeze(-1)
+            self.theta_hat.lerp_(inputs.theta, two(w))
+            self.phi_hat.lerp_(phi.detach(), w)
+
+    # --- state -------------------------------------------------------------------------------
+    def _pairs(self, flat: torch.Tensor) -> torch.Tensor:
+        """``[2K, ...]`` (twins blockwise) -> ``[K, 2, ...]`` (member first)."""
+        return flat.reshape(2, self.K, *flat.shape[1:]).transpose(0, 1).clone()
+
+    def _unpairs(self, pairs) -> torch.Tensor:
+        t = torch.as_tensor(np.asarray(pairs))
+        return t.transpose(0, 1).reshape(2 * self.K, *t.shape[2:])
+
+    def weight_tree(self, model: EnsembleMLP, theta: torch.Tensor, paired: bool) -> dict:
+        tree = {}
+        for i, (w, b) in enumerate(model.layers(theta.detach())):
+            W, B = w.clone(), b.squeeze(1).clone()
+            tree[f"layer{i}"] = ({"W": self._pairs(W), "b": self._pairs(B)} if paired
+                                 else {"W": W, "b": B})
+        return tree
+
+    def state(self) -> dict:
+        oc = self.opt.state_dict()
+        return {
+            "weights": self.weight_tree(self.critic, self.theta, paired=True),
+            "actor": self.weight_tree(self.actor, self.phi, paired=False),
+            "target": {"theta": self._pairs(self.theta_hat), "phi": self.phi_hat.clone()},
+            "optim": {k: self._pairs(v) for k, v in oc.items()},
+            "optim_actor": self.opt_actor.state_dict(),
+            "replay": self.replay.state(),
+            "rng": self.streams.state(),
+            **self.env_state(),
+        }
+
+    def load(self, st: dict) -> None:
+        w = {f"layer{i}": {"W": self._unpairs(v["W"]), "b": self._unpairs(v["b"])}
+             for i, v in enumerate(st["weights"][f"layer{i}"] for i in range(
+                 self.critic.num_layers))}
+        with torch.no_grad():
+            self.theta.copy_(theta_from_weights(w, self.critic))
+            self.phi.copy_(theta_from_weights(st["actor"], self.actor))
+        # flat arrays of a checkpoint written before the aligned layout are re-laid out
+        th = self.critic.from_dense(self._unpairs(st["target"]["theta"])).to(self.dtype)
+        ph = self.actor.from_dense(torch.as_tensor(np.asarray(st["target"]["phi"]))
+                                   ).to(self.dtype)
+        if th.shape != self.theta.shape or ph.shape != self.phi.shape:
+            raise ValueError("the target networks' shapes do not match the networks'")
+        self.theta_hat, self.phi_hat = th.clone(), ph.clone()
+        self.opt.load_state_dict({k: self.critic.from_dense(self._unpairs(v)) if k in ("m", "v")
+                                  else self._unpairs(v) for k, v in st["optim"].items()})
+        self.opt_actor.load_state_dict(
+            {k: self.actor.from_dense(torch.as_tensor(np.asarray(v))) if k in ("m", "v")
+             else torch.as_tensor(np.asarray(v)) for k, v in st["optim_actor"].items()})
+        self.replay.load(st["replay"])
+        self.streams.load(st["rng"])
+        self.load_env_state(st)
+
+
+class TD3StepInputs(StepInputs):
+    """The step inputs of TD3-PIRL (:class:`pirl_cli.learn.ensemble.StepInputs`: the per-step tables
+    of each member's chunk of uniforms), the critics' workspace, and this step's collocation
+    points with the actor's controls there (set by :meth:`TD3Trainer.choose_action`)."""
+
+    def __init__(self, tr: TD3Trainer):
+        super().__init__(tr, lambda b: _chunk_inputs(tr, b))
+        self.theta = tr.theta.detach()
+        self.workspace = JetWorkspace(tr.critic, tr.nB, tr.nP, tr.nD, tr.system.noise_dim,
+                                             tr.with_pde)
+        K2 = 2 * tr.K
+        self.zero_D = torch.zeros(K2, tr.nD, dtype=torch.long)
+        self.zero_P = torch.zeros(K2, tr.nP, dtype=torch.long)
+        self.zero_B = torch.zeros(K2, tr.nB, dtype=torch.long)  # the Q column: index 0
+        self.pde_points = self.pde_controls = None
+
+
+def _box_normals(b: torch.Tensor, C: int, *shape: int) -> torch.Tensor:
+    nz = b.reshape(C, 2, -1)
+    return normals(nz[:, 0], nz[:, 1]).reshape(C, *shape)
+
+
+def _chunk_inputs(tr: TD3Trainer, b: torch.Tensor) -> dict[str, torch.Tensor]:
+    """One member's per-step inputs from its chunk of uniforms ``b [C, row]``."""
+    sl, C, m = tr.slices, b.shape[0], tr.control_dim
+    out = common_chunk_inputs(tr, b)
+    a_B = tr.lo + (tr.hi - tr.lo) * b[:, sl["boundary_action"]].reshape(C, tr.nB, m)
+    out.update({
+        "a_rand": tr.lo + (tr.hi - tr.lo) * b[:, sl["random_action"]],
+        "explore_xi": _box_normals(b[:, sl["explore_noise"]], C, m),
+        "s_B": torch.cat((out["s_B"], a_B), -1),
+        "target_xi": _box_normals(b[:, sl["target_noise"]], C, tr.nD, m),
+    })
+    return out

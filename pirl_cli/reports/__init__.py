@@ -1,0 +1,2 @@
+"""Reports: comparisons of runs, statistics, the paper's reproduction and the systems report.
+Imports jobs and below."""
