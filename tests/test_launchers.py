@@ -397,7 +397,7 @@ def test_two_joblib_sweeps_in_one_process_return_every_run(tmp_path):
     """The campaigns (reproduce, systems) run several sweeps through run_task in one process;
     joblib's reused workers must report each sweep's runs to that sweep (a results file named
     in the job's config, not only inherited from the environment of the first sweep)."""
-    from pirl_cli.tasks import run_task
+    from pirl_cli.jobs.tasks import run_task
 
     common = ["-m", "seed=0,1", "episodes=1", "tau=0.5", "tau_D=0.5", "progress=false",
               "hydra/launcher=joblib", "hydra.launcher.n_jobs=2"]
