@@ -23,8 +23,12 @@ import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, open_dict
 
+from pirl_cli.config import register_schema
 from pirl_cli.errors import UserError, one_line
 from pirl_cli.storage import atomic_write_bytes
+
+# conf/config.yaml names the schema (pirl_schema): in Hydra's ConfigStore before any task runs
+register_schema()
 
 RESULTS_ENV = "PIRL_RESULTS_FILE"
 CONFIG_MODULE = "pirl_cli.conf"

@@ -58,7 +58,10 @@ class MemberStreams:
             self.pos[k] += 1
 
     def next(self) -> torch.Tensor:
-        """Advance every member; their current rows ``[K, row]``."""
+        """Advance every member; their current rows ``[K, row]``.
+
+        The whole-ensemble form of :meth:`advance` plus a read, for the tests
+        (tests/test_problem.py); the trainers advance and read through their step inputs."""
         self.advance()
         return torch.stack([self.buf[k, p - 1] for k, p in enumerate(self.pos)])
 

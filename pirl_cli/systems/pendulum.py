@@ -115,7 +115,10 @@ class Pendulum(System):
         return torch.clamp(u, -self.u_max, self.u_max)[..., None]
 
     def energy(self, x: torch.Tensor) -> torch.Tensor:
-        """``omega^2 / 2 + (g / l) cos(theta)`` per unit inertia: conserved for ``b = u = 0``."""
+        """``omega^2 / 2 + (g / l) cos(theta)`` per unit inertia: conserved for ``b = u = 0``.
+
+        Not used by pirl itself: it is the invariant the tests check the dynamics against
+        (tests/test_systems.py), kept on the system a user may check their own changes with."""
         return 0.5 * x[..., 1] ** 2 + (self.g / self.l) * torch.cos(x[..., 0])
 
     def describe(self) -> dict:

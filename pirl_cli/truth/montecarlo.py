@@ -73,7 +73,8 @@ def greedy_policy(system: System, q_fn: Callable[[torch.Tensor, torch.Tensor], t
     """Greedy policy of a q-function: ``u = actions[argmax_a q_fn(n_remaining, x)[:, a]]``.
 
     ``q_fn(n_remaining [B], x [B, n]) -> [B, A]`` (e.g. a learned ``Q([n * dt, x], .)``); ties
-    go to the lowest action index.
+    go to the lowest action index. For scripts and the tests (the DP's greedy policy in
+    tests/test_dp*.py): pirl's own jobs build their policies in :mod:`pirl_cli.jobs.critic`.
     """
     acts = system.actions
 

@@ -257,7 +257,10 @@ class DPSolution:
         return self._need_system().eval_set(name)
 
     def grid_mean(self, name: str, n: int | None = None) -> float:
-        """Mean of ``V_n`` over the system's evaluation set ``name`` (:meth:`mean_on`)."""
+        """Mean of ``V_n`` over the system's evaluation set ``name`` (:meth:`mean_on`).
+
+        A convenience for scripts and the tests (tests/test_dp.py pins the paper's grid means
+        with it); pirl's jobs call :meth:`mean_on` with the set they resolved."""
         return self.mean_on(self._named(name), n)
 
     def grid_values(self, name: str, n: int | None = None) -> np.ndarray:
