@@ -22,11 +22,14 @@ On the way it checks, per system, that
 
 - our path is the fused one: ``Trainer.step`` calls
 :func:`pirl_cli.learn.losses.fused_terms_and_grad`
-  once per update and never the reference implementations (``loss_terms``, ``pde_residual``,
-  ``EnsembleMLP.jet``, sentinels that count and call through; they stay in place while timing);
+  once per update and never the reference implementations (``reference_loss_terms``,
+  ``reference_pde_residual``,
+  ``EnsembleMLP.reference_jet``, sentinels that count and call through; they stay in place while
+  timing);
 - the three implementations compute the same mathematics on one batch of the system's own
   ``S_D`` (from the naive replay memory), ``S_P``, ``S_B``: the fused function, the autograd
-  reference :func:`pirl_cli.learn.losses.loss_terms` and the naive update's loss (with the trainer's
+  reference :func:`pirl_cli.learn.losses.reference_loss_terms` and the naive update's loss (with
+  the trainer's
   weights), terms and gradients, in float64 (tight) and the fused one in float32 (the training
   dtype; loose); for a diagonal sigma also the naive per-entry trace of ``bench_update.py``.
 
@@ -91,14 +94,14 @@ class Sentinels:
     ``JetWorkspace.backward``; and the reference implementations that training must never call.
     """
 
-    REFERENCE = ("loss_terms", "pde_residual", "EnsembleMLP.jet")
+    REFERENCE = ("reference_loss_terms", "reference_pde_residual", "EnsembleMLP.reference_jet")
 
     def __init__(self):
         self.calls = {k: 0 for k in (*self.REFERENCE, "fused", "ws_backward")}
         self.counting = True
-        self.orig_loss_terms = losses_mod.loss_terms
-        self.orig_pde_residual = losses_mod.pde_residual
-        self.orig_jet = EnsembleMLP.jet
+        self.orig_loss_terms = losses_mod.reference_loss_terms
+        self.orig_pde_residual = losses_mod.reference_pde_residual
+        self.orig_jet = EnsembleMLP.reference_jet
         self.orig_fused = dqn_mod.fused_terms_and_grad
         self.orig_backward = JetWorkspace.backward
 
@@ -120,13 +123,13 @@ class Sentinels:
 
     def install_reference(self) -> None:
         """Sentinels on the reference implementations, in every pirl_cli module holding them."""
-        for key, orig in (("loss_terms", self.orig_loss_terms),
-                          ("pde_residual", self.orig_pde_residual)):
+        for key, orig in (("reference_loss_terms", self.orig_loss_terms),
+                          ("reference_pde_residual", self.orig_pde_residual)):
             w = self._wrap(key, orig)
             for mod in [m for n, m in sys.modules.items() if n.startswith("pirl_cli")]:
                 if getattr(mod, key, None) is orig:
                     setattr(mod, key, w)
-        EnsembleMLP.jet = self._wrap("EnsembleMLP.jet", self.orig_jet)
+        EnsembleMLP.reference_jet = self._wrap("EnsembleMLP.reference_jet", self.orig_jet)
 
     def install_hot(self) -> None:
         dqn_mod.fused_terms_and_grad = self._wrap("fused", self.orig_fused)
@@ -389,7 +392,7 @@ def check_agreement(name: str, tr: DQNTrainer, naive: Naive) -> bool:
         results[dtype] = (terms[0, :3].clone(), grad[0].clone())
         if dtype is torch.float32:
             break
-        # the autograd reference (loss_terms on EnsembleMLP.jet)
+        # the autograd reference (reference_loss_terms on EnsembleMLP.reference_jet)
         with SENT.off():
             t = SENT.orig_loss_terms(model, s, s_D=b["s_D"], a_D=a_D[None], y_D=y_D, s_P=b["s_P"],
                                      a_P=a_P, s_B=b["s_B"], a_B=a_B, target_B=b["t_B"])

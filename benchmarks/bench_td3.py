@@ -28,7 +28,8 @@ On the way it checks, per system, that
 
 - our path is the fused one: every ``TD3Trainer.step`` makes one update per member through
   :func:`pirl_cli.learn.losses.fused_terms_and_grad` (one call) and never calls the reference
-  implementations (``loss_terms``, ``pde_residual``, ``EnsembleMLP.jet``);
+  implementations (``reference_loss_terms``, ``reference_pde_residual``,
+  ``EnsembleMLP.reference_jet``);
 - the naive update and ours compute the same mathematics on one update of our trainer (K = 1):
   its sampled batch (replay sample, ``S_P``, ``S_B`` with their box actions, target noise) and
   its weights before the step are fed to the naive update's own functions, which must give the
@@ -287,7 +288,7 @@ class Sentinels:
     """Counting call-through wrappers: ``fused`` (``pirl_cli.learn.td3``'s name, on the hot path)
     and the reference implementations that training must never call."""
 
-    REFERENCE = ("loss_terms", "pde_residual", "EnsembleMLP.jet")
+    REFERENCE = ("reference_loss_terms", "reference_pde_residual", "EnsembleMLP.reference_jet")
 
     def __init__(self):
         self.calls = {k: 0 for k in (*self.REFERENCE, "fused")}
@@ -304,13 +305,14 @@ class Sentinels:
         if self.installed:
             return
         self.installed = True
-        for key in ("loss_terms", "pde_residual"):
+        for key in ("reference_loss_terms", "reference_pde_residual"):
             orig = getattr(losses_mod, key)
             w = self._wrap(key, orig)
             for mod in [m for n, m in sys.modules.items() if n.startswith("pirl_cli")]:
                 if getattr(mod, key, None) is orig:
                     setattr(mod, key, w)
-        EnsembleMLP.jet = self._wrap("EnsembleMLP.jet", EnsembleMLP.jet)
+        EnsembleMLP.reference_jet = self._wrap("EnsembleMLP.reference_jet",
+                                               EnsembleMLP.reference_jet)
 
     def reference_calls(self) -> int:
         return sum(self.calls[k] for k in self.REFERENCE)

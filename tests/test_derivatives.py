@@ -13,7 +13,7 @@ import pytest
 import torch
 from torch.func import hessian, jacfwd
 
-from pirl_cli.learn.losses import augmented_directions, fused_terms_and_grad, loss_terms
+from pirl_cli.learn.losses import augmented_directions, fused_terms_and_grad, reference_loss_terms
 from pirl_cli.learn.model import EnsembleMLP
 from pirl_cli.learn.workspace import JetWorkspace
 from pirl_cli.systems.base import System
@@ -103,7 +103,7 @@ def test_jet_matches_torch_func(act):
     s = bt["s_P"]
     v, dirs = augmented_directions(system, s, system.actions[bt["a_P"]])
     assert dirs.shape == (2, 5, 3, 3)
-    q_extra, q, d1, d2 = net.jet(bt["s_D"], s, v, dirs)
+    q_extra, q, d1, d2 = net.reference_jet(bt["s_D"], s, v, dirs)
     q_ref, d1_ref, d2_ref = _reference_jet(net, s, v, dirs)
     assert torch.allclose(q, q_ref, atol=1e-12, rtol=1e-10)
     assert torch.allclose(q_extra, net(bt["s_D"]), atol=1e-12, rtol=1e-10)
@@ -200,7 +200,7 @@ def _fused(net, system, bt, lam, mu, with_pde=True):
 
 def _autograd_jet(net, system, bt, lam, mu, with_pde=True):
     keys = ("s_D", "a_D", "y_D", "s_P", "a_P", "s_B", "a_B", "target_B")
-    t = loss_terms(net, system, **{k: bt[k] for k in keys}, with_pde=with_pde)
+    t = reference_loss_terms(net, system, **{k: bt[k] for k in keys}, with_pde=with_pde)
     total = t["data"] + lam * t["pde"] + mu * t["boundary"]
     (grad,) = torch.autograd.grad(total.sum(), net.theta)
     return t, total, grad

@@ -73,7 +73,7 @@ def test_jet_and_workspace_match_torch_func_with_a_map(act):
     u = system.actions[bt["a_P"]]
     v, dirs = augmented_directions(system, bt["s_P"], u)
     q_ref, d1_ref, d2_ref = _reference_jet(net, bt["s_P"], v, dirs)
-    _, q, d1, d2 = net.jet(bt["s_D"], bt["s_P"], v, dirs)
+    _, q, d1, d2 = net.reference_jet(bt["s_D"], bt["s_P"], v, dirs)
     assert torch.allclose(q, q_ref, atol=1e-12, rtol=1e-10)
     assert torch.allclose(d1, d1_ref, atol=1e-11, rtol=1e-10)
     assert torch.allclose(d2, d2_ref, atol=1e-10, rtol=1e-10)

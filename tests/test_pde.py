@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import torch
 
-from pirl_cli.learn.losses import pde_residual
+from pirl_cli.learn.losses import reference_pde_residual
 from pirl_cli.learn.model import EnsembleMLP
 from pirl_cli.systems import Beard
 
@@ -49,7 +49,7 @@ def test_residual_matches_closed_form():
     g = torch.Generator().manual_seed(1)
     s = torch.rand(1, 50, 3, generator=g, dtype=torch.float64) * 2 - 1
     a = torch.randint(0, 5, (1, 50), generator=g)
-    got, _, q = pde_residual(net, system, s, a)
+    got, _, q = reference_pde_residual(net, system, s, a)
     want = _hand_residual(system, s[0], a[0], w, b, c)
     assert torch.allclose(got[0], want, atol=1e-6, rtol=0)
     # Q itself is the closed form too (no squashing of the output)
@@ -67,7 +67,7 @@ def test_half_and_time_sign_are_pinned():
     net = _one_unit_net(w, 0.4, c, d)
     s = torch.tensor([[[0.5, 0.3, 0.6]]], dtype=torch.float64)
     a = torch.tensor([[2]])
-    got = pde_residual(net, system, s, a)[0][0, 0].detach()
+    got = reference_pde_residual(net, system, s, a)[0][0, 0].detach()
     t = torch.tanh(s[0, 0] @ w + 0.4)
     x = s[0, 0, 1:]
     f = system.drift(x, system.actions[2])
@@ -88,7 +88,7 @@ def test_action_value_not_index_in_drift():
                         torch.zeros(5, dtype=torch.float64))
     s = torch.zeros(1, 1, 3, dtype=torch.float64)  # x = 0: dx2/dt = u
     for a, u in enumerate(system.actions[:, 0].tolist()):
-        got = pde_residual(net, system, s, torch.tensor([[a]]))[0]
+        got = reference_pde_residual(net, system, s, torch.tensor([[a]]))[0]
         assert torch.isclose(got[0, 0], torch.tensor(u, dtype=torch.float64), atol=1e-12)
 
 

@@ -18,8 +18,8 @@
 Every function returns per-member values ``[K]`` so that the logged terms are raw and the caller
 weights them (DeepReach style).
 
-Two implementations of the same mathematics: :func:`loss_terms` (plain torch ops on
-:meth:`EnsembleMLP.jet`, differentiated by autograd: the reference) and
+Two implementations of the same mathematics: :func:`reference_loss_terms` (plain torch ops on
+:meth:`EnsembleMLP.reference_jet`, differentiated by autograd: the reference) and
 :func:`fused_terms_and_grad` (the training hot path: :class:`pirl_cli.learn.workspace.JetWorkspace`
 with its
 hand-written reverse pass; returns the terms and ``d L / d theta`` without autograd). The tests
@@ -48,7 +48,7 @@ def augmented_directions(
     return v, dirs
 
 
-def pde_residual(
+def reference_pde_residual(
     model: EnsembleMLP, system: System, s: torch.Tensor, a_star: torch.Tensor,
     s_extra: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -62,7 +62,7 @@ def pde_residual(
     v, dirs = augmented_directions(system, s, u)
     if s_extra is None:
         s_extra = s[:, :0]
-    q_extra, q, d1, d2 = model.jet(s_extra, s, v, dirs)
+    q_extra, q, d1, d2 = model.reference_jet(s_extra, s, v, dirs)
     idx = a_star.unsqueeze(-1)
     w_p = d1.gather(-1, idx).squeeze(-1) + 0.5 * d2.gather(-1, idx).squeeze(-1)
     return w_p, q_extra, q
@@ -86,7 +86,7 @@ def td_target(
 
 
 
-def loss_terms(
+def reference_loss_terms(
     model: EnsembleMLP,
     system: System,
     *,
@@ -113,7 +113,7 @@ def loss_terms(
     E_D = s_D.shape[1]
     extra = torch.cat((s_D, s_B), dim=1)
     if with_pde:
-        w_p, q_extra, _ = pde_residual(model, system, s_P, a_P, s_extra=extra)
+        w_p, q_extra, _ = reference_pde_residual(model, system, s_P, a_P, s_extra=extra)
         pde = (w_p**2).mean(dim=-1)
     else:
         q_extra = model(extra)
@@ -178,7 +178,7 @@ def fused_terms_and_grad(
     a_B: torch.Tensor | None, target_B: torch.Tensor,
     lam: float, mu: float, u_P: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """The hand-differentiated hot path of :func:`loss_terms` (same mathematics).
+    """The hand-differentiated hot path of :func:`reference_loss_terms` (same mathematics).
 
     ``ws`` is a :class:`pirl_cli.learn.workspace.JetWorkspace` on which
     :meth:`~JetWorkspace.greedy` has
@@ -186,7 +186,7 @@ def fused_terms_and_grad(
     ``S_B``. Returns ``(terms [K, 4], grad [K, P])``: the raw ``data``, ``pde``, ``boundary``
     terms and ``total = data + lam pde + mu boundary`` per member, and
     ``d total_k / d theta_k`` (both buffers of the workspace, overwritten by the next call).
-    ``a_B=None`` imposes the boundary condition on every action, as in :func:`loss_terms`.
+    ``a_B=None`` imposes the boundary condition on every action, as in :func:`reference_loss_terms`.
     ``u_P`` (an actor-critic's ``a* = pi(s_P)``, values ``[K, n_P, m]``) replaces the greedy
     indices ``a_P`` as the control of the residual; ``a_P`` then only selects the output
     (a single-output critic: zeros).

@@ -17,8 +17,9 @@ layer's matmul with the primal rows. The result is exact (no finite differences)
 
 Two implementations:
 
-- :meth:`EnsembleMLP.jet` -- plain torch ops, differentiable by autograd (the reference path,
-  used by :func:`pirl_cli.learn.losses.loss_terms`; both by the tests only).
+- :meth:`EnsembleMLP.reference_jet` -- plain torch ops, differentiable by autograd (the reference
+path,
+  used by :func:`pirl_cli.learn.losses.reference_loss_terms`; both by the tests only).
 - :class:`pirl_cli.learn.workspace.JetWorkspace` -- the training hot path: preallocated row
   buffers, the greedy forward and the PDE jet sharing one buffer, the PDE residual carried as
   one combined row
@@ -279,7 +280,7 @@ class EnsembleMLP(nn.Module):
                 a = self._phi(a)
         return a if a.shape[1] == B else a[:, :B]
 
-    def jet(
+    def reference_jet(
         self,
         s_extra: Tensor,
         s: Tensor,

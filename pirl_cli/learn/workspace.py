@@ -1,7 +1,8 @@
 """The fused derivative workspace: preallocated buffers and a hand-written forward and reverse
 pass of the PINN update for all K members at once (the training hot path).
 
-It computes what :meth:`pirl_cli.learn.model.EnsembleMLP.jet` (the plain reference, autograd on
+It computes what :meth:`pirl_cli.learn.model.EnsembleMLP.reference_jet` (the plain reference,
+autograd on
 torch ops) computes, and ``tests/test_derivatives.py`` pins the two together; the recurrences
 are in :mod:`pirl_cli.learn.model`'s docstring.
 """
@@ -70,8 +71,8 @@ class JetWorkspace:
         e_g_y_c               e g_{c,y};  tc_product: t_z * g_{t,y} elementwise
         g_W, g_b              dL/dW, dL/db of the layer (contiguous; joined into grad)
 
-    The plain implementation of the same mathematics is :meth:`EnsembleMLP.jet` (autograd on
-    torch ops); ``tests/test_derivatives.py`` pins this one to it and to ``torch.func``.
+    The plain implementation of the same mathematics is :meth:`EnsembleMLP.reference_jet` (autograd
+    on torch ops); ``tests/test_derivatives.py`` pins this one to it and to ``torch.func``.
 
     Why it looks like this (CPU, small tensors, so the cost is per operation): every buffer and
     every view into it is made once; pre-activations of the greedy rows (``zg``) and of the others
