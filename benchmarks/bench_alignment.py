@@ -14,9 +14,8 @@ The two settings to compare run as separate processes (MKL reads its mode once):
     .venv/bin/python benchmarks/bench_alignment.py                       # strict, aligned
     PIRL_BLAS_STRICT=0 .venv/bin/python benchmarks/bench_alignment.py    # MKL's default mode
 
-and the layout's cost by running this script against a checkout from before the padding with
-``MKL_CBWR=AUTO,STRICT`` set (its ``pirl_cli`` does not set the mode itself). The README's
-"Reproducibility" section quotes the ratios of one interleaved run.
+and the layout's cost with ``--unaligned`` (``ALIGN = 1``: no padding, the back-to-back layout
+from before it). The README's "Reproducibility" section quotes the ratios of one paired run.
 """
 
 from __future__ import annotations
@@ -67,17 +66,20 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--steps", type=int, default=200)
     ap.add_argument("--blocks", type=int, default=15)
+    ap.add_argument("--unaligned", action="store_true",
+                    help="ALIGN = 1: the back-to-back layout from before the padding (its cost)")
     args = ap.parse_args()
+    if args.unaligned:
+        from pirl_cli.learn import model
+
+        model.ALIGN = 1
     steps, blocks = (50, 7) if args.quick else (args.steps, args.blocks)
     torch.set_num_threads(1)
-    try:
-        from pirl_cli import blas
+    from pirl_cli import blas
+    from pirl_cli.learn import model
 
-        out("blas_mode", blas.mode())
-    except ImportError:  # a checkout from before pirl_cli.blas
-        import os
-
-        out("blas_mode", f"MKL_CBWR={os.environ.get('MKL_CBWR', '')!r} (set outside pirl)")
+    out("blas_mode", blas.mode())
+    out("align", model.ALIGN)
     trainers = {K: _trainer(K) for K in (1, 8)}
     crit = trainers[8].model
     s_eval = torch.rand(8, 10001, 3, generator=torch.Generator().manual_seed(0))
