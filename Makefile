@@ -37,8 +37,9 @@ run: install
 	$(BIN)/pirl train episodes=1000 hydra.run.dir=outputs/make-run
 	$(BIN)/pirl evaluate outputs/make-run/checkpoint.h5
 
+# two workers (pytest-xdist): 10.4 min instead of 19.4 on the 2-core machine
 test: install
-	$(BIN)/python -m pytest -q -m "not slow"
+	$(BIN)/python -m pytest -q -n 2 -m "not slow"
 
 test-all: install
 	$(BIN)/python -m pytest -q
