@@ -10,9 +10,8 @@ For every system (``system=<name>``, the tuned default ``algorithm=pirl`` with i
   -> A``, ``torch.optim.Adam``, one environment step (reach-avoid semantics where the system is
   reach-avoid) and one gradient step per update, a replay memory, ``S_P`` and ``S_B`` from
   :func:`pirl_cli.learn.problem.pde_points` / :func:`~pirl_cli.learn.problem.boundary_points`, the
-  PDE
-  residual ``-dQ/dh + dQ/dx . f(x, a*) + 1/2 sum_j sigma_j^T Hess_x Q sigma_j`` by autograd double
-  backward (one Hessian-vector product per noise column ``sigma_j`` of ``sigma(x, a*)``, with
+  PDE residual ``-dQ/dh + dQ/dx . f(x, a*) + 1/2 sum_j sigma_j^T Hess_x Q sigma_j`` by autograd
+  double backward (one Hessian-vector product per noise column ``sigma_j`` of ``sigma(x, a*)``, with
   ``create_graph=True``), the boundary loss over every action;
 - ``ours_K1``, ``ours_K8``: ``Trainer.step`` (environment step + update of K members at once),
   reported per update per seed (step time / K), after ``learning_starts`` (every timed step
