@@ -24,7 +24,7 @@ import torch
 
 from pirl_cli.learn.ensemble import EnsembleRun, StepInputs, common_chunk_inputs
 from pirl_cli.learn.losses import fused_terms_and_grad, td_target
-from pirl_cli.learn.model import EnsembleMLP, pad_rows, theta_from_weights
+from pirl_cli.learn.model import EnsembleMLP, theta_from_weights
 from pirl_cli.learn.optim import MaskedAdam
 from pirl_cli.learn.replay import EnsembleReplay
 from pirl_cli.learn.settings import DQNSettings
@@ -85,9 +85,9 @@ class DQNTrainer(EnsembleRun):
         workspace = inputs.workspace
         s_D, a_D, r_D, s2_D, done_D = self.replay.sample(inputs.at(inputs.replay_u, row))
         # 6. TD target from the target network
-        q_online = (_forward(self.model, inputs.online_layers(self), s2_D) if self.double_q
+        q_online = (self.model.forward_layers(inputs.online_layers(self), s2_D) if self.double_q
                     else None)
-        y_D = td_target(_forward(self.model, inputs.target_layers(self), s2_D), r_D, done_D,
+        y_D = td_target(self.model.forward_layers(inputs.target_layers(self), s2_D), r_D, done_D,
                         q_online)
         terms, grad = fused_terms_and_grad(
             workspace, self.system, inputs.theta, inputs.q_B, s_D=s_D, a_D=a_D, y_D=y_D,
@@ -148,19 +148,6 @@ class DQNTrainer(EnsembleRun):
 
 
 # --- hot-path helpers (DQNTrainer.choose_action / DQNTrainer.update) ----------------------
-def _forward(model: EnsembleMLP, layers: list, s: torch.Tensor) -> torch.Tensor:
-    """``model(s, theta)`` from precomputed layer views of a ``theta`` that needs no grad (the
-    batch padded to aligned rows and trimmed, as in :meth:`EnsembleMLP.forward`)."""
-    B = s.shape[1]
-    a = pad_rows(s)
-    last = len(layers) - 1
-    for i, (w, b) in enumerate(layers):
-        a = torch.baddbmm(b, a, w)
-        if i < last:
-            a = model.act.phi(a)
-    return a if a.shape[1] == B else a[:, :B]
-
-
 class DQNStepInputs(StepInputs):
     """The step inputs of DQN-PIRL (:class:`pirl_cli.learn.ensemble.StepInputs`: the per-step tables
     of each member's chunk of uniforms, here with the random actions ``a_rand`` and the

@@ -270,9 +270,13 @@ class EnsembleMLP(nn.Module):
         """``Q(s, .)`` for ``s [K, B, in_dim]`` -> ``[K, B, out_dim]`` (``theta`` default: own).
 
         The batch is padded to ``aligned(B)`` rows and trimmed (see :data:`ALIGN`)."""
+        return self.forward_layers(self.effective_layers(theta), s)
+
+    def forward_layers(self, layers: list[tuple[Tensor, Tensor]], s: Tensor) -> Tensor:
+        """:meth:`forward` through given layers ``[(W, b), ...]`` (e.g. views of a target
+        network cached by the caller, so the hot path does not rebuild them every step)."""
         B = s.shape[1]
         a = pad_rows(s)
-        layers = self.effective_layers(theta)
         last = len(layers) - 1
         for i, (w, b) in enumerate(layers):
             a = torch.baddbmm(b, a, w)
