@@ -22,7 +22,10 @@ num_seeds: 1        # K independent runs trained together in one process (an ens
 device: cpu
 dtype: float32
 threads: 1          # torch intra-op threads (1 is fastest for these tiny networks)
-progress: true      # rich progress bar on stderr (off when stderr is not a terminal)
+progress: null      # progress on stderr: null = a bar on a terminal only, true = always
+                    # (plain lines when not a terminal), false = never
 checkpoint_every: 500   # episodes between checkpoints (and one at the end)
 snapshots: []       # episode counts at which to keep a copy: checkpoint_ep{E}.h5
 resume: null        # path of a checkpoint.h5 to continue from
+overwrite: false    # true: empty a run directory that holds another run's results first
+logger: none        # none | tensorboard (pip install 'pirl-cli[tensorboard]'; logdir: run dir)

@@ -92,10 +92,15 @@ class PirlConfig:
     device: str = "cpu"
     dtype: str = "float32"
     threads: int = 1
-    progress: bool = True
+    # null: a progress bar only on a terminal; true: always (plain lines elsewhere); false: never
+    progress: bool | None = None
     checkpoint_every: int = 500
     snapshots: list[int] = field(default_factory=list)
     resume: str | None = None
+    # true: a run directory holding another run's results is emptied first (issue 22 item 1)
+    overwrite: bool = False
+    # none | tensorboard (live curves of every metrics column, the run dir as logdir; issue 22)
+    logger: str = "none"
 
 
 def register_schema() -> None:

@@ -31,7 +31,8 @@ from pirl_cli.storage import (
 )
 
 # keys a resumed run may change; every other key must match the checkpoint's config
-RESUMABLE_KEYS = {"episodes", "progress", "checkpoint_every", "threads", "resume", "device"}
+RESUMABLE_KEYS = {"episodes", "progress", "checkpoint_every", "threads", "resume", "device",
+                  "overwrite", "logger"}
 
 
 def save_checkpoint(path: Path, state: dict, records: list[list[tuple]], *, system: str,

@@ -36,7 +36,7 @@ from pirl_cli.storage import (
 
 COMPARE_FORMAT = "pirl-comparison"
 IGNORED_KEYS = {"seed", "resume", "progress", "threads", "device", "checkpoint_every",
-                "episodes", "num_seeds"}
+                "episodes", "num_seeds", "overwrite", "logger"}
 
 
 def find_runs(paths: list[str]) -> list[Path]:
