@@ -37,6 +37,18 @@ Input normalisation (``network.normalize_inputs``, :class:`InputMap`): the netwo
 ``s`` and raw tangents: a tangent row has no bias, so it gets ``t W_0' = (t r) W_0``, exactly the
 chain rule of ``s -> s'``. The parameters stay ``(W_0, b_0)``; the workspace's reverse pass maps
 its gradients back: ``dL/dW_0 = diag(r) (dL/dW_0' - c^T dL/db_0')``, ``dL/db_0 = dL/db_0'``.
+
+Periodic inputs (``network.periodic_inputs``, issue 20 item 2; :attr:`InputMap.periodic`): an
+input ``s_c`` that is an angle (a system's periodic coordinate ``i`` is input ``c = 1 + i`` of
+``s = [h, x]``) enters the first layer as ``(cos s_c, sin s_c)``, so ``s_c = -pi`` and ``pi``
+are one input. The encoded input is ``e = phi(s) = [s with cos s_c in column c | sin s_c for
+each periodic c]`` (width ``d + p``); the affine map, if any, acts on ``e`` with shift 0 and
+scale 1 on the cos/sin columns (they are in ``[-1, 1]`` already). ``phi`` is a fixed map (no
+parameters), so the jet starts one step earlier, at ``e``: by the chain rule a first-order
+tangent ``t`` enters as ``J_phi t`` (``d cos = -sin s_c t_c``, ``d sin = cos s_c t_c``, the other
+columns as they are) and the second-order row ``S`` (0 at ``s``: the directions are constant)
+as ``sum_j H_phi[t_j, t_j]`` (``-cos s_c t_{j,c}^2``, ``-sin s_c t_{j,c}^2``). The loss gradient is
+w.r.t. theta only, so nothing flows back through ``phi``.
 """
 
 from __future__ import annotations
@@ -114,19 +126,41 @@ class InputMap:
 
     shift: Tensor  # [d]
     scale: Tensor  # [d]
+    # input indices seen as (cos, sin) (module docstring; issue 20 item 2): their shift and
+    # scale are not used
+    periodic: tuple[int, ...] = ()
 
     @staticmethod
-    def from_bounds(lo: Sequence[float], hi: Sequence[float]) -> InputMap:
+    def from_bounds(lo: Sequence[float], hi: Sequence[float],
+                    periodic: Sequence[int] = ()) -> InputMap:
         """The map of the box ``prod_i [lo_i, hi_i]`` onto ``[-1, 1]^d`` (a degenerate side
         keeps scale 1)."""
         lo_t = torch.as_tensor([float(v) for v in lo], dtype=torch.float64)
         hi_t = torch.as_tensor([float(v) for v in hi], dtype=torch.float64)
         width = hi_t - lo_t
         scale = torch.where(width > 0, 2.0 / torch.where(width > 0, width, 1.0), 1.0)
-        return InputMap((lo_t + hi_t) / 2, scale)
+        return InputMap((lo_t + hi_t) / 2, scale, tuple(int(c) for c in periodic))
+
+    @staticmethod
+    def identity(d: int, periodic: Sequence[int] = ()) -> InputMap:
+        """No affine map (shift 0, scale 1), only the periodic encoding of ``periodic``."""
+        return InputMap(torch.zeros(int(d), dtype=torch.float64),
+                        torch.ones(int(d), dtype=torch.float64), tuple(int(c) for c in periodic))
 
     def to(self, dtype: torch.dtype) -> InputMap:
-        return InputMap(self.shift.to(dtype), self.scale.to(dtype))
+        return InputMap(self.shift.to(dtype), self.scale.to(dtype), self.periodic)
+
+    def encoded(self) -> InputMap | None:
+        """The affine part as a map of the encoded input ``[s | sin of the periodic inputs]``
+        (shift 0, scale 1 on the cos and sin columns), or None where it is the identity."""
+        p = len(self.periodic)
+        shift = torch.cat((self.shift, self.shift.new_zeros(p)))
+        scale = torch.cat((self.scale, self.scale.new_ones(p)))
+        for c in self.periodic:
+            shift[c], scale[c] = 0.0, 1.0
+        if bool((shift == 0).all()) and bool((scale == 1).all()):
+            return None
+        return InputMap(shift, scale)
 
     def fold(self, W: Tensor, b: Tensor) -> tuple[Tensor, Tensor]:
         """``(W' = diag(scale) W, b' = b - shift W')`` for ``W [K, d, h]``, ``b [K, 1, h]``
@@ -147,15 +181,27 @@ ACTIVATIONS: dict[str, Activation] = {
 }
 
 
-def run_input_map(cfg, system, tau: float, control: bool = False) -> InputMap | None:
-    """A run's input map: :func:`pirl_cli.learn.problem.input_bounds` onto ``[-1, 1]`` when
-    ``network.normalize_inputs`` (absent from configs saved before it existed: off), else
-    None."""
-    if not bool(cfg.network.get("normalize_inputs", False)):
-        return None
+def input_map_for(system, tau: float, control: bool, normalize: bool,
+                  periodic: bool) -> InputMap | None:
+    """The networks' input map: :func:`pirl_cli.learn.problem.input_bounds` onto ``[-1, 1]``
+    when ``normalize`` (``network.normalize_inputs``), the system's periodic coordinates
+    (inputs ``1 + i``) as ``(cos, sin)`` when ``periodic`` (``network.periodic_inputs``; a
+    system without periodic coordinates: no encoding); None when neither applies."""
+    cols = tuple(1 + int(i) for i in (getattr(system, "periodic", ()) or ())) if periodic else ()
+    if not normalize:
+        return InputMap.identity(1 + system.state_dim + (system.control_dim if control else 0),
+                                 cols) if cols else None
     from pirl_cli.learn.problem import input_bounds
 
-    return InputMap.from_bounds(*input_bounds(system, tau, control))
+    return InputMap.from_bounds(*input_bounds(system, tau, control), cols)
+
+
+def run_input_map(cfg, system, tau: float, control: bool = False) -> InputMap | None:
+    """A run's input map from its config (:func:`input_map_for`; ``network.normalize_inputs``
+    and ``network.periodic_inputs``, absent from configs saved before they existed: off)."""
+    net = cfg.network
+    return input_map_for(system, tau, control, bool(net.get("normalize_inputs", False)),
+                         bool(net.get("periodic_inputs", False)))
 
 
 class EnsembleMLP(nn.Module):
@@ -189,7 +235,19 @@ class EnsembleMLP(nn.Module):
         if input_map is not None and tuple(input_map.shift.shape) != (int(in_dim),):
             raise ValueError(f"the input map has {tuple(input_map.shift.shape)} coordinates, "
                              f"the network {in_dim}")
-        self.input_map = None if input_map is None else input_map.to(dtype)
+        # periodic inputs: the first layer sees [s (cos in the periodic columns) | their sin]
+        self.periodic = () if input_map is None else tuple(input_map.periodic)
+        if len(set(self.periodic)) != len(self.periodic) or not all(
+                0 <= c < int(in_dim) for c in self.periodic):
+            raise ValueError(f"periodic inputs {self.periodic} are not distinct columns of "
+                             f"the network's {in_dim} inputs")
+        self.in_dim = int(in_dim)  # the raw input width; sizes[0] the first layer's
+        if self.periodic:
+            enc = input_map.encoded()
+            self.input_map = None if enc is None else enc.to(dtype)
+            self._periodic_index = torch.tensor(self.periodic, dtype=torch.long)
+        else:
+            self.input_map = None if input_map is None else input_map.to(dtype)
         if activation not in ACTIVATIONS:
             raise ValueError(
                 f"network.activation={activation!r} is unknown; choose from {sorted(ACTIVATIONS)}"
@@ -197,7 +255,7 @@ class EnsembleMLP(nn.Module):
         self.activation = activation
         self.act = ACTIVATIONS[activation]
         self._phi = self.act.phi
-        self.sizes = [int(in_dim), *[int(h) for h in hidden], int(out_dim)]
+        self.sizes = [int(in_dim) + len(self.periodic), *[int(h) for h in hidden], int(out_dim)]
         self.K = len(generators)
         # layer l: W_l at theta[:, off : off + fan_in fan_out], b_l at theta[:, off_b : off_b +
         # fan_out]; every part starts on a multiple of ALIGN (zeros between parts, never read)
@@ -272,11 +330,23 @@ class EnsembleMLP(nn.Module):
         The batch is padded to ``aligned(B)`` rows and trimmed (see :data:`ALIGN`)."""
         return self.forward_layers(self.effective_layers(theta), s)
 
+    def encode(self, s: Tensor) -> Tensor:
+        """The first layer's input ``phi(s) [..., d + p]``: ``s`` with ``cos`` in the periodic
+        columns and their ``sin`` appended (``s`` itself without periodic inputs).
+        Differentiable (autograd sees the chain rule through it)."""
+        if not self.periodic:
+            return s
+        x = torch.index_select(s, -1, self._periodic_index)  # contiguous: aligned blocks
+        out = torch.cat((s, torch.sin(x)), dim=-1)
+        out[..., self._periodic_index] = torch.cos(x)
+        return out
+
     def forward_layers(self, layers: list[tuple[Tensor, Tensor]], s: Tensor) -> Tensor:
         """:meth:`forward` through given layers ``[(W, b), ...]`` (e.g. views of a target
-        network cached by the caller, so the hot path does not rebuild them every step)."""
+        network cached by the caller, so the hot path does not rebuild them every step);
+        ``s`` is the raw input (the periodic encoding is applied here)."""
         B = s.shape[1]
-        a = pad_rows(s)
+        a = self.encode(pad_rows(s))
         last = len(layers) - 1
         for i, (w, b) in enumerate(layers):
             a = torch.baddbmm(b, a, w)
@@ -308,13 +378,21 @@ class EnsembleMLP(nn.Module):
         w = dirs.shape[2]
         P = E + B
         # rows: primal (E + B) | t_v (B) | t_j (B w) | S (B, from layer 1 on: its input is 0)
+        S0 = None
+        if self.periodic:  # the chain rule through the encoding (module docstring)
+            s_extra, (s, v, dirs, S0) = self.encode(s_extra), self.reference_encoding(s, v, dirs)
+            d = s.shape[-1]
         rows = torch.cat((s_extra, s, v, dirs.reshape(K, B * w, d)), dim=1)
+        if S0 is not None:
+            rows = torch.cat((rows, S0), dim=1)
         layers = self.effective_layers()
         last = len(layers) - 1
         for i, (wt, b) in enumerate(layers):
             z = torch.bmm(rows, wt)
             h = z.shape[-1]
-            if i == 0:
+            if i == 0 and S0 is not None:
+                zp, zv, zt, zs = z.split((P, B, B * w, B), dim=1)
+            elif i == 0:
                 zp, zv, zt = z.split((P, B, B * w), dim=1)
                 zs = None
             else:
@@ -335,6 +413,25 @@ class EnsembleMLP(nn.Module):
         if zs is None:  # a network without hidden layers is linear: no second derivative
             zs = torch.zeros_like(zv)
         return q_extra, q, zv, zs
+
+    def reference_encoding(self, s: Tensor, v: Tensor, dirs: Tensor
+                           ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """The jet's inputs at the encoded input ``e = phi(s)`` (plain ops, the reference):
+        ``(phi(s), J_phi v, J_phi dirs_j, sum_j H_phi[dirs_j, dirs_j])`` for ``s, v [K, B, d]``,
+        ``dirs [K, B, w, d]`` (``d cos = -sin t``, ``d sin = cos t``; ``d^2 cos = -cos t^2``,
+        ``d^2 sin = -sin t^2`` along a straight line; the other columns: ``J = I``, ``H = 0``)."""
+        idx = self._periodic_index
+        x = s[..., idx]
+        cos, sin = torch.cos(x), torch.sin(x)
+        tv, td = v[..., idx], dirs[..., idx]
+        jv = torch.cat((v, cos * tv), dim=-1)
+        jv[..., idx] = -sin * tv
+        jd = torch.cat((dirs, cos.unsqueeze(2) * td), dim=-1)
+        jd[..., idx] = -sin.unsqueeze(2) * td
+        sq = td.square().sum(dim=2)
+        S0 = torch.cat((torch.zeros_like(s), -sin * sq), dim=-1)
+        S0[..., idx] = -cos * sq
+        return self.encode(s), jv, jd, S0
 
 
 def theta_from_weights(tree: dict, model: EnsembleMLP) -> Tensor:

@@ -71,6 +71,24 @@ class JetWorkspace:
         e_g_y_c               e g_{c,y};  tc_product: t_z * g_{t,y} elementwise
         g_W, g_b              dL/dW, dL/db of the layer (contiguous; joined into grad)
 
+    Periodic inputs (``model.periodic``, issue 20 item 2; the encoding ``e = phi(s)`` of
+    :mod:`pirl_cli.learn.model`'s docstring): ``acts[0] [K, R, d]`` holds the raw rows (the input
+    views above write there) and ``layer_in[0] [K, R, d + p]`` the first layer's input (without
+    periodic inputs they are one buffer): ``phi(s)`` on the primal rows, ``J_phi t_j`` on the
+    ``t_j`` rows and ``J_phi v + 1/2 sum_j H_phi[t_j, t_j]`` on the ``c`` rows (at the input,
+    ``c = v + S/2`` with ``S = sum_j H_phi[t_j, t_j]``: the directions themselves are constant);
+    zero rows stay zero. :meth:`greedy` writes its rows (``_encode_greedy``), :meth:`jet` the
+    others (``_encode_rest``); nothing flows back through ``phi`` (the gradient is w.r.t. theta).
+    For the ``j``-th periodic input ``c`` (sin in column ``d + j``), fields of ``_per[j]``::
+
+        x_greedy, x_data      contiguous copies of s_c on the greedy / data rows, each
+                              member's block aligned (cos and sin are vectorised kernels)
+        cos_greedy, ...       cos s_c, sin s_c of those; cos_P, sin_P: at S_P
+        t_raw                 t_{j,c} (j < w) and v_c: column c of the raw tangent rows
+        t_cos, t_sin          J_phi: -sin s_c t_c and cos s_c t_c (columns c and d + j)
+        t_sq                  1/2 sum_j t_{j,c}^2; the c rows' columns c and d + j then get
+                              -cos s_c t_sq and -sin s_c t_sq (1/2 H_phi)
+
     The plain implementation of the same mathematics is :meth:`EnsembleMLP.reference_jet` (autograd
     on torch ops); ``tests/test_derivatives.py`` pins this one to it and to ``torch.func``.
 
@@ -89,7 +107,7 @@ class JetWorkspace:
         self._tanh = model.activation == "tanh"
         # phi'' is stored as d2_scale * e (tanh: e = y phi', phi'' = -2 e)
         self._d2_scale = -2.0 if self._tanh else 1.0
-        K, d = model.K, model.sizes[0]
+        K, d = model.K, model.in_dim  # d: the raw input width (model.sizes[0]: encoded)
         dtype = model.theta.dtype
         w = int(noise_dim)
         self.K, self.d, self.w = K, d, w
@@ -117,7 +135,10 @@ class JetWorkspace:
                 pool[key] = z(*key[1:])
             return pool[key]
 
-        self.acts = [z(K, R, h) for h in widths[:-1]]
+        self.acts = [z(K, R, d), *[z(K, R, h) for h in widths[1:-1]]]
+        # the first layer's input: acts[0] itself, or its periodic encoding (_encode_*)
+        self.periodic = model.periodic
+        self.layer_in = [z(K, R, widths[0]) if self.periodic else self.acts[0], *self.acts[1:]]
         # greedy pre-activations: only tanh's derivatives need no z, so its layers share one
         self.zg = [shared("zg", K, G, h) if self._tanh and i < L - 1 else z(K, G, h)
                    for i, h in enumerate(widths[1:])]
@@ -149,10 +170,11 @@ class JetWorkspace:
         for i in range(L):
             h = widths[i + 1]
             Z, zg, gz = self.zj[i], self.zg[i], self.gz[i]
+            lin = self.layer_in[i]
             lv = SimpleNamespace(
-                width=h, in_greedy=self.acts[i][:, :G], in_rest=self.acts[i][:, G:],
+                width=h, in_greedy=lin[:, :G], in_rest=lin[:, G:], in_all=lin,
                 z_greedy=zg, z_rest=Z, z_data=Z[:, :self.n_D], residual_out=Z[:, C0 - G:C1 - G],
-                in_transposed=self.acts[i].transpose(1, 2), g_z=gz, g_z_primal=gz[:, :D1],
+                in_transposed=lin.transpose(1, 2), g_z=gz, g_z_primal=gz[:, :D1],
                 g_W=gparts[2 * i], g_b=gparts[2 * i + 1])
             if i < L - 1:
                 nxt, gin = self.acts[i + 1], self.gin[i + 1]
@@ -197,17 +219,93 @@ class JetWorkspace:
         self._layers_src, self._layers = None, None
         imap = model.input_map
         if imap is not None:  # the folded first layer, refreshed from theta by greedy()
-            h1 = widths[1]
-            self._W0 = z(K, d, h1)
+            h1, de = widths[1], widths[0]  # de: the encoded input width
+            self._W0 = z(K, de, h1)
             self._b0 = z(K, 1, h1)
-            self._scale_col = imap.scale.view(1, d, 1)
-            self._neg_shift_row = (-imap.shift).view(1, 1, d).expand(K, 1, d)
-            self._neg_shift_col = (-imap.shift).view(1, d, 1)
+            self._scale_col = imap.scale.view(1, de, 1)
+            self._neg_shift_row = (-imap.shift).view(1, 1, de).expand(K, 1, de)
+            self._neg_shift_col = (-imap.shift).view(1, de, 1)
         self._q_greedy = self.zg[-1][:, :E + 1]
         self.a_greedy = torch.zeros(K, E + 1, dtype=torch.long)
         self.a_B, self.a_P, self.a_env = (self.a_greedy[:, :p0], self.a_greedy[:, p0:p1],
                                           self.a_greedy[:, E])
         self._unsq = {id(t): (t, t.unsqueeze(-1)) for t in (self.a_B, self.a_P)}
+        if self.periodic:
+            self._periodic_buffers()
+
+    def _periodic_buffers(self) -> None:
+        """Buffers and views of the periodic encoding (the model's docstring): for periodic
+        input ``c`` (its ``j``-th), the raw column ``acts[0][..., c]`` becomes ``cos`` in column
+        ``c`` of ``layer_in[0]`` and ``sin`` in column ``d + j``. ``cos`` and ``sin`` are taken
+        of contiguous copies ``[K, aligned rows]`` (each member's block aligned: a vectorised
+        kernel treats every member's elements alike); the rest is exact arithmetic."""
+        K, d, G, E, nc, w = self.K, self.d, self.G, self.E, self.nc, self.w
+        D0, D1, T0, C0, C1 = self.D0, self.D1, self.T0, self.C0, self.C1
+        raw, enc = self.acts[0], self.layer_in[0]
+        z = lambda *s: torch.zeros(*s, dtype=raw.dtype)  # noqa: E731
+        E1 = E + 1
+        self._enc_copy = [(raw[:, :E1], enc[:, :E1, :d])]  # greedy rows
+        self._enc_copy_rest = [(raw[:, D0:D1], enc[:, D0:D1, :d])]
+        if nc:
+            self._enc_copy_rest.append((raw[:, T0:C1], enc[:, T0:C1, :d]))
+        self._per = []
+        nDa = aligned(self.n_D)
+        for j, c in enumerate(self.periodic):
+            pv = SimpleNamespace(
+                greedy=_cos_sin_part(z, K, G, E1, raw[:, :G, c], enc[:, :E1, c],
+                                     enc[:, :E1, d + j]),
+                data=_cos_sin_part(z, K, nDa, self.n_D, raw[:, D0:D1, c], enc[:, D0:D1, c],
+                                   enc[:, D0:D1, d + j], source_rows=self.n_D))
+            pv.x_greedy, pv.cos_greedy, pv.sin_greedy = (pv.greedy.x, pv.greedy.cos,
+                                                         pv.greedy.sin)
+            pv.x_data, pv.cos_data, pv.sin_data = pv.data.x, pv.data.cos, pv.data.sin
+            if nc:
+                # the collocation points' cos and sin, broadcast over the w + 1 tangent rows
+                pv.cos_P = pv.cos_greedy[:, self.p0:self.p1]
+                pv.sin_P = pv.sin_greedy[:, self.p0:self.p1]
+                pv.cos_P_rows, pv.sin_P_rows = pv.cos_P.unsqueeze(1), pv.sin_P.unsqueeze(1)
+                # t_{j,c} (j < w) and v_c: raw tangent rows, column c, [K, w + 1, n_P]
+                pv.t_raw = raw[:, T0:C1, c].view(K, w + 1, nc)
+                pv.t_cos = enc[:, T0:C1, c].view(K, w + 1, nc)  # J: -sin t_c
+                pv.t_sin = enc[:, T0:C1, d + j].view(K, w + 1, nc)  # J: cos t_c
+                pv.c_cos, pv.c_sin = enc[:, C0:C1, c], enc[:, C0:C1, d + j]
+                pv.tmp_rows = z(K, w + 1, nc)
+                pv.t_sq, pv.t_sq_j, pv.tmp = z(K, nc), z(K, nc), z(K, nc)
+            self._per.append(pv)
+
+    def _encode_greedy(self) -> None:
+        """``layer_in[0]``'s greedy rows from the raw ones: ``phi(s)``."""
+        for src, dst in self._enc_copy:
+            dst.copy_(src)
+        for pv in self._per:
+            _write_cos_sin(pv.greedy)
+
+    def _encode_rest(self) -> None:
+        """``layer_in[0]``'s other rows (after :meth:`_encode_greedy`, whose cos and sin of
+        ``S_P`` they use): ``phi(S_D)``; ``J_phi t_j``; the combined row
+        ``J_phi v + 1/2 sum_j H_phi[t_j, t_j]`` (the directions' own second-order term is 0)."""
+        for src, dst in self._enc_copy_rest:
+            dst.copy_(src)
+        w = self.w
+        for pv in self._per:
+            _write_cos_sin(pv.data)
+            if not self.nc:
+                continue
+            # J_phi: d cos = -sin t_c, d sin = cos t_c (plain products: exact, so position-
+            # independent)
+            torch.mul(pv.t_raw, pv.sin_P_rows, out=pv.tmp_rows)
+            torch.neg(pv.tmp_rows, out=pv.t_cos)
+            torch.mul(pv.t_raw, pv.cos_P_rows, out=pv.t_sin)
+            # 1/2 H_phi: -cos/2 sum_j t_{j,c}^2, -sin/2 sum_j t_{j,c}^2 (into the c row)
+            torch.mul(pv.t_raw[:, 0], pv.t_raw[:, 0], out=pv.t_sq)
+            for j in range(1, w):
+                torch.mul(pv.t_raw[:, j], pv.t_raw[:, j], out=pv.t_sq_j)
+                pv.t_sq.add_(pv.t_sq_j)
+            pv.t_sq.mul_(0.5)
+            torch.mul(pv.cos_P, pv.t_sq, out=pv.tmp)
+            pv.c_cos.sub_(pv.tmp)
+            torch.mul(pv.sin_P, pv.t_sq, out=pv.tmp)
+            pv.c_sin.sub_(pv.tmp)
 
 
     def unsq(self, t: Tensor) -> Tensor:
@@ -251,6 +349,8 @@ class JetWorkspace:
         """``Q`` at the greedy rows ``[S_B | S_P | s_env]``: ``[K, E + 1, A]`` (a view of the
         output buffer without its zero rows)."""
         layers = self._layer_views(theta, fold=True)
+        if self.periodic:
+            self._encode_greedy()
         last = len(layers) - 1
         for i, (W, b, _) in enumerate(layers):
             lv = self.layer_views[i]
@@ -270,6 +370,8 @@ class JetWorkspace:
         G, nc, w = self.G, self.nc, self.w
         act, sc = self.act, self._d2_scale
         layers = self._layer_views(theta)
+        if self.periodic:
+            self._encode_rest()
         last = len(layers) - 1
         for i, (W, b, _) in enumerate(layers):
             lv = self.layer_views[i]
@@ -362,7 +464,7 @@ class JetWorkspace:
                         lv.g_z_tangents.addcmul_(lv.e_g_y_c_rows, lv.z_tangents, value=sc)
 
             if i == last:  # a narrow output: (G^T A)^T is 3x faster than A^T G here
-                torch.bmm(lv.g_z.transpose(1, 2), self.acts[i], out=self._gW_last_t)
+                torch.bmm(lv.g_z.transpose(1, 2), lv.in_all, out=self._gW_last_t)
                 lv.g_W.copy_(self._gW_last_t.transpose(1, 2))
             else:
                 torch.bmm(lv.in_transposed, lv.g_z, out=lv.g_W)
@@ -374,3 +476,25 @@ class JetWorkspace:
             gW, gb = self.layer_views[0].g_W, self.layer_views[0].g_b
             gW.addcmul_(self._neg_shift_col, gb.unsqueeze(1)).mul_(self._scale_col)
         return torch.cat(self._gflat, dim=1, out=self.grad)
+
+
+def _cos_sin_part(z, K: int, rows: int, used: int, raw_col: Tensor, enc_cos: Tensor,
+                  enc_sin: Tensor, source_rows: int | None = None) -> SimpleNamespace:
+    """Buffers of one pass's periodic column: ``x [K, rows]`` (``rows`` aligned) takes the raw
+    column (``source_rows`` of it: all ``rows`` if None), ``cos``/``sin`` of it, of which the
+    first ``used`` rows go to the encoded input's columns ``enc_cos``/``enc_sin``."""
+    x = z(K, rows)
+    part = SimpleNamespace(x=x, cos=z(K, rows), sin=z(K, rows), raw=raw_col, enc_cos=enc_cos,
+                           enc_sin=enc_sin)
+    part.x_src = x if source_rows is None else x[:, :source_rows]
+    part.cos_used, part.sin_used = part.cos[:, :used], part.sin[:, :used]
+    return part
+
+
+def _write_cos_sin(part: SimpleNamespace) -> None:
+    """``cos`` and ``sin`` of a raw column into the encoded input (:func:`_cos_sin_part`)."""
+    part.x_src.copy_(part.raw)
+    torch.cos(part.x, out=part.cos)
+    torch.sin(part.x, out=part.sin)
+    part.enc_cos.copy_(part.cos_used)
+    part.enc_sin.copy_(part.sin_used)
