@@ -23,4 +23,4 @@ integrator: euler   # euler (one Euler-Maruyama step per dt) | rk4 (RK4 flow + n
 substeps: 10        # rk4 substeps per dt
 threads: null       # torch threads; null = torch's default (all cores)
 plot: true          # heatmap PNG with the drift's vector field
-progress: true
+progress: null      # null: a bar on a terminal only; true: always; false: never

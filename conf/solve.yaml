@@ -27,5 +27,5 @@ cache: true         # reuse solutions cached under cache_dir
 cache_dir: null     # null: $PIRL_CACHE_DIR, else outputs/.cache/dp
 threads: null
 plot: true
-progress: true
+progress: null      # null: a bar on a terminal only; true: always; false: never
 seed: 0

@@ -30,6 +30,8 @@ app = typer.Typer(
         "  pirl evaluate outputs/DATE/TIME/checkpoint.h5 --json"
     ),
     pretty_exceptions_enable=False,
+    # help as written: rich markup would eat "[tau, x]" and "[key=value ...]" (issue 22 item 8)
+    rich_markup_mode=None,
 )
 
 FORWARD = {"allow_extra_args": True, "ignore_unknown_options": True,
@@ -64,6 +66,13 @@ def _forward(task_name: str, args: list[str], as_json: bool) -> None:
     if as_json and docs:
         multi = any(a in ("-m", "--multirun") for a in args)
         _emit_json({"runs": docs} if multi or len(docs) > 1 else docs[0])
+    elif task_name in ("solve", "montecarlo"):  # the result and where it is, without --json
+        import importlib
+
+        table = importlib.import_module(f"pirl_cli.jobs.{task_name}").result_table
+        for d in docs:
+            if "error" not in d:
+                print(table(d))
     if errors:
         if not as_json:
             for d in errors:
@@ -79,10 +88,29 @@ def train(
     """Train PIRL / DQN critics: `pirl train [OVERRIDES] [-m] [--json]`.
 
     OVERRIDES are Hydra overrides of conf/config.yaml, e.g. system=beard tau_D=1.0 lam=5e-3
-    seed=3 episodes=500 num_seeds=8 algorithm=dqn hydra.run.dir=DIR. Keys: system, network,
-    algorithm, tau, tau_D, lam, mu, episodes, seed, num_seeds, device, dtype, threads,
-    progress, checkpoint_every, resume. `-m` sweeps (seed=0,1,2), `--cfg job` prints the
-    config. Writes checkpoint.h5 and metrics.h5 in the run directory under outputs/.
+    seed=3 episodes=500 num_seeds=8 algorithm=dqn hydra.run.dir=DIR. `-m` sweeps
+    (seed=0,1,2), `--cfg job` prints the composed config (every algorithm.* and network.* key).
+    Writes checkpoint.h5, metrics.h5 and train.log in the run directory (outputs/DATE/TIME).
+
+    \b
+    Settings (key=value):
+      system=NAME          conf/system/*.yaml (beard, dubins, ...) or your own
+      network=mlp          network.hidden=[32,32,32] network.activation=tanh
+      algorithm=NAME       pirl, pirl_paper, pirl_boundary, dqn, reward_shaping,
+                           td3_pirl, td3
+      tau=2.0              outlook horizon
+      tau_D=${tau}         data horizon (episodes start with tau_D remaining)
+      lam, mu              PDE and boundary loss weights (lam=null: the paper's)
+      episodes=5000        episodes per member
+      seed=0 num_seeds=1   member k uses seed + k (an ensemble of num_seeds)
+      device=cpu dtype=float32 threads=1
+      progress=null        null: a bar on a terminal; true: always; false: never
+      checkpoint_every=500 episodes between checkpoints
+      snapshots=[]         episode counts E of the copies checkpoint_ep{E}.h5
+      resume=PATH          continue from a checkpoint.h5
+      overwrite=false      true: replace the results already in the run directory
+      logger=none          tensorboard: live curves in the run dir (pip install
+                           'pirl-cli[tensorboard]'; tensorboard --logdir outputs)
     """
     _forward("train", list(ctx.args), as_json)
 
@@ -90,13 +118,27 @@ def train(
 @app.command(context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
 def evaluate(
     ctx: typer.Context,
-    checkpoint: str = typer.Argument(..., help="path of a checkpoint.h5"),
+    checkpoint: str = typer.Argument(..., metavar="CHECKPOINT", help="path of a checkpoint.h5"),
     as_json: bool = typer.Option(False, "--json", help="print one JSON document on stdout"),
 ) -> None:
     """Evaluate a checkpoint: `pirl evaluate CHECKPOINT [key=value ...] [--json]`.
 
-    Prints the critic's estimate max_a Q([tau, x], a) on the paper's 10x10 grid per member and
-    writes evaluation.h5 beside the checkpoint. Settings: tau (default: the checkpoint's).
+    Per member and for the ensemble: the critic's estimate max_a Q([tau, x], a) on the system's
+    critic set, Monte Carlo of its greedy policy, the exact Psi* (DP) and their MSEs; on the
+    policy set the policy's mean beside Psi*'s. Writes evaluation.h5 beside the checkpoint.
+
+    \b
+    Settings (key=value):
+      tau=null             outlook horizon (null: the checkpoint's)
+      paths=1000           Monte Carlo paths per state of the critic set
+      paths_policy=100     ... of the policy set (alias paths_paper100)
+      seed=0               Monte Carlo seed
+      integrator=euler     euler | rk4
+      mc=true exact=true   the Monte Carlo and the exact (DP) references
+      cache_dir=null       DP cache (null: $PIRL_CACHE_DIR or outputs/.cache/dp)
+      regret_paths=0       > 0: the policy's gap split by steps to go
+      critic_set=null policy_set=null   other evaluation sets of the system
+      control_levels=null  the DP over a control grid (TD3 checkpoints: 11)
     """
     from pirl_cli.jobs.evaluate import evaluate_checkpoint, parse_settings, print_evaluation
 
@@ -118,10 +160,24 @@ def montecarlo(
 ) -> None:
     """Monte Carlo safety probability of a policy: `pirl montecarlo [OVERRIDES] [--json]`.
 
-    Overrides of conf/montecarlo.yaml: policy=nominal|checkpoint|optimal|constant|random,
-    checkpoint=PATH, u=VALUE, grid=paper100|eval10|custom (box=[[..],[..]] resolution=N),
-    paths=100, tau=2.0, seed=0, integrator=euler|rk4, substeps=10. Writes montecarlo.h5 and a
-    heatmap PNG in the run directory; --json gives mean, se_mean, x1, x2 and grid.
+    Prints the estimate per policy (mean over the set +- its standard error) and where the files
+    are; states the estimated memory and time first. Writes montecarlo.h5 and a heatmap PNG in
+    the run directory; --json gives mean, se_mean and the values on the set.
+
+    \b
+    Settings (Hydra overrides of conf/montecarlo.yaml):
+      system=beard         the system (conf/system/*.yaml)
+      policy=nominal       nominal | checkpoint | optimal | constant | random
+      checkpoint=PATH      policy=checkpoint: a checkpoint.h5
+      member=null          policy=checkpoint: null (all), an index, or ensemble
+      u=0.0                policy=constant: the control
+      control_levels=null  policy=optimal: the DP over a control grid
+      grid=null            an evaluation set (null: the policy set), or custom
+      box=null resolution=null   grid=custom: [[lo,hi],...] and points per axis
+      paths=100            paths per start state
+      tau=2.0 seed=0       horizon (a whole number of dt steps) and seed
+      integrator=euler substeps=10   euler | rk4 (rk4 substeps per dt)
+      threads=null plot=true progress=null
     """
     _forward("montecarlo", list(ctx.args), as_json)
 
@@ -133,10 +189,21 @@ def solve(
 ) -> None:
     """Exact maximal safety probability by dynamic programming: `pirl solve [OVERRIDES]`.
 
-    Overrides of conf/solve.yaml: system=beard tau=2.0 integrator=euler|rk4 resolution=N
-    convergence=true (grid refinement + Monte Carlo cross-check) cache=true. Writes
-    solution.h5 (V_n for n = 0..N, greedy tables) and a heatmap; --json gives the grid means
-    mean_paper100 and mean_eval10.
+    Prints the mean of Psi* on every evaluation set of the system and where the files are;
+    states the grid, the estimated memory and time first. Writes solution.h5 (V_n for
+    n = 0..N, greedy tables) and a heatmap; --json gives mean_<set> and sets.<set>.
+
+    \b
+    Settings (Hydra overrides of conf/solve.yaml):
+      system=beard         any system with at most 3 state coordinates
+      tau=2.0              horizon (a whole number of dt steps)
+      integrator=euler     euler | rk4: the chain the DP solves
+      resolution=null box=null   the DP grid (null: the defaults)
+      control_levels=null  maximise over a grid of L values per control input
+      convergence=false    true: grid refinement, boundary and Monte Carlo checks
+      mc_paths=10000       paths per state of the Monte Carlo cross-check
+      cache=true cache_dir=null   reuse cached solutions
+      threads=null plot=true progress=null seed=0
     """
     _forward("solve", list(ctx.args), as_json)
 
@@ -150,8 +217,15 @@ def compare(
 
     Groups the runs by the config keys that differ between them and reports mean +- std over
     seeds (ensemble members count as seeds) of every metric: unsafe training episodes, final
-    return, and the evaluation metrics of `pirl evaluate`. Writes comparison.h5,
-    comparison.md and learning_curves.png into out (default outputs/compare/DATE/TIME).
+    return, and the evaluation metrics of `pirl evaluate`. An evaluation.h5 that is not of its
+    run's current checkpoint.h5 is left out and counted in the column "stale". Writes
+    comparison.h5, comparison.md and learning_curves.png into out.
+
+    \b
+    Settings (key=value):
+      out=DIR              default outputs/compare/DATE/TIME
+      window=500           moving-mean window of the learning curves
+      progress=null        null: a bar on a terminal; true: always; false: never
     """
     from pirl_cli.reports.compare import compare as run_compare
     from pirl_cli.reports.compare import print_comparison
@@ -187,10 +261,19 @@ def reproduce(
 
     Trains every setting (8 held-out seeds each, 1000-1007), evaluates every seed and the
     ensemble against Monte Carlo and the exact DP, and writes figures, reproduction.h5 and
-    REPORT.md into out (default outputs/reproduction). quick=true: 2 seeds and short budgets
-    (a smoke test, minutes). Keys: quick, out, seeds, seed, episodes, paths, paths_paper100,
-    paths_maps, n_jobs, window, launcher (a hydra/launcher choice; default joblib); any other
-    KEY=VALUE is a Hydra override for every training run (e.g. system.sigma=0.25).
+    REPORT.md into out. Any other KEY=VALUE is a Hydra override for every training run
+    (e.g. system.sigma=0.25).
+
+    \b
+    Settings (key=value):
+      quick=false          true: 2 seeds and short budgets (a smoke test, minutes)
+      out=DIR              default outputs/reproduction (or reproduction-quick)
+      seeds=8 seed=1000    members per setting, the first seed
+      episodes             episodes per run
+      paths paths_paper100 paths_maps   Monte Carlo paths of the evaluations
+      n_jobs               parallel jobs
+      window=500           learning-curve window
+      launcher=joblib      a hydra/launcher choice
     """
     from pirl_cli.jobs import tasks
     from pirl_cli.reports.reproduce import Settings
@@ -244,12 +327,21 @@ def systems(
     Each system with its documented default (`pirl train +experiment=NAME`, an ensemble of 8
     held-out seeds from 2000), evaluated against the exact DP (state dimension <= 3), its
     closed form where one exists, or Monte Carlo against the baseline controller (cart-pole).
-    Writes REPORT.md and pictures into out (default docs/systems). Keys: quick, out, systems
-    (comma-separated experiments), seeds, seed, episodes, paths, paths_policy, n_jobs,
-    algorithms (comma-separated: each experiment trained by each, the same budget), control_levels
-    (the exact reference over a control grid for every run), merge (true: keep the rows of the
-    other systems in out/REPORT.md, for a rerun of some); any other KEY=VALUE is a Hydra
-    override for every training run. `make controls` compares the algorithms (issue 13).
+    Writes REPORT.md and pictures into out. Any other KEY=VALUE is a Hydra override for every
+    training run. `make controls` compares the algorithms (issue 13).
+
+    \b
+    Settings (key=value):
+      quick=false          true: short budgets (a smoke test)
+      out=DIR              default docs/systems (quick: outputs/systems-quick)
+      systems=a,b          comma-separated experiments (default: all shipped)
+      seeds=8 seed=2000    members per system, the first seed
+      episodes             episodes per run
+      paths paths_policy   Monte Carlo paths of the evaluations
+      n_jobs               parallel jobs
+      algorithms=a,b       each experiment trained by each (the same budget)
+      control_levels=null  the exact reference over a control grid for every run
+      merge=false          true: keep the other systems' rows in out/REPORT.md
     """
     from pirl_cli.reports.systems import EXPERIMENTS, Settings
     from pirl_cli.reports.systems import run as run_systems

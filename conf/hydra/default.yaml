@@ -6,11 +6,16 @@ sweep:
   subdir: ${hydra.job.num}
 job:
   chdir: false
-# logs go to stderr (and the job's .log file) so that --json leaves stdout to the JSON document
+# logs go to stderr (and the job's TASK.log: train.log, solve.log, montecarlo.log) so that --json
+# leaves stdout to the JSON document; on stderr the bare message, in the log file with its time
 job_logging:
+  formatters:
+    plain:
+      format: '%(message)s'
   handlers:
     console:
       stream: ext://sys.stderr
+      formatter: plain
 hydra_logging:
   handlers:
     console:

@@ -8,6 +8,7 @@ JSON-able summary.
 
 from __future__ import annotations
 
+import logging
 import time
 from pathlib import Path
 
@@ -17,11 +18,18 @@ from omegaconf import DictConfig, OmegaConf
 
 from pirl_cli.config import ConfigError, build_system, whole_steps
 from pirl_cli.learn.rng import derived_generator
+from pirl_cli.progress import Progress
 from pirl_cli.storage import atomic_h5, stamp
 from pirl_cli.systems.evalsets import mean_se
 from pirl_cli.truth import dp, montecarlo
 
+log = logging.getLogger("pirl")  # Hydra's job logging: stderr and montecarlo.log
+
 MC_FORMAT = "pirl-montecarlo"
+BATCH_PATHS = 2**20  # paths simulated at once: bounds the memory of any job (chunks)
+MC_BYTES_PER_COORD = 64  # bytes per coordinate and path of one batch (8 float64 temporaries)
+PILOT_PATHS = 2**14  # paths of the time estimate's pilot (2% of the default job: 10^6 paths)
+PILOT_SEED = 2**31 - 1  # the pilot's own generator
 POLICIES = ("nominal", "checkpoint", "optimal", "constant", "random")
 DEFAULT_CACHE = "outputs/.cache/dp"  # unless $PIRL_CACHE_DIR names another (cluster scratch)
 CACHE_ENV = "PIRL_CACHE_DIR"
@@ -33,6 +41,8 @@ def cache_dir(given: str | Path | None = None) -> Path:
     import os
 
     return Path(given or os.environ.get(CACHE_ENV) or DEFAULT_CACHE)
+
+
 def set_threads(cfg: DictConfig) -> None:
     """``torch.set_num_threads(cfg.threads)`` where the job's config sets it (checked)."""
     if cfg.get("threads") is not None:
@@ -150,6 +160,80 @@ def policies_from_cfg(cfg: DictConfig, overrides: list[str], generator: torch.Ge
     return system, [(label, sol.policy(), generator)]
 
 
+def _available_bytes() -> int | None:
+    """``MemAvailable`` of /proc/meminfo (None where there is none)."""
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
+def mib(n: float) -> str:
+    return f"{n / 2**20:,.0f} MiB" if n >= 2**20 else f"{n / 2**10:,.0f} KiB"
+
+
+def estimate(system, policies: list, starts: torch.Tensor, n_steps: int, paths: int,
+             integrator: str, substeps: int) -> dict:
+    """The memory and time a Monte Carlo job will take, stated before it starts (issue 22
+    item 2); a ConfigError, one line, only if it cannot fit in memory.
+
+    Memory: the start states and per-start counts, plus one batch of ``BATCH_PATHS`` paths
+    (state, noise, control and the step's temporaries: ``MC_BYTES_PER_COORD`` bytes per
+    coordinate and path, float64). Time: a pilot of at most ``PILOT_PATHS`` paths of the
+    first policy from an evenly spread subset of the starts, on a generator of its own (the
+    job's streams are untouched), scaled to ``starts x paths`` per policy; paths that leave
+    the safe set early make the pilot's rate representative of the whole.
+    """
+    S, n = int(starts.shape[0]), system.state_dim
+    width = n + system.noise_dim + system.control_dim
+    batch = min(BATCH_PATHS, S * paths)
+    need = S * (n * 8 + 3 * 8) + batch * width * MC_BYTES_PER_COORD
+    avail = _available_bytes()
+    if avail is not None and need > avail:
+        raise ConfigError(f"paths={paths} on {S} start states needs about {mib(need)} "
+                          f"(batches of {batch} paths), more than the {mib(avail)} available: "
+                          f"use fewer start states (grid=, resolution=)")
+    pick = torch.linspace(0, S - 1, min(S, 64)).round().long().unique()
+    pilot_paths = max(1, min(paths, PILOT_PATHS // int(pick.numel())))
+    pilot_gen = torch.Generator().manual_seed(PILOT_SEED)
+    label, policy = policies[0][0], policies[0][1]
+    if label == "random":  # that policy draws from the job's generator: a pilot one of its own
+        policy = montecarlo.random_policy(system, torch.Generator().manual_seed(PILOT_SEED))
+    t0 = time.perf_counter()
+    montecarlo.safety_probability(system, policy, starts[pick], n_steps, pilot_paths,
+                                  integrator=integrator, substeps=substeps, generator=pilot_gen)
+    per_path = (time.perf_counter() - t0) / (int(pick.numel()) * pilot_paths)
+    seconds = per_path * S * paths * len(policies)
+    from pirl_cli.progress import human
+
+    line = (f"pirl montecarlo: {len(policies)} polic{'y' if len(policies) == 1 else 'ies'} x "
+            f"{S} start states x {paths} paths x {n_steps} steps; memory about {mib(need)} "
+            f"(batches of {batch} paths), time about {human(seconds)} (a pilot of "
+            f"{int(pick.numel()) * pilot_paths} paths)")
+    return {"bytes": int(need), "seconds": float(seconds), "line": line}
+
+
+def result_table(doc: dict) -> str:
+    """The plain-text result of ``pirl montecarlo`` (without ``--json``): the estimate per
+    policy with its standard error, and where the files are."""
+    rows = doc.get("members") or [{"policy": doc["policy"], "mean": doc["mean"],
+                                   "se_mean": doc["se_mean"]}]
+    sys_ = doc.get("system") or {}
+    head = (f"pirl montecarlo: {sys_.get('name', '?')}, tau={doc['tau']} ({doc['n_steps']} "
+            f"steps), {doc['paths']} paths per state, {doc['integrator']}, set "
+            f"{(doc.get('set') or {}).get('name', '?')}")
+    width = max(len("policy"), *(len(r["policy"]) for r in rows))
+    lines = [head, f"  {'policy':<{width}}  {'mean Psi':>9}  {'SE':>8}"]
+    lines += [f"  {r['policy']:<{width}}  {r['mean']:>9.4f}  {r['se_mean']:>8.2g}" for r in rows]
+    lines.append(f"  results: {doc['file']}")
+    lines += [f"  figure: {p}" for p in doc.get("figures") or []]
+    lines.append(f"  wall time {doc['wall_s']:.1f} s")
+    return "\n".join(lines)
+
+
 def run_montecarlo(cfg: DictConfig, run_dir: str | Path, overrides: list[str]) -> dict:
     """The ``pirl montecarlo`` job."""
     t0 = time.perf_counter()
@@ -165,13 +249,20 @@ def run_montecarlo(cfg: DictConfig, run_dir: str | Path, overrides: list[str]) -
     system, policies = policies_from_cfg(cfg, overrides, gen)
     es = set_from_cfg(cfg, system)
     n_steps = whole_steps(float(cfg.tau), system.dt, "tau")
+    est = estimate(system, policies, es.starts, n_steps, int(cfg.paths), str(cfg.integrator),
+                   int(cfg.substeps))
+    log.info(est["line"])
     members = []
-    for lab, pol, g in policies:
-        p, se = montecarlo.safety_probability(
-            system, pol, es.starts, n_steps, int(cfg.paths), integrator=str(cfg.integrator),
-            substeps=int(cfg.substeps), generator=g)
-        members.append({"policy": lab, "p": p, "se": se, "mean": float(p.mean()),
-                        "se_mean": mean_se(se)})
+    total = len(policies) * int(es.starts.shape[0]) * int(cfg.paths)
+    with Progress("montecarlo", total, setting=cfg.get("progress"), unit="paths") as bar:
+        for i, (lab, pol, g) in enumerate(policies):
+            base = i * int(es.starts.shape[0]) * int(cfg.paths)
+            p, se = montecarlo.safety_probability(
+                system, pol, es.starts, n_steps, int(cfg.paths), integrator=str(cfg.integrator),
+                substeps=int(cfg.substeps), generator=g, batch_size=BATCH_PATHS,
+                progress=lambda done, _t, base=base, lab=lab: bar.update(base + done, lab))
+            members.append({"policy": lab, "p": p, "se": se, "mean": float(p.mean()),
+                            "se_mean": mean_se(se)})
     run_dir = Path(run_dir)
     settings = {"policy": str(cfg.policy), "checkpoint": cfg.checkpoint,
                 "member": cfg.get("member"), "tau": float(cfg.tau),

@@ -21,6 +21,7 @@ grid; the convergence report adds ``fine_controls`` (``2 L - 1`` levels, nesting
 
 from __future__ import annotations
 
+import logging
 import time
 from pathlib import Path
 
@@ -30,9 +31,13 @@ from omegaconf import DictConfig, OmegaConf
 
 from pirl_cli.config import ConfigError, build_system, whole_steps
 from pirl_cli.jobs.montecarlo import cache_dir, set_threads
+from pirl_cli.progress import Progress, callback
 from pirl_cli.truth import dp, montecarlo
 
+log = logging.getLogger("pirl")  # Hydra's job logging: stderr and solve.log
+
 MAX_STATE_DIM = 3
+DP_WORK_COPIES = 4  # the step means, Q, and the smoothing's temporaries (per node and action)
 CROSS_CHECK_COUNT = 6  # states of the Monte Carlo cross-check
 BOUNDARY_PATHS = 20000  # paths per state of the near-boundary check (SE <= 0.0035)
 BOUNDARY_Z = 2.0  # the check passes where V_N >= MC - BOUNDARY_Z * SE at every state
@@ -186,6 +191,63 @@ def _kwargs(cfg: DictConfig) -> dict:
     return kwargs
 
 
+def estimate(system, n_steps: int, kwargs: dict) -> dict:
+    """The memory of a DP solve, stated before it starts (issue 22 item 2); a ConfigError,
+    one line, only if it cannot fit. ``V_0..V_N`` (float64) and the greedy tables (int16) of
+    every node, plus the step means and the Q table of every node and action (float64,
+    ``DP_WORK_COPIES`` copies for the smoothing's temporaries)."""
+    from pirl_cli.jobs.montecarlo import _available_bytes, mib
+    from pirl_cli.truth.dp import solver
+
+    try:
+        st = solver.resolve(system, n_steps, kwargs.get("integrator", "euler"),
+                            kwargs.get("resolution"), kwargs.get("box"))
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+    res = [int(r) for r in st["resolution"]]
+    nodes, A, d = int(np.prod(res)), system.num_actions, system.state_dim
+    need = nodes * ((n_steps + 1) * 8 + n_steps * 2) + DP_WORK_COPIES * nodes * A * (d + 1) * 8
+    avail = _available_bytes()
+    if avail is not None and need > avail:
+        raise ConfigError(f"the DP grid {' x '.join(map(str, res))} x {n_steps} steps needs "
+                          f"about {mib(need)}, more than the {mib(avail)} available: lower "
+                          f"resolution= or tau=")
+    line = (f"pirl solve: {system.name}, grid {' x '.join(map(str, res))} ({nodes} nodes) x "
+            f"{A} actions x {n_steps} steps, {st['scheme']} scheme; memory about {mib(need)} "
+            f"(a cached solution is reused when cache=true)")
+    return {"bytes": int(need), "line": line, "resolution": res}
+
+
+def result_table(doc: dict) -> str:
+    """The plain-text result of ``pirl solve`` (without ``--json``): the mean of Psi* on
+    every evaluation set, the closed-form and convergence checks when present, and where the
+    files are."""
+    what = "reach-avoid" if doc.get("problem") == "reach_avoid" else "safety"
+    lines = [f"pirl solve: exact maximal {what} probability of {doc['system']}, "
+             f"tau={doc['tau']} ({doc['n_steps']} steps), {doc['integrator']}"]
+    sets = doc.get("sets") or {}
+    width = max([len("set"), *map(len, sets)])
+    lines.append(f"  {'set':<{width}}  {'states':>7}  {'mean Psi*':>9}")
+    for name, st in sets.items():
+        count = int(np.asarray(st.get("values", [])).size) or "-"
+        lines.append(f"  {name:<{width}}  {count!s:>7}  {st['mean']:>9.4f}")
+    cf = doc.get("closed_form")
+    if cf:
+        lines.append(f"  closed form on {cf['set']}: mean {cf['mean_closed_form']:.4f} "
+                     f"(DP - closed form: mean {cf['mean_diff']:+.4f}, max |.| "
+                     f"{cf['max_abs_diff']:.4f})")
+    bc = doc.get("boundary_check")
+    if bc:
+        lines.append(f"  near-boundary check: {'passed' if bc['passed'] else 'FAILED'} "
+                     f"(worst margin {bc['worst_margin']:+.4f})")
+    if "mc_cross_check" in doc:
+        lines.append(f"  Monte Carlo cross-check: max |z| {doc['mc_cross_check']['max_abs_z']:.2f}")
+    lines.append(f"  solution: {doc['file']}")
+    lines += [f"  figure: {p}" for p in doc.get("figures") or []]
+    lines.append(f"  wall time {doc['wall_s']:.1f} s (DP {doc['solve_s']:.1f} s)")
+    return "\n".join(lines)
+
+
 def run_solve(cfg: DictConfig, run_dir: str | Path) -> dict:
     """The ``pirl solve`` job."""
     t0 = time.perf_counter()
@@ -193,10 +255,13 @@ def run_solve(cfg: DictConfig, run_dir: str | Path) -> dict:
     system = validate_solve(cfg)
     n_steps = whole_steps(float(cfg.tau), system.dt, "tau")
     kwargs = _kwargs(cfg)
-    if cfg.cache:
-        sol = dp.solve_cached(system, n_steps, cache_dir=cache_dir(cfg.cache_dir), **kwargs)
-    else:
-        sol = dp.solve(system, n_steps, **kwargs)
+    log.info(estimate(system, n_steps, kwargs)["line"])
+    with Progress("solve", n_steps, setting=cfg.get("progress"), unit="steps") as bar:
+        if cfg.cache:
+            sol = dp.solve_cached(system, n_steps, cache_dir=cache_dir(cfg.cache_dir),
+                                  progress=callback(bar), **kwargs)
+        else:
+            sol = dp.solve(system, n_steps, progress=callback(bar), **kwargs)
     solve_s = time.perf_counter() - t0
     run_dir = Path(run_dir)
     dp.save_solution(run_dir / "solution.h5", sol)

@@ -11,25 +11,28 @@ signal into save-and-requeue (:class:`pirl_cli.jobs.launchers.SubmititJob`).
 from __future__ import annotations
 
 import json
+import logging
 import os
 import re
+import signal
 import sys
 import tempfile
-import time
 from collections.abc import Callable
 from pathlib import Path
 
 import hydra
 from hydra.core.hydra_config import HydraConfig
-from omegaconf import DictConfig, open_dict
+from omegaconf import DictConfig, OmegaConf, open_dict
 
 from pirl_cli.config import register_schema
 from pirl_cli.errors import UserError, one_line
+from pirl_cli.jobs.rundir import discard_if_unused
 from pirl_cli.storage import atomic_write_bytes
 
 # conf/config.yaml names the schema (pirl_schema): in Hydra's ConfigStore before any task runs
 register_schema()
 
+log = logging.getLogger("pirl")  # Hydra's job logging: stderr and the run's TASK.log
 RESULTS_ENV = "PIRL_RESULTS_FILE"
 CONFIG_MODULE = "pirl_cli.conf"
 CONFIG_PATH = f"pkg://{CONFIG_MODULE}"
@@ -58,41 +61,23 @@ def _record(doc: dict, run_dir: str | None) -> None:
 
 
 def _progress_callback(cfg: DictConfig) -> tuple[Callable | None, Callable[[], None]]:
-    """A rich progress bar on stderr, only when asked and stderr is a terminal."""
-    if not cfg.progress or not sys.stderr.isatty():
-        return None, lambda: None
-    from rich.console import Console
-    from rich.progress import (
-        BarColumn,
-        MofNCompleteColumn,
-        Progress,
-        TextColumn,
-        TimeRemainingColumn,
-    )
+    """The training run's progress on stderr (:mod:`pirl_cli.progress`: a bar on a terminal,
+    plain lines with ``progress=true`` elsewhere): episodes of the slowest member out of
+    ``episodes``, the ETA, and the mean return and epsilon of the last 500 episodes."""
+    from pirl_cli.progress import Progress
 
-    progress = Progress(TextColumn("train"), BarColumn(), MofNCompleteColumn(),
-                        TimeRemainingColumn(), TextColumn("{task.fields[info]}"),
-                        console=Console(stderr=True), transient=False)
-    task = progress.add_task("train", total=int(cfg.episodes), info="")
-    progress.start()
-    last = [0.0]
+    bar = Progress("train", int(cfg.episodes), setting=cfg.progress, unit="episodes")
+    if not bar.enabled:
+        return None, bar.close
 
     def update(trainer) -> None:
-        now = time.monotonic()
-        done = int(trainer.episodes_done.min())
-        if now - last[0] < 0.2 and done < int(cfg.episodes):
-            return
-        last[0] = now
         recs = [r[-500:] for r in trainer.records if r]
-        ret = sum(x[0] for r in recs for x in r) / max(1, sum(len(r) for r in recs))
-        loss = [r[-1] for r in trainer.records if r]
-        info = (f"return(500)={ret:.3f} eps={float(trainer.epsilon.mean()):.3f} "
-                f"L_D={sum(x[4] for x in loss) / len(loss):.2e} "
-                f"L_P={sum(x[5] for x in loss) / len(loss):.2e} "
-                f"L_B={sum(x[6] for x in loss) / len(loss):.2e}")
-        progress.update(task, completed=done, info=info)
+        n = sum(len(r) for r in recs)
+        ret = sum(x[0] for r in recs for x in r) / max(1, n)
+        bar.update(int(trainer.episodes_done.min()),
+                   f"return {ret:.3f} eps {float(trainer.epsilon.mean()):.2f}")
 
-    return update, progress.stop
+    return update, bar.close
 
 
 @hydra.main(config_path=CONFIG_PATH, config_name="config", version_base="1.3")
@@ -109,8 +94,8 @@ def train_task(cfg: DictConfig) -> None:
         if job is not None:  # a requeued attempt continues from its checkpoint
             cfg, overrides, done = job.continue_from(cfg, run_dir, overrides)
             if done is not None:
-                print(f"pirl: continuing from {run_dir}/checkpoint.h5 (an earlier attempt of "
-                      f"this job, {done} episodes done)", file=sys.stderr)
+                log.info(f"pirl: continuing from {run_dir}/checkpoint.h5 (an earlier attempt of "
+                         f"this job, {done} episodes done)")
             update = job.progress(update)
         result = train(cfg, run_dir, overrides, on_progress=update)
     except (*UserError, NonFiniteLoss) as exc:
@@ -118,6 +103,7 @@ def train_task(cfg: DictConfig) -> None:
         if job is not None:
             job.close()
         _record({"error": one_line(exc), "run_dir": run_dir}, None)
+        discard_if_unused(run_dir)  # refused before it wrote anything: no directory left
         return
     except Preempted:  # train()'s handler was out of reach: from the last periodic checkpoint
         stop()
@@ -136,7 +122,7 @@ def train_task(cfg: DictConfig) -> None:
                      f"(its hydra.sweep.dir) continues it", "run_dir": run_dir}, None)
             return
     _record(result, run_dir)
-    print(summary_line(result), file=sys.stderr)
+    log.info(summary_line(result))
 
 
 def run_task(task_name: str, args: list[str]) -> list[dict]:
@@ -210,12 +196,28 @@ def _run_job(job: Callable[[str, list[str]], dict]) -> None:
     """Run a ground-truth job in the Hydra run dir, recording its result or its error."""
     hc = HydraConfig.get()
     run_dir = hc.runtime.output_dir
+    old_term = None
+    try:  # SIGTERM as Ctrl-C: a killed job leaves no empty run directory
+        old_term = signal.signal(signal.SIGTERM, _raise_interrupt)
+    except ValueError:  # not the main thread (some launchers)
+        pass
     try:
         result = job(run_dir, list(hc.overrides.task))
+    except KeyboardInterrupt:
+        discard_if_unused(run_dir)
+        raise
     except UserError as exc:
         _record({"error": one_line(exc), "run_dir": run_dir}, None)
+        discard_if_unused(run_dir)  # refused before it wrote anything: no directory left
         return
+    finally:
+        if old_term is not None:
+            signal.signal(signal.SIGTERM, old_term)
     _record(result, run_dir)
+
+
+def _raise_interrupt(signum, frame) -> None:  # noqa: ARG001
+    raise KeyboardInterrupt
 
 
 @hydra.main(config_path=CONFIG_PATH, config_name="montecarlo", version_base="1.3")
@@ -359,6 +361,11 @@ def compose(config_name: str, overrides: list[str],
             cfg = hydra_compose(config_name, overrides=overrides, return_hydra_config=True)
             if choices is not None:
                 choices.update(cfg.hydra.runtime.choices)
+                for key in ("run.dir", "sweep.dir"):  # where the job(s) will write
+                    try:
+                        choices[f"hydra.{key}"] = str(OmegaConf.select(cfg.hydra, key))
+                    except Exception:  # an interpolation only a running job resolves
+                        choices[f"hydra.{key}"] = None
             with open_dict(cfg):
                 del cfg["hydra"]
             return cfg
@@ -376,10 +383,22 @@ def prevalidate(task_name: str, args: list[str]) -> str | None:
     if not launches:
         return None
     choices: dict = {}
+    first = None
     for variant in _variants(overrides):
         cfg = compose(CONFIG_NAMES[task_name], variant, choices)
         VALIDATORS[task_name](cfg, variant)
-    return choices.get("hydra/launcher")
+        if first is None:
+            first = (cfg, dict(choices))
+    launcher = choices.get("hydra/launcher")
+    if task_name == "train" and first is not None and not str(launcher).startswith(
+            ("submitit", "slurm")):  # a submitit sweep rerun continues its jobs in place
+        from pirl_cli.jobs.rundir import preflight
+
+        cfg, dirs = first
+        preflight(dirs.get("hydra.run.dir"), dirs.get("hydra.sweep.dir"),
+                  multirun=any(a in ("-m", "--multirun") for a in args),
+                  overwrite=bool(cfg.overwrite), resume=cfg.resume)
+    return launcher
 
 
 def _validate_train(cfg: DictConfig, overrides: list[str]) -> None:

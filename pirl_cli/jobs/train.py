@@ -40,6 +40,7 @@ from pirl_cli.jobs.checkpoint import (
     save_checkpoint,
     save_metrics,
 )
+from pirl_cli.jobs.rundir import check_fresh
 from pirl_cli.learn.dqn import DQNTrainer
 from pirl_cli.learn.ensemble import (
     LOSS_TERMS,
@@ -192,6 +193,8 @@ def train(cfg: DictConfig, run_dir: str | Path, overrides: list[str] | None = No
     t0 = time.perf_counter()
     run_dir = Path(run_dir)
     cfg, trainer = prepare(cfg, overrides)
+    # never two runs in one directory (issue 22 item 1): refused, or emptied with overwrite=true
+    check_fresh(run_dir, overwrite=bool(cfg.get("overwrite", False)), resume=cfg.resume)
     config_yaml = resolved_yaml(cfg, lam=trainer.lam, resume=None)
     episodes = int(cfg.episodes)
     ckpt_path, metrics_path = run_dir / "checkpoint.h5", run_dir / "metrics.h5"
@@ -262,9 +265,17 @@ def train(cfg: DictConfig, run_dir: str | Path, overrides: list[str] | None = No
         "interrupted": stop["signal"] is not None,
     }
     if stop["signal"] is not None:
-        print(f"pirl: interrupted by signal {stop['signal']}; checkpoint saved to {ckpt_path}",
-              file=sys.stderr)
+        results["resume_command"] = resume_command(ckpt_path, run_dir, episodes)
+        print(f"pirl: interrupted by signal {stop['signal']} after {results['episodes']} of "
+              f"{episodes} episodes; checkpoint saved to {ckpt_path}; continue it with: "
+              f"{results['resume_command']}", file=sys.stderr)
     return results
+
+
+def resume_command(ckpt_path: Path, run_dir: Path, episodes: int) -> str:
+    """The command that continues an interrupted run in its own directory (exact: docs/design.md
+    §7, resume)."""
+    return (f"pirl train resume={ckpt_path} hydra.run.dir={run_dir} episodes={episodes}")
 
 
 def _run_keys(cfg: DictConfig) -> dict:
