@@ -233,9 +233,10 @@ def compare(
     paths = [a for a in ctx.args if "=" not in a]
     settings = dict(a.split("=", 1) for a in ctx.args if "=" in a)
     try:
-        unknown = set(settings) - {"out", "window"}
+        unknown = set(settings) - {"out", "window", "progress"}
         if unknown:
-            raise ValueError(f"unknown setting {sorted(unknown)[0]!r}; allowed: out, window")
+            raise ValueError(f"unknown setting {sorted(unknown)[0]!r}; allowed: out, window, "
+                             f"progress")
         if not paths:
             raise ValueError("give at least one run or sweep directory")
         try:
@@ -243,7 +244,8 @@ def compare(
         except ValueError:
             raise ValueError(f"window={settings['window']!r} is invalid: need an integer")\
                 from None
-        result = run_compare(paths, out=settings.get("out"), window=window)
+        result = run_compare(paths, out=settings.get("out"), window=window,
+                             progress=settings.get("progress"))
     except UserError as exc:
         fail(f"pirl compare: {exc}")
     if as_json:

@@ -50,6 +50,7 @@ def test_mean_std_median_over_seeds_on_synthetic_runs(tmp_path):
 
     from pirl_cli.config import resolved_yaml
     from pirl_cli.jobs.checkpoint import save_metrics
+    from pirl_cli.jobs.rundir import file_sha256
     from pirl_cli.storage import atomic_h5, stamp
 
     # group A: two runs of 2 members; unsafe episodes per member 1, 3 | 0, 4
@@ -65,8 +66,10 @@ def test_mean_std_median_over_seeds_on_synthetic_runs(tmp_path):
         run = tmp_path / "runs" / name
         save_metrics(run / "metrics.h5", records, seeds=[0, 1],
                      config_yaml=resolved_yaml(cfg))
+        (run / "checkpoint.h5").write_bytes(name.encode())  # what the evaluation is of
         with atomic_h5(run / "evaluation.h5") as f:
             stamp(f, "pirl-evaluation", "{}")
+            f.attrs["checkpoint_sha256"] = file_sha256(run / "checkpoint.h5")
             f["summary/mse_critic_vs_exact"] = np.asarray(mse[name])
             f["ensemble/summary/mse_critic_vs_exact"] = ens[name]
         with h5py.File(run / "metrics.h5") as f:
@@ -77,7 +80,7 @@ def test_mean_std_median_over_seeds_on_synthetic_runs(tmp_path):
     (g,) = json.loads(p.stdout)["groups"]
     u = np.array([1, 3, 0, 4], dtype=float)
     m = np.array([0.1, 0.2, 0.3, 0.6])
-    assert g["seeds"] == 4
+    assert g["seeds"] == 4 and g["stale"] == 0
     assert g["unsafe_episodes"]["mean"] == 2.0
     assert np.isclose(g["unsafe_episodes"]["std"], u.std(ddof=1))  # sqrt(10/3), not sqrt(10/4)
     assert g["unsafe_episodes"]["median"] == 2.0

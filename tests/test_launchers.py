@@ -189,7 +189,8 @@ def _job_pid_of_run0(base: Path, pids: list[int]) -> int | None:
 
 
 def _check_requeued(sweep: Path, doc: dict, logs: str, basic: Path) -> None:
-    assert "interrupted by signal 12; checkpoint saved to" in logs  # saved on the signal
+    assert "interrupted by signal 12 after" in logs  # saved on the signal
+    assert "checkpoint saved to" in logs
     assert "Requeued job" in logs
     assert logs.count("pirl: continuing from") == 1
     done = int(logs.split("pirl: continuing from")[1].split(" episodes done")[0].split()[-1])

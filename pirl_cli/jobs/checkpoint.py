@@ -104,7 +104,45 @@ def merge_resume(cfg: DictConfig, ckpt_cfg: DictConfig, overrides: list[str]) ->
         new, old = OmegaConf.select(cur, key), OmegaConf.select(ckpt_cfg, key)
         if new != old:
             raise ConfigError(
-                f"resume: {key}={new!r} differs from the checkpoint's value {old!r}; a resumed "
-                f"run keeps its config (only {sorted(RESUMABLE_KEYS - {'resume'})} may change)")
+                f"resume: {differences(key, new, old)}; a resumed run keeps its config (only "
+                f"{', '.join(sorted(RESUMABLE_KEYS - {'resume'}))} may change)")
     merged["resume"] = cur["resume"]
     return OmegaConf.create(merged)
+
+
+def _plain(value):
+    if isinstance(value, DictConfig) or OmegaConf.is_list(value):
+        return OmegaConf.to_container(value, resolve=True)
+    return value
+
+
+def differing_keys(key: str, new, old) -> list[tuple[str, object, object]]:
+    """``[(dotted key, new, old), ...]``: the leaves where two config values differ (a group
+    choice such as ``system=...`` differs in a few keys, not as a whole)."""
+    new, old = _plain(new), _plain(old)
+    if isinstance(new, dict) and isinstance(old, dict):
+        out = []
+        for k in [*new, *(k for k in old if k not in new)]:
+            if new.get(k, _MISSING) != old.get(k, _MISSING):
+                out += differing_keys(f"{key}.{k}", new.get(k, _MISSING), old.get(k, _MISSING))
+        return out
+    return [(key, new, old)]
+
+
+_MISSING = type("_Missing", (), {"__repr__": lambda self: "(not set)"})()
+
+
+def _short(value, limit: int = 40) -> str:
+    text = repr(value)
+    return text if len(text) <= limit else text[:limit - 3] + "..."
+
+
+def differences(key: str, new, old, *, first: str = "given", second: str = "checkpoint's",
+                most: int = 3) -> str:
+    """One line naming the differing keys only: ``system.sigma=0.3 (the checkpoint's: 0.2),
+    system.name='x' (...)`` (at most ``most``, then how many more)."""
+    diffs = differing_keys(key, new, old)
+    shown = [f"{k}={_short(a)} (the {second}: {_short(b)})" for k, a, b in diffs[:most]]
+    more = f" and {len(diffs) - most} more" if len(diffs) > most else ""
+    return f"{first} {', '.join(shown)}{more} differ" if len(diffs) > 1 else \
+        f"{first} {shown[0]} differs" if shown else f"{first} {key} differs"

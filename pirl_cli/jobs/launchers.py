@@ -188,10 +188,13 @@ class SubmititJob:
         expected = OmegaConf.to_container(job_cfg, resolve=True)
         expected.update(lam=validate_train(job_cfg)["lam"], resume=None)
         if expected != stored:
+            from pirl_cli.jobs.checkpoint import differences
+
             key = next((k for k in expected if expected[k] != stored.get(k)), "?")
-            raise ConfigError(
-                f"{ckpt} is from another run ({key}={stored.get(key)!r} there, "
-                f"{expected.get(key)!r} in this job); give the sweep a new hydra.sweep.dir")
+            diff = differences(key, expected.get(key), stored.get(key), first="this job has",
+                               second="checkpoint")
+            raise ConfigError(f"{ckpt} is from another run ({diff}); give the sweep a new "
+                              f"hydra.sweep.dir")
         resumed = copy.deepcopy(cfg)
         with open_dict(resumed):
             resumed.resume = str(ckpt)

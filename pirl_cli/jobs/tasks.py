@@ -26,7 +26,7 @@ from omegaconf import DictConfig, OmegaConf, open_dict
 
 from pirl_cli.config import register_schema
 from pirl_cli.errors import UserError, one_line
-from pirl_cli.jobs.rundir import discard_if_unused
+from pirl_cli.jobs.rundir import check_fresh, discard_if_unused
 from pirl_cli.storage import atomic_write_bytes
 
 # conf/config.yaml names the schema (pirl_schema): in Hydra's ConfigStore before any task runs
@@ -83,6 +83,7 @@ def _progress_callback(cfg: DictConfig) -> tuple[Callable | None, Callable[[], N
 @hydra.main(config_path=CONFIG_PATH, config_name="config", version_base="1.3")
 def train_task(cfg: DictConfig) -> None:
     from pirl_cli.jobs.launchers import Preempted, SubmititJob
+    from pirl_cli.jobs.tensorboard import chain, training_logger
     from pirl_cli.jobs.train import NonFiniteLoss, train
 
     hc = HydraConfig.get()
@@ -97,7 +98,14 @@ def train_task(cfg: DictConfig) -> None:
                 log.info(f"pirl: continuing from {run_dir}/checkpoint.h5 (an earlier attempt of "
                          f"this job, {done} episodes done)")
             update = job.progress(update)
-        result = train(cfg, run_dir, overrides, on_progress=update)
+        # never two runs in one directory (issue 22 item 1), whichever launcher runs the job:
+        # refused, or emptied with overwrite=true; a resume in place continues the run
+        check_fresh(run_dir, overwrite=bool(cfg.overwrite), resume=cfg.resume)
+        curves, close_curves = training_logger(str(cfg.logger), run_dir)  # live curves
+        try:
+            result = train(cfg, run_dir, overrides, on_progress=chain(update, curves))
+        finally:
+            close_curves()
     except (*UserError, NonFiniteLoss) as exc:
         stop()
         if job is not None:
@@ -403,6 +411,9 @@ def prevalidate(task_name: str, args: list[str]) -> str | None:
 
 def _validate_train(cfg: DictConfig, overrides: list[str]) -> None:
     from pirl_cli.config import validate_train
+    from pirl_cli.jobs.tensorboard import check_logger
+
+    check_logger(str(cfg.logger))  # logger=tensorboard without the extra: which pip install
 
     if cfg.resume:  # the whole restore (file, config, every part of the state), writing nothing
         from pirl_cli.jobs.train import prepare

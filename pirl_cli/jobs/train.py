@@ -40,7 +40,6 @@ from pirl_cli.jobs.checkpoint import (
     save_checkpoint,
     save_metrics,
 )
-from pirl_cli.jobs.rundir import check_fresh
 from pirl_cli.learn.dqn import DQNTrainer
 from pirl_cli.learn.ensemble import (
     LOSS_TERMS,
@@ -193,8 +192,6 @@ def train(cfg: DictConfig, run_dir: str | Path, overrides: list[str] | None = No
     t0 = time.perf_counter()
     run_dir = Path(run_dir)
     cfg, trainer = prepare(cfg, overrides)
-    # never two runs in one directory (issue 22 item 1): refused, or emptied with overwrite=true
-    check_fresh(run_dir, overwrite=bool(cfg.get("overwrite", False)), resume=cfg.resume)
     config_yaml = resolved_yaml(cfg, lam=trainer.lam, resume=None)
     episodes = int(cfg.episodes)
     ckpt_path, metrics_path = run_dir / "checkpoint.h5", run_dir / "metrics.h5"

@@ -16,12 +16,14 @@ directory.
 from __future__ import annotations
 
 import datetime as _dt
+import sys
 from pathlib import Path
 
 import numpy as np
 from omegaconf import OmegaConf
 
 from pirl_cli.errors import ConfigError
+from pirl_cli.progress import Progress
 from pirl_cli.reports.stats import describe
 from pirl_cli.storage import (
     READABLE_VERSIONS,
@@ -82,15 +84,37 @@ def load_run(run: Path) -> dict:
     evals: dict[str, np.ndarray] = {}
     ensemble: dict[str, float] = {}
     ev = run / "evaluation.h5"
+    stale = None
     if ev.exists():
         with open_pirl_file(ev, "pirl-evaluation", READABLE_VERSIONS) as f:
-            if "summary" in f:
-                evals = {k: np.asarray(f["summary"][k][()], dtype=float) for k in f["summary"]}
-            if "ensemble/summary" in f:
-                g = f["ensemble/summary"]
-                ensemble = {k: float(g[k][()]) for k in g}
+            stale = stale_reason(run, f.attrs.get("checkpoint_sha256"))
+            if stale is None:  # a stale evaluation is another checkpoint's: left out
+                if "summary" in f:
+                    evals = {k: np.asarray(f["summary"][k][()], dtype=float)
+                             for k in f["summary"]}
+                if "ensemble/summary" in f:
+                    g = f["ensemble/summary"]
+                    ensemble = {k: float(g[k][()]) for k in g}
     return {"run": run, "config": cfg, "table": table, "counts": counts, "seeds": seeds,
-            "eval": evals, "ensemble": ensemble}
+            "eval": evals, "ensemble": ensemble, "stale": stale}
+
+
+def stale_reason(run: Path, recorded) -> str | None:
+    """Why a run's ``evaluation.h5`` is not of its current ``checkpoint.h5`` (None: it is).
+    ``pirl evaluate`` records the sha256 of the checkpoint's bytes as the root attribute
+    ``checkpoint_sha256`` (issue 22 item 1); an evaluation without it cannot be vouched for."""
+    from pirl_cli.jobs.rundir import file_sha256
+
+    if recorded is None:
+        return "it records no checkpoint_sha256 (written before pirl evaluate recorded it)"
+    if isinstance(recorded, bytes):
+        recorded = recorded.decode()
+    ckpt = run / "checkpoint.h5"
+    if not ckpt.exists():
+        return "its run has no checkpoint.h5"
+    if file_sha256(ckpt) != str(recorded):
+        return "it was computed from another checkpoint.h5 (the run was retrained)"
+    return None
 
 
 def group_runs(runs: list[dict]) -> tuple[list[str], dict[tuple, list[dict]]]:
@@ -125,7 +149,8 @@ def summarise(group: list[dict], window: int) -> dict:
             ens.setdefault(k, []).append(v)
     E = min(c.shape[1] for c in curves)
     curve = np.concatenate([c[:, :E] for c in curves])
-    stats = {"seeds": int(curve.shape[0]), "episodes": E}
+    stats = {"seeds": int(curve.shape[0]), "episodes": E,
+             "stale": sum(1 for r in group if r.get("stale"))}
     for name, vals in [("unsafe_episodes", unsafe), ("final_return_last100", ret_final),
                        *sorted((k, np.concatenate(v)) for k, v in evals.items())]:
         stats[name] = describe(vals)
@@ -140,10 +165,22 @@ def label(keys: list[str], values: tuple) -> str:
                      ) or "all runs"
 
 
-def compare(paths: list[str], out: str | None = None, window: int = 500) -> dict:
+def compare(paths: list[str], out: str | None = None, window: int = 500,
+            progress=None) -> dict:
+    """Compare the runs under ``paths`` (see the module docstring); ``progress`` as in
+    :mod:`pirl_cli.progress` (loading the runs)."""
     if window < 1:
         raise ConfigError(f"window={window} is invalid: need a positive integer")
-    runs = [load_run(r) for r in find_runs(paths)]
+    found = find_runs(paths)
+    runs = []
+    with Progress("compare", len(found), setting=progress, unit="runs") as bar:
+        for r in found:
+            runs.append(load_run(r))
+            bar.advance()
+    for r in runs:
+        if r["stale"]:
+            print(f"pirl compare: {r['run']}/evaluation.h5 left out: {r['stale']}; rerun "
+                  f"pirl evaluate {r['run']}/checkpoint.h5", file=sys.stderr)
     keys, groups = group_runs(runs)
     out_dir = Path(out) if out else Path("outputs") / "compare" / _dt.datetime.now().strftime(
         "%Y-%m-%d/%H-%M-%S")
@@ -200,16 +237,17 @@ def rows(result: dict) -> list[tuple[str, str, list[str]]]:
     names = metric_names(result)
     out = []
     for g in result["groups"]:
-        out.append((g["label"], str(g["seeds"]), [_cell(g.get(n)) for n in names]))
+        out.append((g["label"], str(g["seeds"]),
+                    [str(g.get("stale", 0)), *(_cell(g.get(n)) for n in names)]))
         if "ensemble" in g:
             e = g["ensemble"]
             out.append((f"{g['label']} [ensemble]", f"{len(g['runs'])} run(s)",
-                        [_cell(e.get(n)) for n in names]))
+                        [str(g.get("stale", 0)), *(_cell(e.get(n)) for n in names)]))
     return out
 
 
 def markdown_table(result: dict) -> str:
-    names = metric_names(result)
+    names = ["stale", *metric_names(result)]
     lines = ["| group | seeds | " + " | ".join(names) + " |",
              "|---|---|" + "---|" * len(names)]
     for lab, seeds, cells in rows(result):
@@ -240,21 +278,36 @@ def _plot_curves(path: Path, summaries: dict, window: int) -> None:
     tmp.replace(path)
 
 
-def print_comparison(result: dict) -> None:
+def print_comparison(result: dict, width: int | None = None) -> None:
+    """The comparison on stdout, legible at 80 columns: one column per group and one row per
+    metric (the stale count first) where the groups fit the width, else one block per group."""
     from rich.console import Console
     from rich.table import Table
 
-    names = metric_names(result)
-    table = Table(title=f"pirl compare ({len(result['groups'])} groups; by "
-                        f"{', '.join(result['group_keys']) or 'nothing'})")
-    table.add_column("group")
-    table.add_column("seeds", justify="right")
-    for n in names:
-        table.add_column(n, justify="right")
-    for lab, seeds, cells in rows(result):
-        table.add_row(lab, seeds, *cells)
-    console = Console()
-    console.print(table)
+    console = Console(width=width) if width else Console()
+    names = ["stale", *metric_names(result)]
+    body = rows(result)
+    title = (f"pirl compare ({len(result['groups'])} groups; by "
+             f"{', '.join(result['group_keys']) or 'nothing'})")
+    name_w = max(len(n) for n in names)
+    cell_w = max([len(c) for _, _, cells in body for c in cells] + [len(lab) for lab, _, _ in body])
+    if name_w + 3 + len(body) * (cell_w + 3) <= console.width:
+        table = Table(title=title)
+        table.add_column("metric")
+        for lab, _, _ in body:
+            table.add_column(lab, justify="right")
+        table.add_row("seeds", *(seeds for _, seeds, _ in body))
+        for i, n in enumerate(names):
+            table.add_row(n, *(cells[i] for _, _, cells in body))
+        console.print(table)
+    else:
+        console.print(title)
+        for lab, seeds, cells in body:
+            table = Table(title=f"{lab} (seeds: {seeds})", show_header=False)
+            table.add_column("metric")
+            table.add_column("value", justify="right")
+            for n, c in zip(names, cells, strict=True):
+                table.add_row(n, c)
+            console.print(table)
     for p in result["files"]:
-        console.print(f"written: {p}")
-
+        console.print(f"written: {p}", soft_wrap=True)
