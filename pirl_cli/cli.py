@@ -276,6 +276,7 @@ def reproduce(
       n_jobs               parallel jobs
       window=500           learning-curve window
       launcher=joblib      a hydra/launcher choice
+      progress=null        null: a bar on a terminal; true: always; false: never
     """
     from pirl_cli.jobs import tasks
     from pirl_cli.reports.reproduce import Settings
@@ -293,6 +294,7 @@ def reproduce(
                                 else "outputs/reproduction"))
         s = Settings.quick(out) if quick else Settings(out=out)
         s.launcher = settings.pop("launcher", s.launcher)
+        s.progress = settings.pop("progress", None)
         extra = [f"{k}={v}" for k, v in settings.items() if k not in ints]
         for key, val in settings.items():
             if key not in ints:
@@ -344,6 +346,7 @@ def systems(
       algorithms=a,b       each experiment trained by each (the same budget)
       control_levels=null  the exact reference over a control grid for every run
       merge=false          true: keep the other systems' rows in out/REPORT.md
+      progress=null        null: a bar on a terminal; true: always; false: never
     """
     from pirl_cli.reports.systems import EXPERIMENTS, Settings
     from pirl_cli.reports.systems import run as run_systems
@@ -357,6 +360,7 @@ def systems(
         quick = settings.pop("quick", "false").lower() in ("1", "true", "yes")
         out = Path(settings.pop("out", "outputs/systems-quick" if quick else "docs/systems"))
         s = Settings.quick(out) if quick else Settings(out=out)
+        s.progress = settings.pop("progress", None)
         if "systems" in settings:
             s.systems = tuple(x for x in settings.pop("systems").split(",") if x)
             unknown = [x for x in s.systems if x not in EXPERIMENTS]

@@ -26,6 +26,7 @@ from typing import Any, TextIO
 
 LINE_INTERVAL_S = 10.0  # plain lines (no terminal): at most one per this many seconds
 BAR_REFRESH_S = 0.2  # the live bar: at most this often
+_LIVE: list = []  # the live bar of this process, if any (a nested task stays quiet)
 
 
 def wanted(setting: Any, stream: TextIO | None = None) -> bool:
@@ -98,6 +99,8 @@ class Progress:
         self.stream = sys.stderr if stream is None else stream
         self.enabled = wanted(setting, self.stream)
         self.live = self.enabled and _isatty(self.stream)
+        if self.live and _LIVE:  # one live display per process (rich): the outer bar shows it
+            self.enabled = self.live = False
         self.interval_s = float(interval_s)
         self.t0 = time.monotonic()
         self.done, self.info = 0, ""
@@ -128,6 +131,7 @@ class Progress:
             redirect_stderr=False)
         self._task = self._bar.add_task(self.label, total=self.total or None, info="")
         self._bar.start()
+        _LIVE.append(self)
 
     # --- updates ---------------------------------------------------------------------------
     def eta_s(self) -> float:
@@ -180,6 +184,8 @@ class Progress:
         if self._bar is not None:
             self._bar.update(self._task, completed=self.done, info=self.info)
             self._bar.stop()
+            if self in _LIVE:
+                _LIVE.remove(self)
 
     def __enter__(self) -> Progress:
         return self

@@ -23,11 +23,13 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 
 from pirl_cli.errors import ConfigError
+from pirl_cli.progress import Progress
 from pirl_cli.reports.stats import describe
 
 FIG3_EPISODES = (500, 1000, 1500)
@@ -50,6 +52,7 @@ class Settings:
     regret_paths: int = 2  # paths per start of the PIRL policies' regret decomposition
     launcher: str = "joblib"
     extra: tuple[str, ...] = ()  # Hydra overrides for both sweeps
+    progress: Any = None  # pirl_cli.progress: null (a bar on a terminal), true, false
 
     @property
     def heldout(self) -> bool:
@@ -170,19 +173,31 @@ def reproduce(s: Settings) -> dict:
     system, tau, n_steps = runs_setup(runs)
     _log(f"trained {len(runs)} settings x {s.seeds} seeds in {t_train:.0f} s; evaluating")
     # the exact solution first (cached), so parallel evaluations do not race to compute it
-    sol = exact_solution(system, n_steps)
     keys = sorted(by_setting)
-    evals = Parallel(n_jobs=s.n_jobs, batch_size=1)(
-        delayed(_evaluate)(by_setting[k]["checkpoint"], s.paths, s.paths_paper100,
-                           s.regret_paths if k[0] == "pirl" else 0)
-        for k in keys)
-    evals = dict(zip(keys, evals, strict=True))
     fig3_keys = [("dqn", 2.0), ("reward_shaping", 2.0), ("pirl", 2.0)]
     snap_jobs = [(k, e) for k in fig3_keys for e in s.snapshots]
-    snaps = Parallel(n_jobs=s.n_jobs, batch_size=1)(
-        delayed(_snapshot_safety)(str(Path(by_setting[k]["run_dir"]) / f"checkpoint_ep{e}.h5"),
-                                  s.paths_paper100) for k, e in snap_jobs)
-    snaps = dict(zip(snap_jobs, snaps, strict=True))
+    # the campaign's progress (issue 22 item 2): the exact solution, every evaluation, every
+    # snapshot's Monte Carlo
+    with Progress("reproduce", 1 + len(keys) + len(snap_jobs), setting=s.progress,
+                  unit="tasks") as bar:
+        sol = exact_solution(system, n_steps)
+        bar.advance(info="exact solution")
+        evals = {}
+        jobs = Parallel(n_jobs=s.n_jobs, batch_size=1, return_as="generator")(
+            delayed(_evaluate)(by_setting[k]["checkpoint"], s.paths, s.paths_paper100,
+                               s.regret_paths if k[0] == "pirl" else 0)
+            for k in keys)
+        for k, ev in zip(keys, jobs, strict=True):  # in order, as each finishes
+            evals[k] = ev
+            bar.advance(info=f"evaluated {k[0]} tau_D={k[1]}")
+        snaps = {}
+        jobs = Parallel(n_jobs=s.n_jobs, batch_size=1, return_as="generator")(
+            delayed(_snapshot_safety)(
+                str(Path(by_setting[k]["run_dir"]) / f"checkpoint_ep{e}.h5"),
+                s.paths_paper100) for k, e in snap_jobs)
+        for (k, e), sn in zip(snap_jobs, jobs, strict=True):
+            snaps[(k, e)] = sn
+            bar.advance(info=f"snapshot {k[0]} ep{e}")
     t_eval = time.perf_counter() - t0 - t_train
     _log(f"evaluated in {t_eval:.0f} s; figures")
     maps = fig1_maps(system, sol, by_setting[("pirl", 2.0)]["checkpoint"], n_steps,

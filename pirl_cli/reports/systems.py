@@ -22,10 +22,12 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 
+from pirl_cli.progress import Progress
 from pirl_cli.reports.stats import describe, mean_std
 
 SYSTEMS = ("interval", "reach1d", "pendulum", "dubins", "dubins_reach", "cartpole", "planar")
@@ -51,6 +53,7 @@ class Settings:
     algorithms: tuple[str, ...] = ()  # () = each experiment's own; else a sweep over them
     control_levels: int | None = None  # the exact reference: pirl evaluate control_levels=L
     merge: bool = False  # keep the rows (and pictures) of out/REPORT.md's other systems
+    progress: Any = None  # pirl_cli.progress: null (a bar on a terminal), true, false
 
     @classmethod
     def quick(cls, out: Path) -> Settings:
@@ -139,18 +142,25 @@ def run(s: Settings) -> dict:
     order = [(e, a) for e in s.systems for a in (s.algorithms or ("pirl",))]
     keys = [k for k in order if k in keyed] + sorted(set(keyed) - set(order))
     by_name = {_name(*k, s): keyed[k] for k in keys}
-    # exact solutions first, one at a time (cached), so that evaluations do not race
-    for r in runs:
-        c = Critic.load(r["checkpoint"])
-        if c.system.state_dim <= 3:
-            _log(f"exact solution for {c.system.name}")
-            exact_solution(c.system, round(float(c.cfg.tau) / c.system.dt),
-                           control_levels=reference_levels(c, s))
     names = list(by_name)
-    evals = Parallel(n_jobs=s.n_jobs, batch_size=1)(
-        delayed(_evaluate)(by_name[n]["checkpoint"], s.paths, s.paths_policy, s.control_levels)
-        for n in names)
-    evals = dict(zip(names, evals, strict=True))
+    _log(f"trained {len(runs)} runs in {t_train:.0f} s; exact solutions and evaluations")
+    # the campaign's progress (issue 22 item 2): an exact solution per run, then its evaluation
+    with Progress("systems", len(runs) + len(names), setting=s.progress, unit="tasks") as bar:
+        # exact solutions first, one at a time (cached), so that evaluations do not race
+        for r in runs:
+            c = Critic.load(r["checkpoint"])
+            if c.system.state_dim <= 3:
+                _log(f"exact solution for {c.system.name}")
+                exact_solution(c.system, round(float(c.cfg.tau) / c.system.dt),
+                               control_levels=reference_levels(c, s))
+            bar.advance(info=f"exact {c.system.name}")
+        evals = {}
+        jobs = Parallel(n_jobs=s.n_jobs, batch_size=1, return_as="generator")(
+            delayed(_evaluate)(by_name[n]["checkpoint"], s.paths, s.paths_policy,
+                               s.control_levels) for n in names)
+        for n, ev in zip(names, jobs, strict=True):  # in order, as each finishes
+            evals[n] = ev
+            bar.advance(info=f"evaluated {n}")
     t_eval = time.perf_counter() - t0 - t_train
     rows = [row(n, by_name[n], evals[n]) for n in names]
     for (exp, alg), r in zip(keys, rows, strict=True):
