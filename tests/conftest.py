@@ -60,6 +60,32 @@ def run_cli(*args: str, cwd: Path | None = None, timeout: float = 300
                           capture_output=True, text=True, timeout=timeout, env=env)
 
 
+def invoke_cli(*args: str, cwd: Path | None = None, path: Path | None = None
+               ) -> subprocess.CompletedProcess:
+    """Run ``pirl ARGS`` in this process (typer's runner) and return what :func:`run_cli`
+    returns: exit status, stdout, stderr. For commands that stop at validation (a refused
+    setting, a bad file, a system YAML of the wrong shape): a subprocess would spend most of its
+    time importing torch. ``cwd`` is the working directory, ``path`` a folder put first on
+    ``sys.path`` (a user's own modules; both restored afterwards)."""
+    from typer.testing import CliRunner
+
+    from pirl_cli.cli import app
+
+    old_cwd, old_path = Path.cwd(), list(sys.path)
+    try:
+        if cwd is not None:
+            os.chdir(cwd)
+        if path is not None:
+            sys.path.insert(0, str(path))
+        result = CliRunner().invoke(app, list(args))
+    finally:
+        os.chdir(old_cwd)
+        sys.path[:] = old_path
+    code = result.exit_code if result.exception is None or isinstance(
+        result.exception, SystemExit) else 1
+    return subprocess.CompletedProcess(["pirl", *args], code, result.stdout, result.stderr)
+
+
 @pytest.fixture
 def cfg_factory():
     return make_cfg

@@ -8,7 +8,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
-from conftest import run_cli
+from conftest import invoke_cli, run_cli
 
 from pirl_cli.reports.reproduce import Settings, sweep_overrides, targets
 from pirl_cli.reports.reproduce_report import fig4_table, per_seed_table
@@ -58,7 +58,7 @@ def test_sweeps_use_the_held_out_seeds_and_pass_overrides_and_launchers():
 
 
 def test_reproduce_rejects_a_bad_override_before_training(tmp_path):
-    p = run_cli("reproduce", "quick=true", f"out={tmp_path}", "nonsense_key=3")
+    p = invoke_cli("reproduce", "quick=true", f"out={tmp_path}", "nonsense_key=3")
     assert p.returncode == 2 and "nonsense_key" in p.stderr
     assert len(p.stderr.strip().splitlines()) == 1 and not (tmp_path / "runs").exists()
 

@@ -7,7 +7,7 @@ from __future__ import annotations
 import json
 
 import pytest
-from conftest import run_cli
+from conftest import invoke_cli, run_cli
 
 from pirl_cli.reports.systems import Settings, _name, policy_paths, train_overrides
 
@@ -48,7 +48,7 @@ def test_systems_compares_algorithms_on_a_tiny_budget(tmp_path):
                                         ("control_levels=1", "control_levels='1' is invalid"),
                                         ("seeds=0", "seeds='0' is invalid")])
 def test_systems_bad_settings_are_one_line(tmp_path, arg, needle):
-    p = run_cli("systems", arg, f"out={tmp_path}")
+    p = invoke_cli("systems", arg, f"out={tmp_path}")
     assert p.returncode == 2 and needle in p.stderr, p.stderr
     assert len(p.stderr.strip().splitlines()) == 1
 

@@ -12,7 +12,7 @@ import sys
 
 import pytest
 import yaml
-from conftest import REPO
+from conftest import REPO, invoke_cli
 
 BLOCK = re.compile(r"<!-- tutorial: (?P<name>\S+) -->\n```\w+\n(?P<body>.*?)```", re.S)
 
@@ -83,8 +83,8 @@ def test_a_system_yaml_of_the_wrong_shape_is_one_line(tmp_path, case):
     base = yaml.safe_load(blocks["conf/system/double_integrator.yaml"])
     what, bad, needle = _bad_yamls(base)[case]
     (tmp_path / "conf" / "system" / "bad.yaml").write_text(yaml.safe_dump(bad))
-    p = _pirl(tmp_path, ["train", "--config-dir", "conf", "system=bad", "episodes=1",
-                         "hydra.run.dir=runs/bad"])
+    p = invoke_cli("train", "--config-dir", "conf", "system=bad", "episodes=1",
+                   "hydra.run.dir=runs/bad", cwd=tmp_path, path=tmp_path)
     assert p.returncode == 2, (what, p.stderr)
     err = p.stderr.strip()
     assert needle in err and len(err.splitlines()) == 1 and "Traceback" not in err, what
@@ -104,8 +104,8 @@ def test_a_sigma_that_is_not_n_by_w_is_one_line(tmp_path):
     y = yaml.safe_load(blocks["conf/system/double_integrator.yaml"])
     y["_target_"] = "my_bad.BadSigma"
     (tmp_path / "conf" / "system" / "bad.yaml").write_text(yaml.safe_dump(y))
-    p = _pirl(tmp_path, ["train", "--config-dir", "conf", "system=bad", "episodes=1",
-                         "hydra.run.dir=runs/bad"])
+    p = invoke_cli("train", "--config-dir", "conf", "system=bad", "episodes=1",
+                   "hydra.run.dir=runs/bad", cwd=tmp_path, path=tmp_path)
     assert p.returncode == 2, p.stderr
     err = p.stderr.strip()
     assert "system.sigma" in err and "2 x 2" in err and len(err.splitlines()) == 1
