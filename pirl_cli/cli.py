@@ -100,7 +100,7 @@ def train(
                            td3_pirl, td3
       tau=2.0              outlook horizon
       tau_D=${tau}         data horizon (episodes start with tau_D remaining)
-      lam, mu              PDE and boundary loss weights (lam=null: the paper's)
+      lam=1e-2 mu=1.0      PDE and boundary loss weights (lam=null: the paper's)
       episodes=5000        episodes per member
       seed=0 num_seeds=1   member k uses seed + k (an ensemble of num_seeds)
       device=cpu dtype=float32 threads=1
