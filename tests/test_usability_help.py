@@ -4,9 +4,9 @@ setting of each command."""
 from __future__ import annotations
 
 import pytest
+from conftest import make_cfg
 from typer.testing import CliRunner
 
-from conftest import make_cfg
 from pirl_cli.cli import app
 from pirl_cli.config import register_schema
 
