@@ -41,125 +41,64 @@ too). Prints ``name = value`` lines, then a Markdown table.
 
 from __future__ import annotations
 
-import argparse
-import contextlib
 import copy
-import statistics
-import sys
 import time
-from pathlib import Path
 
 import torch
-from hydra import compose, initialize_config_module
+from harness import (
+    NaiveEpisodes,
+    NaiveMemory,
+    Sentinels,
+    activation_module,
+    adam_and_soft_update,
+    exit_on_problems,
+    loud,
+    naive_vs_ours,
+    out,
+    parse_systems,
+    preamble,
+    rel,
+    system_parser,
+    table_row,
+    time_contenders,
+    warm_naive,
+    warmed_trainer,
+)
+from harness import compose_cfg as _compose
 from torch import nn
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
-import pirl_cli.learn.dqn as dqn_mod  # noqa: E402
-import pirl_cli.learn.losses as losses_mod  # noqa: E402
-from pirl_cli.config import validate_train  # noqa: E402
-from pirl_cli.jobs.train import build_trainer  # noqa: E402
-from pirl_cli.learn import problem  # noqa: E402
-from pirl_cli.learn.dqn import DQNTrainer  # noqa: E402
-from pirl_cli.learn.model import ACTIVATIONS, EnsembleMLP  # noqa: E402
-from pirl_cli.learn.workspace import JetWorkspace  # noqa: E402
+import pirl_cli.learn.dqn as dqn_mod
+import pirl_cli.learn.losses as losses_mod
+from pirl_cli.config import validate_train
+from pirl_cli.learn import problem
+from pirl_cli.learn.dqn import DQNTrainer
+from pirl_cli.learn.model import EnsembleMLP
+from pirl_cli.learn.workspace import JetWorkspace
 
 SYSTEMS = ["beard", "interval", "reach1d", "pendulum", "dubins", "dubins_reach", "cartpole"]
 # the tuned default's sizes (64 data / 128 PDE / 64 boundary), spelled out
 SIZES = ["algorithm=pirl", "algorithm.batch_data=64", "algorithm.batch_pde=128",
          "algorithm.batch_boundary=64"]
-PROBLEMS: list[str] = []  # every loud message, for the summary and the exit status
-
-
-def out(name: str, value) -> None:
-    if isinstance(value, float):
-        value = f"{value:.4g}"
-    print(f"{name} = {value}", flush=True)
-
-
-def loud(msg: str) -> None:
-    PROBLEMS.append(msg)
-    print(f"!!! {msg}", flush=True)
 
 
 def compose_cfg(system: str, *overrides: str):
-    with initialize_config_module("pirl_cli.conf", version_base="1.3"):
-        return compose("config", overrides=[f"system={system}", *SIZES, *overrides])
+    return _compose(f"system={system}", *SIZES, *overrides)
 
 
-# --- sentinels: training must take the fused path -------------------------------------------
-class Sentinels:
-    """Counting call-through wrappers: ``fused`` on the hot path (``pirl_cli.learn.dqn``'s name),
-    ``JetWorkspace.backward``; and the reference implementations that training must never call.
-    """
-
-    REFERENCE = ("reference_loss_terms", "reference_pde_residual", "EnsembleMLP.reference_jet")
-
-    def __init__(self):
-        self.calls = {k: 0 for k in (*self.REFERENCE, "fused", "ws_backward")}
-        self.counting = True
-        self.orig_loss_terms = losses_mod.reference_loss_terms
-        self.orig_pde_residual = losses_mod.reference_pde_residual
-        self.orig_jet = EnsembleMLP.reference_jet
-        self.orig_fused = dqn_mod.fused_terms_and_grad
-        self.orig_backward = JetWorkspace.backward
-
-    def _wrap(self, key, fn):
-        def wrapper(*args, **kwargs):
-            if self.counting:
-                self.calls[key] += 1
-            return fn(*args, **kwargs)
-        return wrapper
-
-    @contextlib.contextmanager
-    def off(self):
-        """Calls of the benchmark's own checks (which use the references) are not counted."""
-        self.counting = False
-        try:
-            yield
-        finally:
-            self.counting = True
-
-    def install_reference(self) -> None:
-        """Sentinels on the reference implementations, in every pirl_cli module holding them."""
-        for key, orig in (("reference_loss_terms", self.orig_loss_terms),
-                          ("reference_pde_residual", self.orig_pde_residual)):
-            w = self._wrap(key, orig)
-            for mod in [m for n, m in sys.modules.items() if n.startswith("pirl_cli")]:
-                if getattr(mod, key, None) is orig:
-                    setattr(mod, key, w)
-        EnsembleMLP.reference_jet = self._wrap("EnsembleMLP.reference_jet", self.orig_jet)
-
-    def install_hot(self) -> None:
-        dqn_mod.fused_terms_and_grad = self._wrap("fused", self.orig_fused)
-        JetWorkspace.backward = self._wrap("ws_backward", self.orig_backward)
-
-    def remove_hot(self) -> None:  # for the timing: not even a wrapper's cost on our side
-        dqn_mod.fused_terms_and_grad = self.orig_fused
-        JetWorkspace.backward = self.orig_backward
-
-    def reference_calls(self) -> int:
-        return sum(self.calls[k] for k in self.REFERENCE)
+# --- sentinels: training must take the fused path (``pirl_cli.learn.dqn``'s name) and
+# ``JetWorkspace.backward``, never the reference implementations -------------------------------
+SENT = Sentinels("fused", "ws_backward")
+ORIG_FUSED = dqn_mod.fused_terms_and_grad
+ORIG_LOSS_TERMS = losses_mod.reference_loss_terms
 
 
-SENT = Sentinels()
+def install_hot() -> None:
+    SENT.wrap_hot("fused", dqn_mod, "fused_terms_and_grad")
+    SENT.wrap_hot("ws_backward", JetWorkspace, "backward")
 
 
 # --- the naive baseline -----------------------------------------------------------------------
-class _Fn(nn.Module):
-    def __init__(self, fn):
-        super().__init__()
-        self.fn = fn
-
-    def forward(self, x):
-        return self.fn(x)
-
-
-def _activation(name: str) -> nn.Module:
-    return nn.Tanh() if name == "tanh" else _Fn(ACTIVATIONS[name].phi)
-
-
-class Naive:
+class Naive(NaiveEpisodes):
     """One run of any system, written the straightforward way (see the module docstring)."""
 
     def __init__(self, cfg, seed: int = 0):
@@ -184,44 +123,21 @@ class Naive:
         for i, (fi, fo) in enumerate(zip(widths[:-1], widths[1:], strict=True)):
             layers.append(nn.Linear(fi, fo, dtype=dtype))
             if i < len(widths) - 2:
-                layers.append(_activation(cfg.network.activation))
+                layers.append(activation_module(cfg.network.activation))
         self.net = nn.Sequential(*layers)
         self.target = copy.deepcopy(self.net)
         self.opt = torch.optim.Adam(self.net.parameters(), lr=a.lr)
-        cap = int(a.replay_capacity)
-        self.buf = {"s": torch.zeros(cap, d_in, dtype=dtype),
-                    "a": torch.zeros(cap, dtype=torch.long),
-                    "r": torch.zeros(cap, dtype=dtype), "s2": torch.zeros(cap, d_in, dtype=dtype),
-                    "done": torch.zeros(cap, dtype=torch.bool)}
-        self.cap, self.size, self.ptr = cap, 0, 0
+        self.mem = NaiveMemory(int(a.replay_capacity), d_in, dtype)
         self.actions = s.actions.to(dtype)
         self.n, self.x, self.start = None, None, None
 
-    def _u(self, *shape):
-        return torch.rand(*shape, generator=self.gen, dtype=self.dtype)
-
-    def step(self) -> None:
-        s = self.system
-        if self.n is None:  # reset; a start already absorbing is one terminal transition
-            self.n, self.x = self.N_D, s.omega_D.from_unit(self._u(self.n_x))
-            self.start = problem.start_status(s, self.x)
-        s_cur = torch.cat((torch.tensor([self.n * s.dt], dtype=self.dtype), self.x))
+    def act(self, s_cur: torch.Tensor) -> tuple[int, torch.Tensor]:
+        """Epsilon-greedy over the action set: the index (stored) and its control."""
         with torch.no_grad():
             a_greedy = int(self.net(s_cur).argmax())
-        a = int(self._u(1) * s.num_actions) if float(self._u(1)) < self.eps else a_greedy
-        xi = torch.randn(self.w, generator=self.gen, dtype=self.dtype)
-        success, _, x2, done = problem.transition(s, torch.tensor(self.n), self.x,
-                                                  self.actions[a], xi, start=self.start)
-        done = bool(done)
-        s_next = torch.cat((torch.tensor([(self.n - 1) * s.dt], dtype=self.dtype), x2))
-        i = self.ptr
-        self.buf["s"][i], self.buf["a"][i], self.buf["r"][i] = s_cur, a, float(success)
-        self.buf["s2"][i], self.buf["done"][i] = s_next, done
-        self.ptr, self.size = (i + 1) % self.cap, min(self.size + 1, self.cap)
-        self.n, self.x, self.start = (None, None, None) if done else (self.n - 1, x2, None)
-        self.eps = max(self.eps_min, self.eps * (1 - self.eps_decay))
-        if self.size >= self.learning_starts:
-            self.update()
+        a = (int(self._u(1) * self.system.num_actions) if float(self._u(1)) < self.eps
+             else a_greedy)
+        return a, self.actions[a]
 
     def terms(self, net: nn.Module, s_D, a_D, y_D, s_P, a_P, s_B, t_B, a_B=None,
               per_entry: bool = False):
@@ -265,8 +181,8 @@ class Naive:
 
     def update(self) -> None:
         net = self.net
-        idx = torch.randint(0, self.size, (self.nD,), generator=self.gen)
-        b = {k: v[idx] for k, v in self.buf.items()}
+        idx = torch.randint(0, self.mem.size, (self.nD,), generator=self.gen)
+        b = {k: v[idx] for k, v in self.mem.buf.items()}
         with torch.no_grad():
             y = torch.where(b["done"], b["r"], b["r"] + self.target(b["s2"]).max(-1).values)
         s_P, s_B, t_B = self.sample_PB()
@@ -275,21 +191,12 @@ class Naive:
             a_B = None if self.boundary_all else net(s_B).argmax(-1)
         loss_D, loss_P, loss_B = self.terms(net, b["s"], b["a"], y, s_P, a_P, s_B, t_B, a_B)
         loss = loss_D + self.lam * loss_P + self.mu * loss_B
-        self.opt.zero_grad()
-        loss.backward()
-        self.opt.step()
-        with torch.no_grad():
-            for p, pt in zip(net.parameters(), self.target.parameters(), strict=True):
-                pt.lerp_(p, self.eta)
+        adam_and_soft_update(self.opt, loss, net, self.target, self.eta)
 
 
 # --- checks -----------------------------------------------------------------------------------
 def ours(name: str, K: int, *overrides: str) -> DQNTrainer:
-    cfg = compose_cfg(name, f"num_seeds={K}", *overrides)
-    tr = build_trainer(cfg)
-    for _ in range(int(cfg.algorithm.learning_starts) + 20):  # every later step updates
-        tr.step(10**9)
-    return tr
+    return warmed_trainer(compose_cfg(name, f"num_seeds={K}", *overrides))
 
 
 def check_fused_path(name: str, tr: DQNTrainer, steps: int = 30) -> bool:
@@ -303,12 +210,12 @@ def check_fused_path(name: str, tr: DQNTrainer, steps: int = 30) -> bool:
         ok = False
     c0 = dict(SENT.calls)
     u0 = tr.updates.clone()
-    SENT.install_hot()
+    install_hot()
     try:
         for _ in range(steps):
             tr.step(10**9)
     finally:
-        SENT.remove_hot()
+        SENT.unwrap_hot()
     d = {k: SENT.calls[k] - c0[k] for k in SENT.calls}
     n_upd = tr.updates - u0  # per member
     out(f"{name}_K{K}_fused_calls_in_{steps}_steps", d["fused"])
@@ -323,9 +230,6 @@ def check_fused_path(name: str, tr: DQNTrainer, steps: int = 30) -> bool:
         ok = False
     return ok
 
-
-def _rel(a: torch.Tensor, b: torch.Tensor) -> float:
-    return float((a - b).abs().max() / b.abs().max().clamp(min=1e-30))
 
 
 def _naive_grad_layout(net: nn.Module, model) -> torch.Tensor:
@@ -355,10 +259,10 @@ def check_agreement(name: str, tr: DQNTrainer, naive: Naive) -> bool:
     g = torch.Generator().manual_seed(12345)
     nD, nP, nB = tr.nD, tr.nP, tr.nB
     # one batch: S_D from the naive replay memory (real transitions), S_P, S_B from the samplers
-    idx = torch.randint(0, naive.size, (nD,), generator=g)
-    s_D, a_D = naive.buf["s"][idx].double(), naive.buf["a"][idx]
-    r_D, s2_D, done_D = naive.buf["r"][idx].double(), naive.buf["s2"][idx].double(), \
-        naive.buf["done"][idx]
+    idx = torch.randint(0, naive.mem.size, (nD,), generator=g)
+    s_D, a_D = naive.mem.buf["s"][idx].double(), naive.mem.buf["a"][idx]
+    r_D, s2_D, done_D = naive.mem.buf["r"][idx].double(), naive.mem.buf["s2"][idx].double(), \
+        naive.mem.buf["done"][idx]
     u = lambda *sh: torch.rand(*sh, generator=g, dtype=torch.float64)  # noqa: E731
     s_P = problem.pde_points(s, tr.tau, u(nP, 1 + s.state_dim))
     s_B, t_B = problem.boundary_points(s, tr.tau, u(nB, 2 + s.state_dim), tr.boundary_eps,
@@ -385,7 +289,7 @@ def check_agreement(name: str, tr: DQNTrainer, naive: Naive) -> bool:
         ws.s_BP.copy_(torch.cat((b["s_B"], b["s_P"]), dim=1))
         ws.s_env.zero_()
         q_g = ws.greedy(th)
-        terms, grad = SENT.orig_fused(ws, s, th, q_g[:, :nB], s_D=b["s_D"], a_D=a_D[None],
+        terms, grad = ORIG_FUSED(ws, s, th, q_g[:, :nB], s_D=b["s_D"], a_D=a_D[None],
                                       y_D=y_D, s_P=b["s_P"], a_P=a_P, a_B=a_B,
                                       target_B=b["t_B"], lam=tr.lam, mu=tr.mu)
         results[dtype] = (terms[0, :3].clone(), grad[0].clone())
@@ -393,7 +297,7 @@ def check_agreement(name: str, tr: DQNTrainer, naive: Naive) -> bool:
             break
         # the autograd reference (reference_loss_terms on EnsembleMLP.reference_jet)
         with SENT.off():
-            t = SENT.orig_loss_terms(model, s, s_D=b["s_D"], a_D=a_D[None], y_D=y_D, s_P=b["s_P"],
+            t = ORIG_LOSS_TERMS(model, s, s_D=b["s_D"], a_D=a_D[None], y_D=y_D, s_P=b["s_P"],
                                      a_P=a_P, s_B=b["s_B"], a_B=a_B, target_B=b["t_B"])
         total = t["data"] + tr.lam * t["pde"] + tr.mu * t["boundary"]
         (g_ref,) = torch.autograd.grad(total.sum(), model.theta)
@@ -425,8 +329,8 @@ def check_agreement(name: str, tr: DQNTrainer, naive: Naive) -> bool:
         if res is None:
             continue
         tt, gg = res
-        e_t = max(_rel(tt[i].double().reshape(1), ref_t[i].reshape(1)) for i in range(3))
-        e_g = _rel(gg.double(), ref_g)
+        e_t = max(rel(tt[i].double().reshape(1), ref_t[i].reshape(1)) for i in range(3))
+        e_g = rel(gg.double(), ref_g)
         out(f"{name}_check_{key}_vs_autograd_rel_err_terms", e_t)
         out(f"{name}_check_{key}_vs_autograd_rel_err_grad", e_g)
         if not (e_t <= tol_t and e_g <= tol_g):
@@ -436,53 +340,24 @@ def check_agreement(name: str, tr: DQNTrainer, naive: Naive) -> bool:
     return ok
 
 
-# --- timing -----------------------------------------------------------------------------------
-def interleaved(contenders: dict, steps: dict, reps: int) -> dict[str, list[float]]:
-    """Seconds per call of each contender, ``reps`` round-robin blocks of ``steps[name]``."""
-    times: dict[str, list[float]] = {k: [] for k in contenders}
-    for _ in range(reps):
-        for name, fn in contenders.items():
-            t0 = time.perf_counter()
-            for _ in range(steps[name]):
-                fn()
-            times[name].append((time.perf_counter() - t0) / steps[name])
-    return times
-
-
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="fewer timing blocks (about a minute)")
-    ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
-    ap.add_argument("--systems", default=",".join(SYSTEMS),
-                    help=f"comma-separated systems (default: all: {','.join(SYSTEMS)})")
+    ap = system_parser(__doc__, SYSTEMS)
     ap.add_argument("--normalize", action="store_true",
                     help="also time K=8 with network.normalize_inputs=true (the folded input "
                          "map), interleaved with the rest")
-    opt = ap.parse_args()
-    names = [n.strip() for n in opt.systems.split(",") if n.strip()]
-    torch.set_num_threads(opt.threads)
+    opt, names = parse_systems(ap)
     t_start = time.perf_counter()
-    print(f"sizes = {' '.join(SIZES)}")
-    out("threads", torch.get_num_threads())
-    out("torch", torch.__version__)
     reps = 5 if opt.quick else 9
     n_steps = {"naive": 40, "ours_K1": 80, "ours_K8": 40} if opt.quick else \
         {"naive": 100, "ours_K1": 200, "ours_K8": 100}
-    out("blocks", reps)
-    out("steps_per_block", " ".join(f"{k}:{v}" for k, v in n_steps.items()))
+    preamble(SIZES, reps, n_steps)
     SENT.install_reference()
 
     contenders, steps, dims, status = {}, {}, {}, {}
     for name in names:
         cfg = compose_cfg(name)
         naive = Naive(cfg)
-        for _ in range(int(cfg.algorithm.learning_starts) + 20):  # fill the memory a little
-            naive.step()
-        s = naive.system
-        dims[name] = (s.state_dim, s.noise_dim, s.num_actions)
-        out(f"{name}_dims_state_noise_actions", "/".join(map(str, dims[name])))
-        out(f"{name}_problem", s.problem)
-        out(f"{name}_lam_mu", f"{naive.lam:g} {naive.mu:g}")
+        dims[name] = warm_naive(name, naive, cfg, "actions", naive.system.num_actions)
         trainers = {K: ours(name, K) for K in (1, 8)}
         ok = all([check_fused_path(name, trainers[K]) for K in (1, 8)])
         ok = check_agreement(name, trainers[1], naive) and ok
@@ -498,33 +373,15 @@ def main() -> None:
             steps[f"{name}/ours_K8_mapped"] = n_steps["ours_K8"]
         for k in n_steps:
             steps[f"{name}/{k}"] = n_steps[k]
-    calls_before = SENT.reference_calls()
-    for fn in contenders.values():  # warm-up (one block's worth of each)
-        for _ in range(5):
-            fn()
-    t = interleaved(contenders, steps, reps)
-    if SENT.reference_calls() != calls_before:
-        loud(f"SLOW PATH while timing: reference calls {SENT.calls}")
-    med = {k: statistics.median(v) for k, v in t.items()}
-    Ks = {"naive": 1, "ours_K1": 1, "ours_K8": 8}
+    t, med = time_contenders(contenders, steps, reps, SENT)
     rows = []
     for name in names:
-        for k, K in Ks.items():
-            key = f"{name}/{k}"
-            out(f"{name}_{k}_ms_per_step", 1e3 * med[key])
-            out(f"{name}_{k}_ms_per_step_min", 1e3 * min(t[key]))
-            out(f"{name}_{k}_ms_per_update_per_seed", 1e3 * med[key] / K)
-        nv = med[f"{name}/naive"]
-        k1, k8 = med[f"{name}/ours_K1"], med[f"{name}/ours_K8"] / 8
-        out(f"{name}_ratio_naive_over_ours_K1", nv / k1)
-        out(f"{name}_ratio_naive_over_ours_K8_per_seed", nv / k8)
+        nv, k1, k8 = naive_vs_ours(name, t, med)
         if opt.normalize:
             km = med[f"{name}/ours_K8_mapped"]
             out(f"{name}_ours_K8_mapped_ms_per_step", 1e3 * km)
             out(f"{name}_ratio_mapped_over_plain_K8", km / med[f"{name}/ours_K8"])
-        rows.append(f"| {name} | {'/'.join(map(str, dims[name]))} | {1e3 * nv:.3g} | "
-                    f"{1e3 * k1:.3g} ({nv / k1:.1f}x) | {1e3 * k8:.3g} ({nv / k8:.1f}x) | "
-                    f"{status[name]} |")
+        rows.append(table_row(name, dims[name], nv, k1, k8, status[name]))
     out("reference_calls_by_training", SENT.reference_calls())
     out("bench_total_s", time.perf_counter() - t_start)
     print()
@@ -535,12 +392,7 @@ def main() -> None:
           "ours K=8 ms per seed (ratio) | fused path and agreement |")
     print("|---|---|---|---|---|---|")
     print("\n".join(rows))
-    if PROBLEMS:
-        print()
-        print(f"!!! {len(PROBLEMS)} PROBLEM(S):")
-        for p in PROBLEMS:
-            print(f"!!!   {p}")
-        raise SystemExit(1)
+    exit_on_problems()
 
 
 if __name__ == "__main__":

@@ -48,29 +48,39 @@ too). Prints ``name = value`` lines, then a Markdown table and whether the issue
 
 from __future__ import annotations
 
-import argparse
 import copy
 import cProfile
 import io
 import pstats
-import statistics
-import sys
 import time
-from pathlib import Path
 
 import torch
-from hydra import compose, initialize_config_module
+from harness import (
+    NaiveEpisodes,
+    NaiveMemory,
+    Sentinels,
+    exit_on_problems,
+    loud,
+    mlp,
+    naive_vs_ours,
+    out,
+    parse_systems,
+    preamble,
+    rel,
+    system_parser,
+    table_row,
+    time_contenders,
+    warm_naive,
+    warmed_trainer,
+)
+from harness import compose_cfg as _compose
 from torch import nn
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
-import pirl_cli.learn.losses as losses_mod  # noqa: E402
-import pirl_cli.learn.td3 as td3_mod  # noqa: E402
-from pirl_cli.config import validate_train  # noqa: E402
-from pirl_cli.jobs.train import build_trainer  # noqa: E402
-from pirl_cli.learn import problem  # noqa: E402
-from pirl_cli.learn.model import ACTIVATIONS, EnsembleMLP  # noqa: E402
-from pirl_cli.learn.td3 import TD3Trainer  # noqa: E402
+import pirl_cli.learn.td3 as td3_mod
+from pirl_cli.config import validate_train
+from pirl_cli.learn import problem
+from pirl_cli.learn.model import EnsembleMLP
+from pirl_cli.learn.td3 import TD3Trainer
 
 SYSTEMS = ["beard"]
 # td3_pirl's default sizes (those of the tuned DQN-PIRL default: 64 data / 128 PDE / 64
@@ -78,45 +88,14 @@ SYSTEMS = ["beard"]
 SIZES = ["algorithm=td3_pirl", "algorithm.batch_data=64", "algorithm.batch_pde=128",
          "algorithm.batch_boundary=64"]
 TARGET = 5.0  # the issue's target: ours at K = 8 at least 5x faster per seed
-PROBLEMS: list[str] = []  # every loud message, for the summary and the exit status
-
-
-def out(name: str, value) -> None:
-    if isinstance(value, float):
-        value = f"{value:.4g}"
-    print(f"{name} = {value}", flush=True)
-
-
-def loud(msg: str) -> None:
-    PROBLEMS.append(msg)
-    print(f"!!! {msg}", flush=True)
 
 
 def compose_cfg(system: str, *overrides: str):
-    with initialize_config_module("pirl_cli.conf", version_base="1.3"):
-        return compose("config", overrides=[f"system={system}", *SIZES, *overrides])
+    return _compose(f"system={system}", *SIZES, *overrides)
 
 
 # --- the naive baseline -----------------------------------------------------------------------
-class _Fn(nn.Module):
-    def __init__(self, fn):
-        super().__init__()
-        self.fn = fn
-
-    def forward(self, x):
-        return self.fn(x)
-
-
-def _mlp(widths: list[int], activation: str, dtype: torch.dtype) -> nn.Sequential:
-    layers: list[nn.Module] = []
-    for i, (fi, fo) in enumerate(zip(widths[:-1], widths[1:], strict=True)):
-        layers.append(nn.Linear(fi, fo, dtype=dtype))
-        if i < len(widths) - 2:
-            layers.append(nn.Tanh() if activation == "tanh" else _Fn(ACTIVATIONS[activation].phi))
-    return nn.Sequential(*layers)
-
-
-class NaiveTD3:
+class NaiveTD3(NaiveEpisodes):
     """One TD3-PIRL run of any system, written the straightforward way (module docstring)."""
 
     def __init__(self, cfg, seed: int = 0):
@@ -140,9 +119,9 @@ class NaiveTD3:
         torch.manual_seed(seed)
         hidden = [int(h) for h in cfg.network.hidden]
         act = cfg.network.activation
-        self.q1 = _mlp([self.s_dim + self.m, *hidden, 1], act, dtype)
-        self.q2 = _mlp([self.s_dim + self.m, *hidden, 1], act, dtype)
-        self.actor = _mlp([self.s_dim, *hidden, self.m], act, dtype)
+        self.q1 = mlp([self.s_dim + self.m, *hidden, 1], act, dtype)
+        self.q2 = mlp([self.s_dim + self.m, *hidden, 1], act, dtype)
+        self.actor = mlp([self.s_dim, *hidden, self.m], act, dtype)
         self.q1_t, self.q2_t = copy.deepcopy(self.q1), copy.deepcopy(self.q2)
         self.actor_t = copy.deepcopy(self.actor)
         self.opt = torch.optim.Adam([*self.q1.parameters(), *self.q2.parameters()], lr=a.lr)
@@ -151,31 +130,16 @@ class NaiveTD3:
         box = s.control_box.to(dtype)
         self.lo, self.hi = box[:, 0], box[:, 1]
         self.centre, self.half = (self.hi + self.lo) / 2, (self.hi - self.lo) / 2
-        cap = int(a.replay_capacity)
-        self.buf = {"s": torch.zeros(cap, self.s_dim, dtype=dtype),
-                    "a": torch.zeros(cap, self.m, dtype=dtype),
-                    "r": torch.zeros(cap, dtype=dtype),
-                    "s2": torch.zeros(cap, self.s_dim, dtype=dtype),
-                    "done": torch.zeros(cap, dtype=torch.bool)}
-        self.cap, self.size, self.ptr = cap, 0, 0
+        self.mem = NaiveMemory(int(a.replay_capacity), self.s_dim, dtype, (self.m,), dtype)
         self.updates = 0
         self.n, self.x, self.start = None, None, None
-
-    def _u(self, *shape):
-        return torch.rand(*shape, generator=self.gen, dtype=self.dtype)
-
-    def _randn(self, *shape):
-        return torch.randn(*shape, generator=self.gen, dtype=self.dtype)
 
     def pi(self, actor: nn.Module, s: torch.Tensor) -> torch.Tensor:
         return self.centre + self.half * torch.tanh(actor(s))
 
-    def step(self) -> None:
-        s = self.system
-        if self.n is None:  # reset; a start already absorbing is one terminal transition
-            self.n, self.x = self.N_D, s.omega_D.from_unit(self._u(self.n_x))
-            self.start = problem.start_status(s, self.x)
-        s_cur = torch.cat((torch.tensor([self.n * s.dt], dtype=self.dtype), self.x))
+    def act(self, s_cur: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Uniform in the box with probability eps, else the actor plus clipped Gaussian
+        exploration noise; the control is both what is stored and what is applied."""
         with torch.no_grad():
             u_pi = self.pi(self.actor, s_cur)
         if float(self._u(1)) < self.eps:
@@ -183,19 +147,7 @@ class NaiveTD3:
         else:
             a = torch.clamp(u_pi + self.explore_noise * self.half * self._randn(self.m),
                             min=self.lo, max=self.hi)
-        xi = self._randn(self.w)
-        success, _, x2, done = problem.transition(s, torch.tensor(self.n), self.x, a, xi,
-                                                  start=self.start)
-        done = bool(done)
-        s_next = torch.cat((torch.tensor([(self.n - 1) * s.dt], dtype=self.dtype), x2))
-        i = self.ptr
-        self.buf["s"][i], self.buf["a"][i], self.buf["r"][i] = s_cur, a, float(success)
-        self.buf["s2"][i], self.buf["done"][i] = s_next, done
-        self.ptr, self.size = (i + 1) % self.cap, min(self.size + 1, self.cap)
-        self.n, self.x, self.start = (None, None, None) if done else (self.n - 1, x2, None)
-        self.eps = max(self.eps_min, self.eps * (1 - self.eps_decay))
-        if self.size >= self.learning_starts:
-            self.update()
+        return a, a
 
     # the pieces of the update (also called by the agreement check) ---------------------------
     def td_target(self, r, s2, done, xi) -> torch.Tensor:
@@ -250,8 +202,8 @@ class NaiveTD3:
         return s_P, s_B, a_B, t_B
 
     def update(self) -> None:
-        idx = torch.randint(0, self.size, (self.nD,), generator=self.gen)
-        b = {k: v[idx] for k, v in self.buf.items()}
+        idx = torch.randint(0, self.mem.size, (self.nD,), generator=self.gen)
+        b = {k: v[idx] for k, v in self.mem.buf.items()}
         y = self.td_target(b["r"], b["s2"], b["done"], self._randn(self.nD, self.m))
         s_P, s_B, a_B, t_B = self.sample_PB()
         with torch.no_grad():
@@ -277,48 +229,12 @@ class NaiveTD3:
 
 # --- ours -------------------------------------------------------------------------------------
 def ours(name: str, K: int, *overrides: str) -> TD3Trainer:
-    cfg = compose_cfg(name, f"num_seeds={K}", *overrides)
-    tr = build_trainer(cfg)
-    for _ in range(int(cfg.algorithm.learning_starts) + 20):  # every later step updates
-        tr.step(10**9)
-    return tr
+    return warmed_trainer(compose_cfg(name, f"num_seeds={K}", *overrides))
 
 
-class Sentinels:
-    """Counting call-through wrappers: ``fused`` (``pirl_cli.learn.td3``'s name, on the hot path)
-    and the reference implementations that training must never call."""
-
-    REFERENCE = ("reference_loss_terms", "reference_pde_residual", "EnsembleMLP.reference_jet")
-
-    def __init__(self):
-        self.calls = {k: 0 for k in (*self.REFERENCE, "fused")}
-        self.orig_fused = td3_mod.fused_terms_and_grad
-        self.installed = False
-
-    def _wrap(self, key, fn):
-        def wrapper(*args, **kwargs):
-            self.calls[key] += 1
-            return fn(*args, **kwargs)
-        return wrapper
-
-    def install_reference(self) -> None:
-        if self.installed:
-            return
-        self.installed = True
-        for key in ("reference_loss_terms", "reference_pde_residual"):
-            orig = getattr(losses_mod, key)
-            w = self._wrap(key, orig)
-            for mod in [m for n, m in sys.modules.items() if n.startswith("pirl_cli")]:
-                if getattr(mod, key, None) is orig:
-                    setattr(mod, key, w)
-        EnsembleMLP.reference_jet = self._wrap("EnsembleMLP.reference_jet",
-                                               EnsembleMLP.reference_jet)
-
-    def reference_calls(self) -> int:
-        return sum(self.calls[k] for k in self.REFERENCE)
-
-
-SENT = Sentinels()
+# ``fused``: ``pirl_cli.learn.td3``'s name, on the hot path
+ORIG_FUSED = td3_mod.fused_terms_and_grad
+SENT = Sentinels("fused")
 
 
 def check_fused_path(name: str, tr: TD3Trainer, steps: int = 30) -> bool:
@@ -331,12 +247,12 @@ def check_fused_path(name: str, tr: TD3Trainer, steps: int = 30) -> bool:
              f"with_pde={tr.with_pde} nc={ws.nc} w={ws.w}")
         ok = False
     c0, u0 = dict(SENT.calls), tr.updates.clone()
-    td3_mod.fused_terms_and_grad = SENT._wrap("fused", SENT.orig_fused)
+    SENT.wrap_hot("fused", td3_mod, "fused_terms_and_grad")
     try:
         for _ in range(steps):
             tr.step(10**9)
     finally:
-        td3_mod.fused_terms_and_grad = SENT.orig_fused
+        SENT.unwrap_hot()
     d = {k: SENT.calls[k] - c0[k] for k in SENT.calls}
     n_upd = tr.updates - u0
     out(f"{name}_K{K}_fused_calls_in_{steps}_steps", d["fused"])
@@ -352,10 +268,6 @@ def check_fused_path(name: str, tr: TD3Trainer, steps: int = 30) -> bool:
 
 
 # --- the agreement check ----------------------------------------------------------------------
-def _rel(a: torch.Tensor, b: torch.Tensor) -> float:
-    a, b = a.double(), b.double()
-    return float((a - b).abs().max() / b.abs().max().clamp(min=1e-30))
-
 
 def _load(net: nn.Sequential, model: EnsembleMLP, theta_row: torch.Tensor, cols: int) -> None:
     """Our member's weights (row ``theta_row [P]``) into ``net``; the last layer's first
@@ -413,7 +325,7 @@ def check_agreement(name: str, dtype: str) -> bool:
     def fused(ws, system, theta, q_B, **kw):
         cap["s_B"] = ws.s_BP[:, :tr.nB].clone()
         cap["kw"] = {k: (v.clone() if isinstance(v, torch.Tensor) else v) for k, v in kw.items()}
-        terms, grad = SENT.orig_fused(ws, system, theta, q_B, **kw)
+        terms, grad = ORIG_FUSED(ws, system, theta, q_B, **kw)
         cap["terms"], cap["grad"] = terms.clone(), grad.clone()
         return terms, grad
 
@@ -426,7 +338,7 @@ def check_agreement(name: str, dtype: str) -> bool:
     try:
         tr.step(10**9)
     finally:
-        td3_mod.fused_terms_and_grad = SENT.orig_fused
+        td3_mod.fused_terms_and_grad = ORIG_FUSED
         del tr.replay.sample, tr.opt_actor.step
     hs = tr._inputs
     xi = hs.at(hs.target_xi, hs.row(tr.streams.pos))[0]  # the row this step used
@@ -450,10 +362,10 @@ def check_agreement(name: str, dtype: str) -> bool:
     u_P, y, t_B = kw["u_P"][0], kw["y_D"][0], kw["target_B"][0]
     errs: dict[str, float] = {}
     # inputs: the critics see [S_D, a_D] and the actor's a* at S_P
-    errs["inputs"] = _rel(kw["s_D"][0], torch.cat((s_D, a_D), -1))
+    errs["inputs"] = rel(kw["s_D"][0], torch.cat((s_D, a_D), -1))
     with torch.no_grad():
-        errs["a_star"] = _rel(nv.pi(nv.actor, s_P), u_P)
-    errs["td_target"] = _rel(nv.td_target(r_D, s2_D, done_D, xi), y)
+        errs["a_star"] = rel(nv.pi(nv.actor, s_P), u_P)
+    errs["td_target"] = rel(nv.td_target(r_D, s2_D, done_D, xi), y)
     # the critics' loss terms and gradients (each twin)
     lam, mu = tr.lam, tr.mu
     nv.opt.zero_grad()
@@ -467,16 +379,16 @@ def check_agreement(name: str, dtype: str) -> bool:
     g_naive = _naive_grad([nv.q1, nv.q2])
     for i, twin in enumerate(("Q1", "Q2")):
         ours_t = cap["terms"][i * K, :3]
-        errs[f"{twin}_terms"] = max(_rel(naive_terms[i][c:c + 1], ours_t[c:c + 1])
+        errs[f"{twin}_terms"] = max(rel(naive_terms[i][c:c + 1], ours_t[c:c + 1])
                                     for c in range(3))
-        errs[f"{twin}_grad"] = _rel(g_naive[i], _ours_layout(crit, cap["grad"][i * K], 1))
+        errs[f"{twin}_grad"] = rel(g_naive[i], _ours_layout(crit, cap["grad"][i * K], 1))
     out(f"{name}_{dtype}_check_terms_Q1_data_pde_boundary",
         " ".join(f"{v:.6g}" for v in cap["terms"][0, :3].tolist()))
     # the actor: -mean Q_1(s, pi(s)) with the critic after its step (ours: tr.theta now)
     _load(nv.q1, crit, tr.theta.detach()[0], 1)
     nv.opt_actor.zero_grad()
     nv.actor_loss(s_D).backward()
-    errs["actor_grad"] = _rel(_naive_grad([nv.actor])[0], _ours_layout(act, cap["g_phi"][0], m))
+    errs["actor_grad"] = rel(_naive_grad([nv.actor])[0], _ours_layout(act, cap["g_phi"][0], m))
     tol = {"float64": (1e-10, 1e-9), "float32": (1e-4, 1e-3)}[dtype]
     ok = True
     if not float(cap["terms"][0, 1]) > 0:
@@ -497,18 +409,6 @@ def check_agreement(name: str, dtype: str) -> bool:
 
 
 # --- timing and profiling ---------------------------------------------------------------------
-def interleaved(contenders: dict, steps: dict, reps: int) -> dict[str, list[float]]:
-    """Seconds per call of each contender, ``reps`` round-robin blocks of ``steps[name]``."""
-    times: dict[str, list[float]] = {k: [] for k in contenders}
-    for _ in range(reps):
-        for name, fn in contenders.items():
-            t0 = time.perf_counter()
-            for _ in range(steps[name]):
-                fn()
-            times[name].append((time.perf_counter() - t0) / steps[name])
-    return times
-
-
 def profile(tr: TD3Trainer, steps: int = 200) -> None:
     """Where our step's time goes: torch.profiler's operators, then cProfile's functions."""
     from torch.profiler import ProfilerActivity
@@ -533,39 +433,23 @@ def profile(tr: TD3Trainer, steps: int = 200) -> None:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="fewer timing blocks (about a minute)")
-    ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
-    ap.add_argument("--systems", default=",".join(SYSTEMS),
-                    help=f"comma-separated systems (default: {','.join(SYSTEMS)})")
+    ap = system_parser(__doc__, SYSTEMS)
     ap.add_argument("--profile", action="store_true",
                     help="also profile our step at K = 8 on the first system")
-    opt = ap.parse_args()
-    names = [n.strip() for n in opt.systems.split(",") if n.strip()]
-    torch.set_num_threads(opt.threads)
+    opt, names = parse_systems(ap)
     t_start = time.perf_counter()
-    print(f"sizes = {' '.join(SIZES)}")
-    out("threads", torch.get_num_threads())
-    out("torch", torch.__version__)
     reps = 9 if opt.quick else 15
     n_steps = {"naive": 30, "ours_K1": 90, "ours_K8": 40} if opt.quick else \
         {"naive": 60, "ours_K1": 180, "ours_K8": 80}
-    out("blocks", reps)
-    out("steps_per_block", " ".join(f"{k}:{v}" for k, v in n_steps.items()))
+    preamble(SIZES, reps, n_steps)
     SENT.install_reference()
 
     contenders, steps, dims, status, trainers_of = {}, {}, {}, {}, {}
     for name in names:
         cfg = compose_cfg(name)
         naive = NaiveTD3(cfg)
-        for _ in range(int(cfg.algorithm.learning_starts) + 20):  # fill the memory a little
-            naive.step()
-        s = naive.system
-        dims[name] = (s.state_dim, s.noise_dim, s.control_dim)
-        out(f"{name}_dims_state_noise_control", "/".join(map(str, dims[name])))
-        out(f"{name}_problem", s.problem)
-        out(f"{name}_lam_mu", f"{naive.lam:g} {naive.mu:g}")
-        out(f"{name}_control_box", s.control_box.tolist())
+        dims[name] = warm_naive(name, naive, cfg, "control", naive.system.control_dim)
+        out(f"{name}_control_box", naive.system.control_box.tolist())
         trainers = trainers_of[name] = {K: ours(name, K) for K in (1, 8)}
         ok = all([check_fused_path(name, trainers[K]) for K in (1, 8)])
         for dtype in ("float64", "float32"):
@@ -576,30 +460,13 @@ def main() -> None:
             contenders[f"{name}/ours_K{K}"] = (lambda t=tr: t.step(10**9))
         for k in n_steps:
             steps[f"{name}/{k}"] = n_steps[k]
-    calls_before = SENT.reference_calls()
-    for fn in contenders.values():  # warm-up
-        for _ in range(5):
-            fn()
-    t = interleaved(contenders, steps, reps)
-    if SENT.reference_calls() != calls_before:
-        loud(f"SLOW PATH while timing: reference calls {SENT.calls}")
-    med = {k: statistics.median(v) for k, v in t.items()}
-    Ks = {"naive": 1, "ours_K1": 1, "ours_K8": 8}
+    t, med = time_contenders(contenders, steps, reps, SENT)
     rows, met = [], {}
     for name in names:
-        for k, K in Ks.items():
-            key = f"{name}/{k}"
-            out(f"{name}_{k}_ms_per_step", 1e3 * med[key])
-            out(f"{name}_{k}_ms_per_step_min", 1e3 * min(t[key]))
-            out(f"{name}_{k}_ms_per_update_per_seed", 1e3 * med[key] / K)
-        nv = med[f"{name}/naive"]
-        k1, k8 = med[f"{name}/ours_K1"], med[f"{name}/ours_K8"] / 8
-        out(f"{name}_ratio_naive_over_ours_K1", nv / k1)
-        out(f"{name}_ratio_naive_over_ours_K8_per_seed", nv / k8)
+        nv, k1, k8 = naive_vs_ours(name, t, med)
         met[name] = nv / k8 >= TARGET
-        rows.append(f"| {name} | {'/'.join(map(str, dims[name]))} | {1e3 * nv:.3g} | "
-                    f"{1e3 * k1:.3g} ({nv / k1:.1f}x) | {1e3 * k8:.3g} ({nv / k8:.1f}x) | "
-                    f"{'met' if met[name] else 'MISSED'} | {status[name]} |")
+        rows.append(table_row(name, dims[name], nv, k1, k8,
+                              "met" if met[name] else "MISSED", status[name]))
     out("reference_calls_by_training", SENT.reference_calls())
     out("bench_total_s", time.perf_counter() - t_start)
     print()
@@ -616,12 +483,7 @@ def main() -> None:
               f"{'MET' if met[name] else 'NOT MET'}")
     if opt.profile:
         profile(trainers_of[names[0]][8])
-    if PROBLEMS:
-        print()
-        print(f"!!! {len(PROBLEMS)} PROBLEM(S):")
-        for p in PROBLEMS:
-            print(f"!!!   {p}")
-        raise SystemExit(1)
+    exit_on_problems()
 
 
 if __name__ == "__main__":

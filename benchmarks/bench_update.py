@@ -28,29 +28,19 @@ import argparse
 import copy
 import math
 import statistics
-import sys
 import tempfile
 import time
-from pathlib import Path
 
 import torch
-from hydra import compose, initialize_config_module
+from harness import NaiveMemory, adam_and_soft_update, interleaved, out
+from harness import compose_cfg as _compose
 from torch import Tensor, nn
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
-from pirl_cli.config import validate_train  # noqa: E402
-from pirl_cli.jobs.train import build_trainer, train  # noqa: E402
-from pirl_cli.learn import problem  # noqa: E402
-from pirl_cli.learn.dqn import DQNTrainer  # noqa: E402
-from pirl_cli.learn.model import EnsembleMLP  # noqa: E402
-
-
-def out(name: str, value) -> None:
-    if isinstance(value, float):
-        value = f"{value:.4g}"
-    print(f"{name} = {value}", flush=True)
-
+from pirl_cli.config import validate_train
+from pirl_cli.jobs.train import build_trainer, train
+from pirl_cli.learn import problem
+from pirl_cli.learn.dqn import DQNTrainer
+from pirl_cli.learn.model import EnsembleMLP
 
 # The paper's sizes (64 data / 64 PDE / 64 boundary points), so that the numbers stay comparable
 # across default changes; the tuned default uses 128 PDE points (--pde 128 measures it).
@@ -58,8 +48,7 @@ SIZES = ["algorithm.batch_data=64", "algorithm.batch_pde=64", "algorithm.batch_b
 
 
 def compose_cfg(*overrides: str):
-    with initialize_config_module("pirl_cli.conf", version_base="1.3"):
-        return compose("config", overrides=[*SIZES, *overrides])
+    return _compose(*SIZES, *overrides)
 
 
 # --- (a) the naive baseline ---------------------------------------------------------------
@@ -81,11 +70,7 @@ class Naive:
                                  nn.Linear(32, 32), nn.Tanh(), nn.Linear(32, s.num_actions))
         self.target = copy.deepcopy(self.net)
         self.opt = torch.optim.Adam(self.net.parameters(), lr=a.lr)
-        cap = int(a.replay_capacity)
-        self.buf = {"s": torch.zeros(cap, 3), "a": torch.zeros(cap, dtype=torch.long),
-                    "r": torch.zeros(cap), "s2": torch.zeros(cap, 3),
-                    "done": torch.zeros(cap, dtype=torch.bool)}
-        self.cap, self.size, self.ptr = cap, 0, 0
+        self.mem = NaiveMemory(int(a.replay_capacity), 3, torch.float32)
         self.actions = s.actions.float()
         self.n, self.x = None, None
 
@@ -105,18 +90,15 @@ class Naive:
         done = self.n == 0 or not bool(s.is_safe(x2))
         r = 1.0 if self.n == 0 else 0.0
         s_next = torch.cat((torch.tensor([(self.n - 1) * s.dt]), x2))
-        i = self.ptr
-        self.buf["s"][i], self.buf["a"][i], self.buf["r"][i] = s_cur, a, r
-        self.buf["s2"][i], self.buf["done"][i] = s_next, done
-        self.ptr, self.size = (i + 1) % self.cap, min(self.size + 1, self.cap)
+        self.mem.push(s_cur, a, r, s_next, done)
         self.n, self.x = (None, None) if done else (self.n - 1, x2)
         self.eps = max(self.eps_min, self.eps * (1 - self.eps_decay))
         self.update()
 
     def update(self) -> None:
         s, net = self.system, self.net
-        idx = torch.randint(0, self.size, (self.nD,), generator=self.gen)
-        b = {k: v[idx] for k, v in self.buf.items()}
+        idx = torch.randint(0, self.mem.size, (self.nD,), generator=self.gen)
+        b = {k: v[idx] for k, v in self.mem.buf.items()}
         with torch.no_grad():
             y = b["r"] + (~b["done"]).float() * self.target(b["s2"]).max(-1).values
         q_D = net(b["s"]).gather(1, b["a"][:, None]).squeeze(1)
@@ -142,27 +124,10 @@ class Naive:
         q_B = net(s_B).gather(1, a_B[:, None]).squeeze(1)
         loss_B = ((q_B - t_B) ** 2).mean()
         loss = loss_D + self.lam * loss_P + self.mu * loss_B
-        self.opt.zero_grad()
-        loss.backward()
-        self.opt.step()
-        with torch.no_grad():
-            for p, pt in zip(net.parameters(), self.target.parameters(), strict=True):
-                pt.lerp_(p, self.eta)
+        adam_and_soft_update(self.opt, loss, net, self.target, self.eta)
 
 
-# --- timing helpers ---------------------------------------------------------------------------
-def interleaved(contenders: dict, steps: dict, reps: int) -> dict[str, list[float]]:
-    """Seconds per call of each contender, ``reps`` round-robin blocks of ``steps[name]``."""
-    times: dict[str, list[float]] = {k: [] for k in contenders}
-    for _ in range(reps):
-        for name, fn in contenders.items():
-            t0 = time.perf_counter()
-            for _ in range(steps[name]):
-                fn()
-            times[name].append((time.perf_counter() - t0) / steps[name])
-    return times
-
-
+# --- ours ------------------------------------------------------------------------------------
 def ours(K: int) -> DQNTrainer:
     cfg = compose_cfg(f"num_seeds={K}")
     tr = build_trainer(cfg)
