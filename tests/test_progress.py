@@ -1,0 +1,87 @@
+"""Issue 22 item 2: every command talks (progress with a count and an ETA on stderr, result
+tables without --json, one clean JSON document with it, run logs that hold the log lines)."""
+
+from __future__ import annotations
+
+import io
+import json
+import re
+
+from conftest import run_cli
+
+from pirl_cli.progress import Progress, wanted
+
+COUNT = re.compile(r"\b(\d+)/(\d+)\b")
+ETA = re.compile(r"ETA \d+:\d\d:\d\d")
+
+
+def test_progress_lines_without_a_terminal():
+    """progress=true on a pipe: plain lines with done/total and an ETA (the first, then at most
+    one per interval, and the last); null (auto) and false: nothing."""
+    out = io.StringIO()
+    with Progress("work", 4, setting=True, stream=out, interval_s=3600.0, unit="items") as bar:
+        for k in range(1, 5):
+            bar.update(k, f"step {k}")
+    lines = out.getvalue().splitlines()
+    assert [COUNT.search(ln).groups() for ln in lines] == [("1", "4"), ("4", "4")]
+    assert all(ETA.search(ln) for ln in lines) and "items (25%)" in lines[0]
+    for setting in (None, "auto", False, "false"):
+        quiet = io.StringIO()
+        Progress("work", 4, setting=setting, stream=quiet).update(2)
+        assert quiet.getvalue() == ""
+    assert wanted("yes", io.StringIO()) and not wanted(None, io.StringIO())
+
+
+def test_train_progress_log_and_json(tmp_path):
+    run = tmp_path / "run"
+    p = run_cli("train", "episodes=2", "tau=0.5", "tau_D=0.5", "progress=true",
+                f"hydra.run.dir={run}", "--json")
+    assert p.returncode == 0, p.stderr
+    doc = json.loads(p.stdout)  # stdout: exactly one JSON document
+    assert doc["episodes"] == 2
+    counts = [m.groups() for m in COUNT.finditer(p.stderr)]
+    assert ("2", "2") in counts and ETA.search(p.stderr), p.stderr
+    log = (run / "train.log").read_text()
+    assert "pirl train: 1 member(s)" in log and "train: 2/2 episodes" in log
+
+
+def test_montecarlo_states_its_cost_shows_progress_and_prints_a_table(tmp_path):
+    run = tmp_path / "mc"
+    p = run_cli("montecarlo", "policy=nominal", "paths=3", "tau=0.5", "grid=eval10",
+                "plot=false", "progress=true", "threads=1", f"hydra.run.dir={run}")
+    assert p.returncode == 0, p.stderr
+    assert re.search(r"memory about [\d,]+ [KM]iB", p.stderr) and "time about" in p.stderr
+    assert ("300", "300") in [m.groups() for m in COUNT.finditer(p.stderr)]  # 100 x 3 paths
+    assert ETA.search(p.stderr)
+    # without --json: the estimate per policy with its SE, and where the file is
+    assert "nominal" in p.stdout and "mean Psi" in p.stdout
+    assert f"results: {run / 'montecarlo.h5'}" in p.stdout
+    assert "memory about" in (run / "montecarlo.log").read_text()
+
+
+def test_solve_states_its_grid_shows_progress_and_prints_a_table(tmp_path):
+    run = tmp_path / "dp"
+    p = run_cli("solve", "system=interval", "tau=0.5", "cache=false", "plot=false",
+                "progress=true", "threads=1", f"hydra.run.dir={run}")
+    assert p.returncode == 0, p.stderr
+    assert "pirl solve: interval, grid" in p.stderr and "memory about" in p.stderr
+    assert ("5", "5") in [m.groups() for m in COUNT.finditer(p.stderr)]  # 5 steps of dt 0.1
+    assert ETA.search(p.stderr)
+    assert "mean Psi*" in p.stdout and f"solution: {run / 'solution.h5'}" in p.stdout
+    assert "solve: 5/5 steps" in (run / "solve.log").read_text()
+
+
+def test_compare_table_fits_80_columns(tmp_path, capsys):
+    """17 metrics of 2 groups: a column per group, one row per metric, nothing cut to '…'."""
+    from pirl_cli.reports.compare import print_comparison
+
+    stat = {"n": 3, "mean": 0.12345, "std": 0.0123, "median": 0.1234}
+    names = [f"metric_with_a_long_name_{i}" for i in range(17)]
+    result = {"group_keys": ["algorithm.name"], "files": ["out/comparison.md"],
+              "groups": [{"label": f"algorithm={a}", "seeds": 3, "stale": 0, "runs": ["r"],
+                          **{n: stat for n in names}} for a in ("dqn", "pirl")]}
+    print_comparison(result, width=80)
+    out = capsys.readouterr().out
+    assert max(len(line) for line in out.splitlines()) <= 80
+    assert "…" not in out
+    assert all(n in out for n in names) and "0.1235 ± 0.012 (median 0.1234)" in out
