@@ -335,7 +335,7 @@ def test_continue_from_resumes_only_the_same_config(tmp_path):
     train(cfg, tmp_path / "run")
     resumed, ov, done = SubmititJob.continue_from(cfg, tmp_path / "run", ["seed=1"])
     assert resumed.resume == str(tmp_path / "run" / "checkpoint.h5") and ov == [] and done == 6
-    with pytest.raises(ConfigError, match="seed=1 there, 2 in this job"):
+    with pytest.raises(ConfigError, match=r"this job has seed=2 \(the checkpoint: 1\) differs"):
         SubmititJob.continue_from(make_cfg(*base, "seed=2"), tmp_path / "run", ["seed=2"])
     # a job that itself resumes a run (resume=PATH episodes=9): its own checkpoint is the later
     ov = [f"resume={tmp_path / 'run' / 'checkpoint.h5'}", "episodes=9"]
