@@ -10,7 +10,10 @@ the paper's 10x10 and 100x100 grids, ``eval10`` and ``paper100``), or given as s
   ``Psi*`` (DP, cached) when the system allows it; ``mse_critic_vs_mc`` (the paper's Fig. 4a
   metric), ``mse_critic_vs_exact`` and ``mse_policy_mc_vs_exact``, each with the standard error
   of the MC noise in it (delta method: ``SE^2 = sum_i (2 d_i se_i)^2 / n^2``) and the noise floor
-  ``mean(se_i^2)`` that an MSE against MC can never go below;
+  ``mean(se_i^2)`` that an MSE against MC can never go below. The two critic MSEs are over the
+  set's states in C minus T (issue 20 item 5: outside C the value is 0, in T it is 1, and the
+  critic is trained on neither); ``mse_critic_vs_mc_all_states`` and
+  ``mse_critic_vs_exact_all_states`` are the same over every state of the set;
 - on the policy set: the policy's mean probability next to ``Psi*``'s, and their difference
   ``optimality_gap_<set>`` (exact minus policy; positive up to MC noise). These keys carry the
   set's name: ``policy_mc_mean_paper100``, ``exact_mean_paper100``, ... on beard.
@@ -25,7 +28,8 @@ members' mean ``Q``; with the exact solution, a calibration of the bands on the 
 
 ``--json`` writes every grid as ``{"axes": [[...], ...], "values": nested}`` (axis order,
 :meth:`EvalSet.to_json`), a sample set as ``{"points": [...], "values": [...]}``. Results go to
-``evaluation.h5`` beside the checkpoint (atomically) and to a rich table or one JSON document.
+``evaluation.h5`` beside the checkpoint (atomically; its root attribute ``checkpoint_sha256``
+names the checkpoint's bytes) and to a rich table or one JSON document.
 """
 
 from __future__ import annotations
@@ -61,14 +65,35 @@ ENSEMBLE_GRID_KEYS = ("critic_std_grid", "critic_min_grid", "critic_max_grid",
 CALIBRATION_LEVELS = (0.5, 0.68, 0.8, 0.9, 0.95)
 CRITIC_KEYS = ("critic_mean", "policy_mc_mean", "exact_mean", "mse_critic_vs_mc",
                "mse_critic_vs_mc_se", "mse_critic_vs_exact", "mse_policy_mc_vs_exact",
-               "mse_policy_mc_vs_exact_se", "regret_sum", "regret_sum_se")
+               "mse_policy_mc_vs_exact_se", "mse_critic_vs_mc_all_states",
+               "mse_critic_vs_mc_all_states_se", "mse_critic_vs_exact_all_states",
+               "regret_sum", "regret_sum_se")
+# the headline critic MSEs (``mse_critic_vs_mc``, ``mse_critic_vs_exact``) are over the critic
+# set's states in C minus T, where the value is defined by the critic (issue 20 item 5): outside C
+# the value is 0 and inside T (reach-avoid) it is 1 by definition, and the critic is trained on
+# neither. Their ``_all_states`` twins are over every state of the set.
+SCORED_STATES = "C minus T"
+N_CRITIC_KEYS = 11  # CRITIC_KEYS before the regret's
 
 
 def summary_keys(policy_set: str) -> tuple[str, ...]:
     """The scalar keys of a member's result (one value per member in ``evaluation.h5``)."""
-    return (*CRITIC_KEYS[:8], f"policy_mc_mean_{policy_set}", f"policy_mc_mean_{policy_set}_se",
-            f"exact_mean_{policy_set}", f"optimality_gap_{policy_set}",
-            f"advantage_over_baseline_{policy_set}", *CRITIC_KEYS[8:])
+    return (*CRITIC_KEYS[:N_CRITIC_KEYS], f"policy_mc_mean_{policy_set}",
+            f"policy_mc_mean_{policy_set}_se", f"exact_mean_{policy_set}",
+            f"optimality_gap_{policy_set}", f"advantage_over_baseline_{policy_set}",
+            *CRITIC_KEYS[N_CRITIC_KEYS:])
+
+
+def checkpoint_sha256(path: str | Path) -> str:
+    """The sha256 of a checkpoint file's bytes: ``evaluation.h5`` records the checkpoint it was
+    computed from (issue 22 item 1), so a derived file of another run is recognised as stale."""
+    import hashlib
+
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
 
 
 def parse_settings(args: list[str]) -> dict:
@@ -110,10 +135,16 @@ def parse_settings(args: list[str]) -> dict:
     return out
 
 
-def mse_with_se(est: np.ndarray, mc: np.ndarray, se: np.ndarray) -> tuple[float, float, float]:
-    """``(mean (est - mc)^2, its MC standard error, noise floor mean(se^2))``."""
+def mse_with_se(est: np.ndarray, mc: np.ndarray, se: np.ndarray,
+                mask: np.ndarray | None = None) -> tuple[float, float, float]:
+    """``(mean (est - mc)^2, its MC standard error, noise floor mean(se^2))``, over the states
+    where ``mask`` holds (all by default); NaNs for an empty mask."""
     d = (np.asarray(est) - np.asarray(mc)).ravel()
     se = np.asarray(se).ravel()
+    if mask is not None:
+        d, se = d[np.asarray(mask).ravel()], se[np.asarray(mask).ravel()]
+    if d.size == 0:
+        return float("nan"), float("nan"), float("nan")
     return (float(np.mean(d**2)), float(np.sqrt(np.sum((2 * d * se) ** 2)) / d.size),
             float(np.mean(se**2)))
 
@@ -126,6 +157,8 @@ class _Context:
         self.system, self.n_steps, self.cs, self.ps, self.sol = system, n_steps, cs, ps, sol
         self.paths, self.paths_policy, self.integrator = paths, paths_policy, integrator
         self.mc, self.regret_paths = mc, regret_paths
+        # the critic set's states in C minus T: where the headline critic MSEs are taken
+        self.scored = (system.is_safe(cs.starts) & ~system.in_target(cs.starts)).numpy()
         self.exact_c = sol.value(n_steps, cs.starts).double().numpy() if sol is not None \
             else None
         self.exact_p = sol.value(n_steps, ps.starts).double().numpy() if sol is not None \
@@ -148,7 +181,10 @@ def _assess(ctx: _Context, policy, critic: np.ndarray, actions: np.ndarray, key:
     if ctx.exact_c is not None:
         m["exact_grid"] = ctx.exact_c
         m["exact_mean"] = float(ctx.exact_c.mean())
-        m["mse_critic_vs_exact"] = float(np.mean((critic - ctx.exact_c) ** 2))
+        sq = (critic - ctx.exact_c) ** 2
+        m["mse_critic_vs_exact"] = float(np.mean(sq[ctx.scored])) if ctx.scored.any() \
+            else float("nan")
+        m["mse_critic_vs_exact_all_states"] = float(np.mean(sq))
         m[f"exact_mean_{ps.name}"] = float(ctx.exact_p.mean())
     if ctx.mc:
         p, se = safety_probability(system, policy, cs.starts, ctx.n_steps, ctx.paths,
@@ -157,7 +193,9 @@ def _assess(ctx: _Context, policy, critic: np.ndarray, actions: np.ndarray, key:
         m["policy_mc_grid"], m["policy_mc_se_grid"] = p, se
         m["policy_mc_mean"] = float(p.mean())
         (m["mse_critic_vs_mc"], m["mse_critic_vs_mc_se"],
-         m["mc_noise_floor"]) = mse_with_se(critic, p, se)
+         m["mc_noise_floor"]) = mse_with_se(critic, p, se, ctx.scored)
+        (m["mse_critic_vs_mc_all_states"], m["mse_critic_vs_mc_all_states_se"],
+         _) = mse_with_se(critic, p, se)
         pp, sep = safety_probability(system, policy, ps.starts, ctx.n_steps, ctx.paths_policy,
                                      integrator=ctx.integrator,
                                      generator=derived_generator(*key, ps.name))
@@ -283,6 +321,10 @@ def evaluate_checkpoint(checkpoint: str | Path, tau: float | None = None, paths:
         "exact": exact_note,
         "control_levels": control_levels,
         "seed": seed,
+        "checkpoint_sha256": checkpoint_sha256(checkpoint),
+        "critic_mse_states": SCORED_STATES,
+        "critic_set_states": int(cs.starts.shape[0]),
+        "critic_set_scored_states": int(ctx.scored.sum()),
     }
     if baseline is not None:
         result["baseline"] = baseline
@@ -359,7 +401,8 @@ def _write_evaluation(out: Path, critic, result: dict, members: list[dict],
     with atomic_h5(out) as f:
         stamp(f, EVAL_FORMAT, OmegaConf.to_yaml(critic.cfg))
         for key in ("checkpoint", "tau", "integrator", "paths", "paths_policy", "exact",
-                    "seed", "problem"):
+                    "seed", "problem", "checkpoint_sha256", "critic_mse_states",
+                    "critic_set_states", "critic_set_scored_states"):
             f.attrs[key] = result[key]
         f.attrs["control_levels"] = -1 if result["control_levels"] is None else \
             int(result["control_levels"])  # -1: the system's actions
@@ -435,11 +478,14 @@ def print_evaluation(result: dict) -> None:
                         f"tau={result['tau']}, {result['integrator']}; critic set {cs} (MC "
                         f"{result['paths']} paths), policy set {ps} (MC "
                         f"{result['paths_policy']} paths)")
+    scored, total = result["critic_set_scored_states"], result["critic_set_states"]
     cols = [("critic mean", "critic_mean", "{:.4f}"),
             ("policy MC mean", "policy_mc_mean", "{:.4f}"),
             ("exact mean", "exact_mean", "{:.4f}"),
-            ("MSE critic-MC", "mse_critic_vs_mc", "{:.2e}"),
-            ("MSE critic-exact", "mse_critic_vs_exact", "{:.2e}"),
+            (f"MSE critic-MC (C∖T, {scored})", "mse_critic_vs_mc", "{:.2e}"),
+            (f"MSE critic-exact (C∖T, {scored})", "mse_critic_vs_exact", "{:.2e}"),
+            (f"MSE critic-MC (all {total})", "mse_critic_vs_mc_all_states", "{:.2e}"),
+            (f"MSE critic-exact (all {total})", "mse_critic_vs_exact_all_states", "{:.2e}"),
             ("MSE MC-exact", "mse_policy_mc_vs_exact", "{:.2e}"),
             (f"policy {ps}", f"policy_mc_mean_{ps}", "{:.4f}"),
             (f"exact {ps}", f"exact_mean_{ps}", "{:.4f}"),
