@@ -122,16 +122,27 @@ class Progress:
             TimeRemainingColumn,
         )
         from rich.progress import Progress as RichProgress
+        from rich.table import Column
 
         self._bar = RichProgress(
             TextColumn(self.label, style="bold"), BarColumn(bar_width=20), MofNCompleteColumn(),
             TextColumn("ETA"), TimeRemainingColumn(compact=True),
-            TextColumn("{task.fields[info]}", overflow="ellipsis"),
+            TextColumn("{task.fields[info]}", markup=False,
+                       table_column=Column(no_wrap=True, overflow="ellipsis")),
             console=Console(file=self.stream), transient=False, redirect_stdout=False,
             redirect_stderr=False)
+        # what is left for the info text: label, bar (20), done/total, "ETA", H:MM:SS, spaces
+        digits = len(str(self.total))
+        fixed = len(self.label) + 20 + (2 * digits + 1) + 3 + 8 + 5
+        self._info_width = max(0, self._bar.console.width - fixed - 1)
         self._task = self._bar.add_task(self.label, total=self.total or None, info="")
         self._bar.start()
         _LIVE.append(self)
+
+    def _fit(self, info: str) -> str:
+        """The info text cut to the columns the bar leaves (80 columns: about 30)."""
+        w = self._info_width
+        return info if len(info) <= w else (info[:w - 1] + "…" if w > 1 else "")
 
     # --- updates ---------------------------------------------------------------------------
     def eta_s(self) -> float:
@@ -161,7 +172,7 @@ class Progress:
         if self.live:
             if now - self._last_bar >= BAR_REFRESH_S or final:
                 self._last_bar = now
-                self._bar.update(self._task, completed=self.done, info=info)
+                self._bar.update(self._task, completed=self.done, info=self._fit(info))
             tenth = int(10 * self.done / self.total) if self.total else 0
             if tenth > self._tenth:
                 self._tenth = tenth
@@ -182,7 +193,7 @@ class Progress:
             return
         self._closed = True
         if self._bar is not None:
-            self._bar.update(self._task, completed=self.done, info=self.info)
+            self._bar.update(self._task, completed=self.done, info=self._fit(self.info))
             self._bar.stop()
             if self in _LIVE:
                 _LIVE.remove(self)

@@ -32,6 +32,25 @@ def test_progress_lines_without_a_terminal():
     assert wanted("yes", io.StringIO()) and not wanted(None, io.StringIO())
 
 
+class _Terminal(io.StringIO):
+    def isatty(self) -> bool:
+        return True
+
+
+def test_the_live_bar_fits_80_columns(monkeypatch):
+    """On a terminal: the label, the bar, done/total and the ETA within 80 columns; only the
+    info text is shortened."""
+    monkeypatch.setenv("COLUMNS", "80")
+    out = _Terminal()
+    with Progress("train", 5000, setting=None, stream=out) as bar:
+        assert bar.live
+        bar.update(1234, "return 0.812 eps 0.12 " + "x" * 80)
+    last = [ln for ln in out.getvalue().replace("\r", "\n").splitlines() if "1234" in ln][-1]
+    text = re.sub(r"\x1b\[[0-9;?]*[a-zA-Z]", "", last)
+    assert "train" in text and "1234/5000" in text and "ETA" in text and "return 0.8" in text
+    assert len(text.rstrip()) <= 80
+
+
 def test_train_progress_log_and_json(tmp_path):
     run = tmp_path / "run"
     p = run_cli("train", "episodes=2", "tau=0.5", "tau_D=0.5", "progress=true",
