@@ -77,7 +77,7 @@ def sweep_overrides(name: str, s: Settings) -> list[str]:
     return ["-m", f"+experiment={name}",
             f"episodes={s.episodes}", f"num_seeds={s.seeds}", f"seed={s.seed}",
             f"snapshots=[{','.join(map(str, s.snapshots))}]", *launch,
-            f"hydra.sweep.dir={sweep_dir}", *s.extra]
+            f"hydra.sweep.dir={sweep_dir}", "overwrite=true", *s.extra]  # a rerun replaces
 
 
 def run_sweep(name: str, s: Settings) -> list[dict]:

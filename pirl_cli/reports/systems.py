@@ -75,7 +75,8 @@ def train_overrides(s: Settings) -> list[str]:
     (the joblib launcher, ``n_jobs`` at once)."""
     args = ["-m", f"+experiment={','.join(s.systems)}", f"num_seeds={s.seeds}",
             f"seed={s.seed}", "hydra/launcher=joblib", f"hydra.launcher.n_jobs={s.n_jobs}",
-            "progress=false", f"hydra.sweep.dir={s.out / 'runs'}", *s.extra]
+            "progress=false", f"hydra.sweep.dir={s.out / 'runs'}",
+            "overwrite=true", *s.extra]  # a rerun replaces its own runs (issue 22 item 1)
     if s.algorithms:
         args.insert(2, f"algorithm={','.join(s.algorithms)}")
     if s.episodes is not None:
