@@ -62,11 +62,17 @@ def test_a_job_refused_after_launch_leaves_no_directory(tmp_path):
     assert p.returncode == 2 and "control_levels" in p.stderr
     assert not out.exists() and not out.parent.exists()
     assert (tmp_path / "outputs").exists()  # not above the date folder
+    out.mkdir(parents=True)  # a directory that was there before is kept
+    p = run_cli("montecarlo", "policy=nominal", "control_levels=3", "paths=1",
+                f"hydra.run.dir={out}")
+    assert p.returncode == 2 and out.is_dir()
 
 
-def test_check_fresh_and_discard_in_the_job(tmp_path):
+def test_check_fresh_and_discard_in_the_job(tmp_path, monkeypatch):
     """The task's own check (every launcher): refused, in-place resume allowed, overwrite
-    removes; discard_if_unused only removes what holds nothing but Hydra's files."""
+    removes; discard_if_unused only removes what holds nothing but Hydra's files, and only a
+    directory the launch created."""
+    monkeypatch.setenv("PIRL_NEW_RUN_DIRS", "1")
     d = tmp_path / "run"
     (d / ".hydra").mkdir(parents=True)
     (d / "train.log").write_text("")
@@ -81,6 +87,9 @@ def test_check_fresh_and_discard_in_the_job(tmp_path):
     assert not rundir.discard_if_unused(d) and d.exists()
     removed = rundir.check_fresh(d, overwrite=True)
     assert {p.name for p in removed} == {"checkpoint.h5", "events.out.tfevents.1.host"}
+    monkeypatch.setenv("PIRL_NEW_RUN_DIRS", "0")  # a directory that existed before the launch
+    assert not rundir.discard_if_unused(d) and d.exists()
+    monkeypatch.setenv("PIRL_NEW_RUN_DIRS", "1")
     assert rundir.discard_if_unused(d) and not d.exists()
 
 

@@ -15,6 +15,7 @@
 from __future__ import annotations
 
 import hashlib
+import os
 import re
 import shutil
 from pathlib import Path
@@ -89,9 +90,11 @@ def preflight(run_dir: str | None, sweep_dir: str | None, *, multirun: bool, ove
 def discard_if_unused(run_dir: str | Path) -> bool:
     """Remove ``run_dir`` if it holds nothing but Hydra's ``.hydra/`` and ``*.log`` files (a
     job refused before it wrote anything), and its date folder if that is then empty. Returns
-    whether it was removed."""
+    whether it was removed. Only where the launch created the directory (``pirl`` sets
+    ``$PIRL_NEW_RUN_DIRS=1`` in the job when its run or sweep directory did not exist): a
+    ``hydra.run.dir`` that existed before is never removed."""
     d = Path(run_dir)
-    if not d.is_dir():
+    if not d.is_dir() or os.environ.get("PIRL_NEW_RUN_DIRS") != "1":
         return False
     for p in d.iterdir():
         if p.name == ".hydra" and p.is_dir():

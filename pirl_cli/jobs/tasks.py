@@ -34,6 +34,8 @@ register_schema()
 
 log = logging.getLogger("pirl")  # Hydra's job logging: stderr and the run's TASK.log
 RESULTS_ENV = "PIRL_RESULTS_FILE"
+NEW_DIRS_ENV = "PIRL_NEW_RUN_DIRS"  # 1: the launch creates the run dirs (see discard_if_unused)
+LAUNCH: dict = {"new_dirs": False}  # what the last prevalidate found out about the launch
 CONFIG_MODULE = "pirl_cli.conf"
 CONFIG_PATH = f"pkg://{CONFIG_MODULE}"
 # Hydra flags that take a value, and flags after which nothing is launched
@@ -144,8 +146,11 @@ def run_task(task_name: str, args: list[str]) -> list[dict]:
     """
     from pirl_cli.jobs.launchers import shares_tmp
 
+    LAUNCH["new_dirs"] = False
     launcher = prevalidate(task_name, args)
-    extra = [f"hydra.job.name={task_name}"]
+    # a refused job may remove its run directory only if this launch creates it (issue 22)
+    extra = [f"hydra.job.name={task_name}",
+             f"+hydra.job.env_set.{NEW_DIRS_ENV}={int(LAUNCH['new_dirs'])}"]
     results_dir = None
     if not shares_tmp(launcher):
         # jobs on other machines (SLURM, Ray): the results file on the shared filesystem (the
@@ -398,6 +403,10 @@ def prevalidate(task_name: str, args: list[str]) -> str | None:
         if first is None:
             first = (cfg, dict(choices))
     launcher = choices.get("hydra/launcher")
+    if first is not None:  # where the job(s) will write: new directories may be discarded
+        multirun = any(a in ("-m", "--multirun") for a in args)
+        target = first[1].get("hydra.sweep.dir" if multirun else "hydra.run.dir")
+        LAUNCH["new_dirs"] = bool(target) and not Path(target).exists()
     if task_name == "train" and first is not None and not str(launcher).startswith(
             ("submitit", "slurm")):  # a submitit sweep rerun continues its jobs in place
         from pirl_cli.jobs.rundir import preflight
