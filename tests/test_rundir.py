@@ -93,6 +93,21 @@ def test_check_fresh_and_discard_in_the_job(tmp_path, monkeypatch):
     assert rundir.discard_if_unused(d) and not d.exists()
 
 
+def test_the_training_task_refuses_too(tmp_path, monkeypatch):
+    """The check inside the job (what a launcher's worker runs), past the CLI's preflight."""
+    from pirl_cli.jobs import tasks
+
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "metrics.h5").write_bytes(b"another run's")
+    monkeypatch.setattr(tasks, "prevalidate", lambda *a, **k: None)
+    (doc,) = tasks.run_task("train", ["episodes=1", "tau=0.5", "tau_D=0.5",
+                                      "progress=false", f"hydra.run.dir={run}"])
+    assert "holds another run's files (metrics.h5)" in doc["error"]
+    assert (run / "metrics.h5").read_bytes() == b"another run's"
+    assert not (run / "checkpoint.h5").exists()
+
+
 def test_an_interrupted_run_says_how_to_resume(tmp_path, capsys):
     from pirl_cli.jobs.train import train
 
