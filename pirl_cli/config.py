@@ -144,25 +144,14 @@ def whole_steps(value: float, dt: float, key: str) -> int:
 
 
 def build_system(cfg_system: Any):
-    """Instantiate ``cfg.system`` (``_target_``) with a one-line error on failure."""
-    from hydra.utils import instantiate
+    """Instantiate ``cfg.system`` (``_target_``), its keys checked first and every error one
+    line naming the key (:func:`pirl_cli.systems.build.build`: a missing or misspelt
+    ``_target_``, a key the class does not take, a noise matrix ``sigma`` of the wrong shape;
+    the class defaults a YAML leaves implicit echoed once), then its shapes and sets checked
+    on sampled states (:func:`validate_system`). Issue 22 item 7."""
+    from pirl_cli.systems.build import build
 
-    from pirl_cli.systems.base import System
-
-    if cfg_system is None or "_target_" not in cfg_system:
-        raise ConfigError("system is not set: choose one with system=beard")
-    try:
-        sys_ = instantiate(cfg_system)
-    except Exception as exc:  # hydra wraps the constructor's error
-        msg = str(exc).strip().splitlines()
-        cause = exc.__cause__
-        detail = str(cause).strip().splitlines()[0] if cause else (msg[-1] if msg else "")
-        raise ConfigError(
-            f"system {cfg_system.get('name', '?')!r} cannot be built: {detail}") from None
-    if not isinstance(sys_, System):
-        raise ConfigError(
-            f"system._target_={cfg_system._target_} is not a pirl_cli.systems.System subclass"
-        )
+    sys_ = build(cfg_system)
     validate_system(sys_)
     return sys_
 
