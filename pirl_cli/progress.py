@@ -10,10 +10,10 @@ Every command that runs for more than a moment reports through :class:`Progress`
 - ``progress=false``: never.
 
 The bar is laid out for 80 columns: a short label, a 20-column bar, ``done/total``, the ETA and a
-short info text (rich shortens only the info text when the line is narrower). Progress goes to
-stderr only, so ``--json`` leaves stdout to its one document. The plain lines, and a line at
-every tenth of the work on a terminal, also go to the run's log file (Hydra's ``TASK.log``) when a
-Hydra job is running, so the log records how the run went.
+short info text (cut to what the line leaves). Progress goes to stderr only, so ``--json``
+leaves stdout to its one document. The plain lines, or else a line at every tenth of the work
+(whatever ``progress`` says), also go to the run's log file (Hydra's ``TASK.log``) when a Hydra
+job is running, so the log records how the run went.
 """
 
 from __future__ import annotations
@@ -165,6 +165,12 @@ class Progress:
         if self._closed:
             return
         self.done, self.info = int(done), info
+        plain = self.enabled and not self.live  # plain lines: each goes to the log as well
+        tenth = int(10 * self.done / self.total) if self.total else 0
+        if tenth > self._tenth:  # the run's log gets every tenth, shown on stderr or not
+            self._tenth = tenth
+            if not plain:
+                log_to_file(self.line())
         if not self.enabled:
             return
         now = time.monotonic()
@@ -173,10 +179,6 @@ class Progress:
             if now - self._last_bar >= BAR_REFRESH_S or final:
                 self._last_bar = now
                 self._bar.update(self._task, completed=self.done, info=self._fit(info))
-            tenth = int(10 * self.done / self.total) if self.total else 0
-            if tenth > self._tenth:
-                self._tenth = tenth
-                log_to_file(self.line())
             return
         if now - self._last_line >= self.interval_s or final:
             self._last_line = now

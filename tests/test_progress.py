@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import io
 import json
+import logging
 import re
 
 from conftest import run_cli
@@ -30,6 +31,26 @@ def test_progress_lines_without_a_terminal():
         Progress("work", 4, setting=setting, stream=quiet).update(2)
         assert quiet.getvalue() == ""
     assert wanted("yes", io.StringIO()) and not wanted(None, io.StringIO())
+
+
+def test_the_run_log_gets_every_tenth_even_when_quiet(tmp_path):
+    """progress=false keeps stderr quiet; the run's log file (a FileHandler of the root
+    logger, as Hydra's job logging sets up) still gets a line at every tenth of the work."""
+    log = tmp_path / "train.log"
+    handler = logging.FileHandler(log)
+    logging.getLogger().addHandler(handler)
+    try:
+        err = io.StringIO()
+        with Progress("train", 20, setting=False, stream=err, unit="episodes") as bar:
+            for k in range(1, 21):
+                bar.update(k)
+    finally:
+        logging.getLogger().removeHandler(handler)
+        handler.close()
+    assert err.getvalue() == ""
+    lines = log.read_text().splitlines()
+    assert [COUNT.search(ln).groups() for ln in lines] == [(str(k), "20")
+                                                           for k in range(2, 21, 2)]
 
 
 class _Terminal(io.StringIO):
