@@ -69,10 +69,11 @@ def _progress_callback(cfg: DictConfig) -> tuple[Callable | None, Callable[[], N
     from pirl_cli.progress import Progress
 
     bar = Progress("train", int(cfg.episodes), setting=cfg.progress, unit="episodes")
-    if not bar.enabled:
-        return None, bar.close
 
     def update(trainer) -> None:
+        if not bar.enabled:  # the run's log still gets every tenth
+            bar.update(int(trainer.episodes_done.min()))
+            return
         recs = [r[-500:] for r in trainer.records if r]
         n = sum(len(r) for r in recs)
         ret = sum(x[0] for r in recs for x in r) / max(1, n)
