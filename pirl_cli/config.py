@@ -63,6 +63,18 @@ class AlgorithmConfig:
     # (all: exact for the discrete chain); TD3 always imposes them on sampled actions
     boundary_actions: str = "greedy"
     double_q: bool = False  # DQN: the double-DQN target r + Qhat(s', argmax_a Q(s', a))
+    # DQN: the physics term (docs/design.md §9.4, pirl_cli.learn.bellman): pde (the paper's
+    # PDE residual, weight lam) | bellman (the chain's model-based Bellman residual, weight
+    # bellman_weight) | both
+    physics: str = "pde"
+    bellman_weight: float = 1.0  # the Bellman term's weight
+    batch_bellman: int = 32  # its collocation points (n dt, x) per step, each on every action
+    # its quadrature along dC's nearest face (w - 1 noise directions): gauss_hermite
+    # (bellman_nodes per axis) | cubature3 (2(w-1) nodes) | cubature5 (2(w-1)^2 + 1 nodes);
+    # across the face the truncated-normal Gauss rule of bellman_nodes nodes (learn/bellman.py)
+    bellman_rule: str = "gauss_hermite"
+    bellman_nodes: int = 5
+    bellman_network: str = "target"  # the Q' of its targets: target (network) | online
     family: str = "dqn"  # dqn (DQN-PIRL, finite actions) | td3 (TD3-PIRL, the control box)
     actor_lr: float = 1e-3  # td3: the actor's learning rate (the same cosine schedule)
     policy_delay: int = 2  # td3: critic updates per actor and target update
@@ -274,6 +286,22 @@ def validate_train(cfg: DictConfig, system=None) -> dict:
           a.boundary_actions, "use greedy (the paper: Q(s, a*) only) or all (every action)")
     _need(a.family in ("dqn", "td3"), "algorithm.family", a.family,
           "use dqn (finite actions) or td3 (an actor over the control box)")
+    _need(a.physics in ("pde", "bellman", "both"), "algorithm.physics", a.physics,
+          "use pde (the PDE residual), bellman (the chain's Bellman residual) or both")
+    if a.physics != "pde":
+        _need(a.family == "dqn", "algorithm.physics", a.physics,
+              "the Bellman term is implemented for DQN only (td3: use pde)")
+        _need(a.bellman_weight >= 0 and math.isfinite(a.bellman_weight),
+              "algorithm.bellman_weight", a.bellman_weight, "the weight must be >= 0")
+        _need(a.batch_bellman >= 1, "algorithm.batch_bellman", a.batch_bellman,
+              "need a positive integer")
+        _need(a.bellman_rule in ("gauss_hermite", "cubature3", "cubature5"),
+              "algorithm.bellman_rule", a.bellman_rule,
+              "use gauss_hermite, cubature3 (degree 3) or cubature5 (degree 5)")
+        _need(1 <= a.bellman_nodes <= 16, "algorithm.bellman_nodes", a.bellman_nodes,
+              "need an integer in 1..16 (Gauss nodes per noise axis)")
+        _need(a.bellman_network in ("target", "online"), "algorithm.bellman_network",
+              a.bellman_network, "use target (the target network) or online")
     if a.family == "td3":
         _need(a.reward == "sparse", "algorithm.reward", a.reward, "td3 uses the sparse reward")
         _need(not a.double_q, "algorithm.double_q", a.double_q,
@@ -372,4 +400,8 @@ def train_settings(cfg: DictConfig, system=None
             presquash_max=float(a.presquash_max),
         )
     return DQNSettings(**common, boundary_all_actions=a.boundary_actions == "all",
-                       double_q=bool(a.double_q))
+                       double_q=bool(a.double_q), physics=str(a.physics),
+                       bellman_weight=float(a.bellman_weight),
+                       batch_bellman=int(a.batch_bellman), bellman_rule=str(a.bellman_rule),
+                       bellman_nodes=int(a.bellman_nodes),
+                       bellman_network=str(a.bellman_network))

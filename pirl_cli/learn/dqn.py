@@ -12,9 +12,12 @@ is frozen, see :mod:`pirl_cli.learn.ensemble`):
    environment and the greedy actions ``a*`` of the collocation points (held constant);
 4. epsilon-greedy action, one Euler--Maruyama step, reward, termination (:mod:`.problem`);
 5. store the transition; sample ``S_D`` from the member's replay memory;
-6. TD targets from the target network; ``L_D``, ``L_P``, ``L_B`` (:mod:`.losses`);
-7. one Adam step on ``L = L_D + lam L_P + mu L_B`` and the soft update of the target network,
-   for members that are still training and have ``learning_starts`` transitions.
+6. TD targets from the target network; ``L_D``, ``L_P``, ``L_B`` (:mod:`.losses`), and with
+   ``algorithm.physics=bellman`` (or ``both``) the chain's Bellman term ``L_Bel`` in place of
+   (or beside) ``L_P`` (:mod:`.bellman`, docs/design.md §9.4);
+7. one Adam step on ``L = L_D + lam L_P + mu L_B (+ bellman_weight L_Bel)`` and the soft
+   update of the target network, for members that are still training and have
+   ``learning_starts`` transitions.
 """
 
 from __future__ import annotations
@@ -22,8 +25,9 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from pirl_cli.learn.bellman import bellman_points, bellman_targets, make_rule
 from pirl_cli.learn.ensemble import EnsembleRun, StepInputs, common_chunk_inputs
-from pirl_cli.learn.losses import fused_terms_and_grad, td_target
+from pirl_cli.learn.losses import BellmanBlock, fused_terms_and_grad, td_target
 from pirl_cli.learn.model import EnsembleMLP, theta_from_weights
 from pirl_cli.learn.optim import MaskedAdam
 from pirl_cli.learn.replay import EnsembleReplay
@@ -48,9 +52,23 @@ class DQNTrainer(EnsembleRun):
         self.theta_hat = self.theta.detach().clone()
         self.opt = MaskedAdam(self.theta, lr=settings.lr)
         self.replay = EnsembleReplay(K, settings.replay_capacity, self.in_dim, dtype)
-        self._lay_out_row({"reset": n, "explore": 1, "action": 1, "noise": 2 * w,
-                           "replay": self.nD, "pde": self.nP * (1 + n),
-                           "boundary": self.nB * (2 + n)}, generators)
+        # the physics term (docs/design.md §1.2 and §9.4): the PDE residual, the chain's
+        # Bellman residual, or both; physics=pde (the paper's) leaves the run as it was
+        self.physics = settings.physics
+        self.with_bellman = self.physics in ("bellman", "both")
+        if self.physics == "bellman":
+            self.with_pde = False
+        self.nBel = settings.batch_bellman if self.with_bellman else 0
+        sizes = {"reset": n, "explore": 1, "action": 1, "noise": 2 * w, "replay": self.nD,
+                 "pde": self.nP * (1 + n), "boundary": self.nB * (2 + n)}
+        if self.with_bellman:  # appended: the other blocks keep their place in the row
+            sizes["bellman"] = self.nBel * (1 + n)
+            # the rule along dC's nearest face (w - 1 directions; the normal one is the
+            # truncated-normal Gauss rule of bellman_nodes nodes: pirl_cli.learn.bellman)
+            self.bellman_rule = make_rule(settings.bellman_rule, settings.bellman_nodes, w - 1)
+            self.n_tau = int(round(self.tau / system.dt))  # whole (validate_train)
+            self.bellman_sum = torch.zeros(K, dtype=torch.float64)  # raw term, summed
+        self._lay_out_row(sizes, generators)
         self.actions = system.actions.to(dtype)
         self.A = system.num_actions
         self.boundary_all = settings.boundary_all_actions
@@ -89,11 +107,15 @@ class DQNTrainer(EnsembleRun):
                     else None)
         y_D = td_target(self.model.forward_layers(inputs.target_layers(self), s2_D), r_D, done_D,
                         q_online)
+        block = self._bellman_block(inputs, row) if self.with_bellman else None
         terms, grad = fused_terms_and_grad(
             workspace, self.system, inputs.theta, inputs.q_B, s_D=s_D, a_D=a_D, y_D=y_D,
             s_P=inputs.s_P_rows, a_P=workspace.a_P if workspace.nc else None,
-            a_B=None if self.boundary_all else workspace.a_B,
-            target_B=inputs.at(inputs.target_B, row), lam=self.lam, mu=self.mu)
+            a_B=None if self.boundary_all else inputs.a_B,
+            target_B=inputs.at(inputs.target_B, row), lam=self.lam, mu=self.mu,
+            bellman=block)
+        if block is not None:
+            self.bellman_sum += block.term.double() * upd.to(torch.float64)
         # 7. members are independent: the gradient of the sum is each member's own gradient
         self.opt.step(grad, upd, everyone=everyone)
         if everyone:
@@ -107,6 +129,22 @@ class DQNTrainer(EnsembleRun):
             self.ep_loss += terms.double() * upd.to(torch.float64).unsqueeze(-1)
             self.ep_updates += upd
             self.updates += upd
+
+    def _bellman_block(self, inputs: DQNStepInputs, row) -> BellmanBlock:
+        """The Bellman term's targets at this step's collocation points (no gradient), from
+        the target network (``algorithm.bellman_network=target``) or the online one."""
+        layers = (inputs.online_layers(self) if self.settings.bellman_network == "online"
+                  else inputs.target_layers(self))
+        dt = self.system.dt
+
+        def v_next(m: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+            s = torch.cat(((m.to(y.dtype) * dt).unsqueeze(-1), y), dim=-1)  # problem.to_input
+            return self.model.forward_layers(layers, s).amax(dim=-1)
+
+        y, valid = bellman_targets(self.system, inputs.at(inputs.bel_steps, row),
+                                   inputs.at(inputs.bel_x, row), self.bellman_rule, v_next,
+                                   normal_nodes=self.settings.bellman_nodes)
+        return BellmanBlock(y, valid, self.settings.bellman_weight)
 
     # --- state for checkpoints ----------------------------------------------------------
     def state(self) -> dict:
@@ -157,10 +195,12 @@ class DQNStepInputs(StepInputs):
     def __init__(self, tr: DQNTrainer):
         super().__init__(tr, lambda b: _chunk_inputs(tr, b))
         self.theta = tr.theta.detach()  # shares storage: sees the optimiser's in-place steps
-        self.workspace = ws = JetWorkspace(tr.model, tr.nB, tr.nP, tr.nD, tr.system.noise_dim,
-                                                 tr.with_pde)
+        # the Bellman term's collocation states ride along as extra boundary rows
+        self.workspace = ws = JetWorkspace(tr.model, tr.nB + tr.nBel, tr.nP, tr.nD,
+                                           tr.system.noise_dim, tr.with_pde)
         self.s_env_h, self.s_env_x = ws.s_env[:, 0], ws.s_env[:, 1:]
-        self.q_B = ws.zg[-1][:, :tr.nB]
+        self.q_B = ws.zg[-1][:, :tr.nB + tr.nBel]
+        self.a_B = ws.a_B[:, :tr.nB] if tr.nBel else ws.a_B
         self.s_P_rows = ws.acts[0][:, ws.p0:ws.p1] if ws.nc else None
         # views of the online parameters (shared storage: they see the optimiser's steps)
         self._online_layers = tr.model.layers(self.theta)
@@ -188,6 +228,11 @@ def _chunk_inputs(tr: DQNTrainer, b: torch.Tensor) -> dict[str, torch.Tensor]:
     """One member's per-step inputs from its chunk of uniforms ``b [C, row]``."""
     out = common_chunk_inputs(tr, b)
     s_B = out.pop("s_B")
+    if tr.with_bellman:
+        steps, s_bel = bellman_points(tr.system, tr.n_tau,
+                                      b[:, tr.slices["bellman"]].reshape(b.shape[0], tr.nBel, -1))
+        out["bel_steps"], out["bel_x"] = steps, s_bel[..., 1:]
+        s_B = torch.cat((s_B, s_bel), dim=1)
     if tr.with_pde:
         s_B = torch.cat((s_B, out.pop("s_P")), dim=1)
     out["a_rand"] = torch.clamp((b[:, tr.slices["action"]].squeeze(-1) * tr.A).long(),

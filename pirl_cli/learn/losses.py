@@ -28,6 +28,8 @@ pin them to each other and to a naive double-backward implementation.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 
 from pirl_cli.learn.model import EnsembleMLP
@@ -141,10 +143,26 @@ def residual_inputs(ws, system: System, s_P: torch.Tensor, u_P: torch.Tensor) ->
     ws.dirs[..., 1:1 + n] = system.diffusion(x, u_P).transpose(-1, -2)
 
 
+@dataclass
+class BellmanBlock:
+    """The Bellman term's rows (docs/design.md §9.4, :mod:`pirl_cli.learn.bellman`): the last
+    ``B`` of the workspace's boundary rows hold its collocation states, whose ``Q`` the greedy
+    pass computed; ``y [K, B, A]`` the targets (no gradient), ``valid [K, B]`` where the
+    residual is imposed, ``weight`` its loss weight. :func:`fused_terms_and_grad` writes the raw
+    term (the mean over points and actions of the squared residual, masked points counting as
+    0) into ``term [K]``."""
+
+    y: torch.Tensor
+    valid: torch.Tensor
+    weight: float
+    term: torch.Tensor | None = None
+
+
 class _LossBuffers:
-    def __init__(self, ws, system: System, dtype: torch.dtype):
-        K, nD, nB, nP = ws.K, ws.n_D, ws.n_B, ws.nc
+    def __init__(self, ws, system: System, dtype: torch.dtype, n_bellman: int = 0):
+        K, nD, nB, nP = ws.K, ws.n_D, ws.n_B - n_bellman, ws.nc
         self.system = system
+        self.n_bellman = n_bellman
         self.actions = system.actions.to(dtype)
         ws.v[..., 0] = -1.0
         ws.dirs[..., 0] = 0.0
@@ -164,10 +182,10 @@ class _LossBuffers:
         self.rB_all = self.rB_all_sq = None  # boundary residual over every action (a_B=None)
 
 
-def _loss_buffers(ws, system: System, dtype: torch.dtype) -> _LossBuffers:
+def _loss_buffers(ws, system: System, dtype: torch.dtype, n_bellman: int = 0) -> _LossBuffers:
     lb = getattr(ws, "_loss_buffers", None)
-    if lb is None or lb.system is not system:
-        lb = ws._loss_buffers = _LossBuffers(ws, system, dtype)
+    if lb is None or lb.system is not system or lb.n_bellman != n_bellman:
+        lb = ws._loss_buffers = _LossBuffers(ws, system, dtype, n_bellman)
     return lb
 
 
@@ -177,6 +195,7 @@ def fused_terms_and_grad(
     s_P: torch.Tensor | None, a_P: torch.Tensor | None,
     a_B: torch.Tensor | None, target_B: torch.Tensor,
     lam: float, mu: float, u_P: torch.Tensor | None = None,
+    bellman: BellmanBlock | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The hand-differentiated hot path of :func:`reference_loss_terms` (same mathematics).
 
@@ -184,16 +203,25 @@ def fused_terms_and_grad(
     :meth:`~JetWorkspace.greedy` has
     just run at ``theta`` with ``S_B`` (and ``S_P``) as its inputs; ``q_B`` is its ``Q`` at
     ``S_B``. Returns ``(terms [K, 4], grad [K, P])``: the raw ``data``, ``pde``, ``boundary``
-    terms and ``total = data + lam pde + mu boundary`` per member, and
+    terms and ``total = data + lam pde + mu boundary`` (``+ weight bellman`` with ``bellman``)
+    per member, and
     ``d total_k / d theta_k`` (both buffers of the workspace, overwritten by the next call).
     ``a_B=None`` imposes the boundary condition on every action, as in :func:`reference_loss_terms`.
     ``u_P`` (an actor-critic's ``a* = pi(s_P)``, values ``[K, n_P, m]``) replaces the greedy
     indices ``a_P`` as the control of the residual; ``a_P`` then only selects the output
     (a single-output critic: zeros).
+
+    ``bellman`` (:class:`BellmanBlock`): the model-based Bellman term on the last ``B`` boundary
+    rows of the workspace (``q_B`` then holds ``Q`` at all ``n_B + B`` rows), added to ``total``
+    with its weight; its raw value goes to ``bellman.term``. It is first-order: its gradient
+    enters the reverse pass as output-gradients at those rows, on every action.
     """
     dtype = s_D.dtype
-    lb = _loss_buffers(ws, system, dtype)
-    nD, nB, nP = ws.n_D, ws.n_B, ws.nc
+    n_bel = 0 if bellman is None else int(bellman.y.shape[1])
+    lb = _loss_buffers(ws, system, dtype, n_bel)
+    nD, nB, nP = ws.n_D, ws.n_B - n_bel, ws.nc
+    if n_bel:
+        q_B, q_bel = q_B[:, :nB], q_B[:, nB:]
     key = (float(lam), float(mu))
     if lb.key != key:  # d/dr of mean(r^2) = 2 r / n, times the term's weight
         lb.key = key
@@ -241,6 +269,28 @@ def fused_terms_and_grad(
     gD, gP, gB = lb.gparts
     if a_B_u is None:
         gB = rB_all.mul_(2.0 * mu / rB_all[0].numel())
+    if n_bel:
+        gB, a_B_u = _bellman_part(bellman, q_bel, gB, a_B_u, cols[3])
     grad = ws.backward(theta, a_B_u, gB, a_D_u, gD, a_P_u, gP)
     return terms, grad
+
+
+def _bellman_part(bellman: BellmanBlock, q_bel: torch.Tensor, gB: torch.Tensor,
+                  a_B_u: torch.Tensor | None, total: torch.Tensor) -> tuple[torch.Tensor, None]:
+    """The Bellman term of :func:`fused_terms_and_grad`: its raw value into ``bellman.term``,
+    its weighted value added to ``total``, and the output-gradient of every boundary row
+    (``[K, n_B + B, A]``: the boundary rows' own, scattered onto their action where the
+    boundary condition is on ``a*`` only, then the Bellman rows')."""
+    r = torch.where(bellman.valid.unsqueeze(-1), q_bel - bellman.y, torch.zeros_like(q_bel))
+    term = (r * r).mean(dim=(-1, -2))
+    bellman.term = term
+    total.add_(term * bellman.weight)
+    K, nB = gB.shape[0], gB.shape[1]
+    g = torch.zeros(K, nB + q_bel.shape[1], q_bel.shape[2], dtype=q_bel.dtype)
+    if a_B_u is None:
+        g[:, :nB] = gB
+    else:
+        g[:, :nB].scatter_(2, a_B_u, gB.reshape(a_B_u.shape))
+    g[:, nB:] = r * (2.0 * bellman.weight / r[0].numel())
+    return g, None
 

@@ -73,6 +73,13 @@ class DQNSettings(RunSettings):
 
     boundary_all_actions: bool  # algorithm.boundary_actions == "all" (else greedy: Q(s, a*))
     double_q: bool
+    # the physics term (docs/design.md §9.4): pde (the paper's) | bellman | both
+    physics: str
+    bellman_weight: float  # the Bellman term's weight (lam stays the PDE's)
+    batch_bellman: int  # its collocation points per step (each with every action)
+    bellman_rule: str  # gauss_hermite | cubature3 | cubature5 (pirl_cli.learn.bellman)
+    bellman_nodes: int  # Gauss nodes across dC's nearest face (and per axis along it)
+    bellman_network: str  # the Q' of its targets: target | online
 
 
 @dataclass(frozen=True)
