@@ -139,6 +139,7 @@ def evaluate(
       regret_paths=0       > 0: the policy's gap split by steps to go
       critic_set=null policy_set=null   other evaluation sets of the system
       control_levels=null  the DP over a control grid (TD3 checkpoints: 11)
+      progress=null        null: a bar on a terminal; true: always; false: never
     """
     from pirl_cli.jobs.evaluate import evaluate_checkpoint, parse_settings, print_evaluation
 
