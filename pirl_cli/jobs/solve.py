@@ -213,8 +213,9 @@ def estimate(system, n_steps: int, kwargs: dict) -> dict:
                           f"about {mib(need)}, more than the {mib(avail)} available: lower "
                           f"resolution= or tau=")
     line = (f"pirl solve: {system.name}, grid {' x '.join(map(str, res))} ({nodes} nodes) x "
-            f"{A} actions x {n_steps} steps, {st['scheme']} scheme; memory about {mib(need)} "
-            f"(a cached solution is reused when cache=true)")
+            f"{A} actions x {n_steps} steps, {st['scheme']} scheme; memory about {mib(need)}; "
+            f"time: the ETA follows the first backward step (a cached solution is reused when "
+            f"cache=true)")
     return {"bytes": int(need), "line": line, "resolution": res}
 
 
