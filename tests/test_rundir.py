@@ -124,7 +124,7 @@ def test_an_interrupted_run_says_how_to_resume(tmp_path, capsys):
     assert res["resume_command"] in err
 
 
-def test_compare_leaves_out_stale_evaluations(tmp_path):
+def test_compare_leaves_out_stale_evaluations(tmp_path, capsys):
     """An evaluation.h5 whose checkpoint_sha256 is not the run's checkpoint's (retrained), or
     that has none, is left out of the statistics and counted as stale."""
     from pirl_cli.config import resolved_yaml
@@ -147,7 +147,10 @@ def test_compare_leaves_out_stale_evaluations(tmp_path):
                 f.attrs["checkpoint_sha256"] = rundir.file_sha256(run / "metrics.h5")
             f["summary/mse_critic_vs_exact"] = np.asarray([value])
     res = compare([str(tmp_path / "runs")], out=str(tmp_path / "cmp"), window=2,
-                  progress=False)
+                  progress=True)
+    err = capsys.readouterr().err
+    assert "compare: 3/3 runs (100%)" in err and "ETA" in err  # its progress (item 2)
+    assert err.count("left out") == 2 and "rerun pirl evaluate" in err
     (g,) = res["groups"]
     assert g["stale"] == 2 and g["seeds"] == 3
     assert g["mse_critic_vs_exact"]["n"] == 1 and g["mse_critic_vs_exact"]["mean"] == 0.1
