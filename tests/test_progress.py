@@ -72,6 +72,20 @@ def test_the_live_bar_fits_80_columns(monkeypatch):
     assert len(text.rstrip()) <= 80
 
 
+def test_a_nested_task_stays_quiet_under_a_live_bar():
+    """A campaign's bar (reproduce, systems) and an evaluation it runs in the same process:
+    rich allows one live display, so the inner one shows nothing (and does not fail)."""
+    outer_out, inner_out = _Terminal(), _Terminal()
+    with Progress("systems", 3, setting=True, stream=outer_out) as outer:
+        with Progress("evaluate", 5, setting=True, stream=inner_out) as inner:
+            assert outer.live and not inner.enabled
+            inner.update(5)
+        outer.update(1)
+    assert inner_out.getvalue() == ""
+    with Progress("after", 2, setting=True, stream=_Terminal()) as again:
+        assert again.live  # the outer bar is gone: a new one may show
+
+
 def test_train_progress_log_and_json(tmp_path):
     run = tmp_path / "run"
     p = run_cli("train", "episodes=2", "tau=0.5", "tau_D=0.5", "progress=true",
