@@ -33,6 +33,10 @@ class NetworkConfig:
     # true: map [0, tau] x omega_P (and the control box) onto [-1, 1] per input, folded into
     # the first layer (pirl_cli.learn.model.InputMap)
     normalize_inputs: bool = False
+    # true: the system's periodic coordinates (dubins' heading) enter as (cos, sin), so that
+    # -pi and pi are one input (pirl_cli.learn.model, issue 20 item 2); false: as they are (what
+    # a saved config without the key meant); conf/experiment/dubins*.yaml set it
+    periodic_inputs: bool = False
 
 
 @dataclass
@@ -370,6 +374,7 @@ def train_settings(cfg: DictConfig, system=None
         hidden=tuple(int(h) for h in net.hidden),
         activation=str(net.activation),
         normalize_inputs=bool(net.normalize_inputs),
+        periodic_inputs=bool(net.periodic_inputs),
         lr=float(a.lr),
         lr_final=None if a.lr_final is None else float(a.lr_final),
         lr_decay_episodes=int(a.lr_decay_episodes),

@@ -14,3 +14,4 @@ num_seeds: 8
 progress: false
 network:
   hidden: [64, 64, 64]
+  periodic_inputs: true   # psi as (cos psi, sin psi): -pi and pi one input (issue 20 item 2)

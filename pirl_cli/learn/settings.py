@@ -35,6 +35,7 @@ class RunSettings:
     hidden: tuple[int, ...]
     activation: str
     normalize_inputs: bool
+    periodic_inputs: bool  # the system's periodic coordinates as (cos, sin) (issue 20)
     lr: float
     lr_final: float | None  # None: a constant learning rate
     lr_decay_episodes: int
@@ -57,14 +58,12 @@ class RunSettings:
         return len(self.seeds)
 
     def input_map(self, control: bool = False):
-        """The networks' input map (``network.normalize_inputs``), or None
-        (:func:`pirl_cli.learn.model.run_input_map`)."""
-        if not self.normalize_inputs:
-            return None
-        from pirl_cli.learn.model import InputMap
-        from pirl_cli.learn.problem import input_bounds
+        """The networks' input map (``network.normalize_inputs``, ``network.periodic_inputs``),
+        or None (:func:`pirl_cli.learn.model.input_map_for`)."""
+        from pirl_cli.learn.model import input_map_for
 
-        return InputMap.from_bounds(*input_bounds(self.system, self.tau, control))
+        return input_map_for(self.system, self.tau, control, self.normalize_inputs,
+                             self.periodic_inputs)
 
 
 @dataclass(frozen=True)
