@@ -8,7 +8,7 @@ import h5py
 import numpy as np
 import pytest
 import torch
-from conftest import run_cli
+from conftest import invoke_cli, run_cli
 
 from pirl_cli.jobs.critic import Critic
 from pirl_cli.jobs.train import METRIC_COLUMNS
@@ -138,7 +138,7 @@ def test_evaluate_bad_files(tmp_path):
         f["x"] = 1
     for path, needle in [(tmp_path / "missing.h5", "no such file"),
                          (junk, "not an HDF5 file"), (other, "not a pirl-checkpoint")]:
-        p = run_cli("evaluate", str(path))
+        p = invoke_cli("evaluate", str(path))
         assert p.returncode == 2
         assert needle in p.stderr and len(p.stderr.strip().splitlines()) == 1
 

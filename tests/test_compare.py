@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
-from conftest import make_cfg, run_cli
+from conftest import invoke_cli, make_cfg, run_cli
 
 from pirl_cli.jobs.train import train
 from pirl_cli.reports.compare import moving_mean
@@ -38,7 +38,7 @@ def test_two_settings_two_seeds_give_two_groups(tmp_path):
 
 
 def test_compare_missing_dir_is_one_line(tmp_path):
-    p = run_cli("compare", str(tmp_path / "nope"))
+    p = invoke_cli("compare", str(tmp_path / "nope"))
     assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1
 
 

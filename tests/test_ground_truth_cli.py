@@ -7,7 +7,7 @@ import json
 import h5py
 import numpy as np
 import pytest
-from conftest import run_cli
+from conftest import invoke_cli, run_cli
 
 
 @pytest.fixture(scope="module")
@@ -56,8 +56,8 @@ def test_montecarlo_checkpoint_members(tmp_path, ckpt):
 
 
 def test_montecarlo_rejects_other_system(tmp_path, ckpt):
-    p = run_cli("montecarlo", "policy=checkpoint", f"checkpoint={ckpt}", "system.sigma=0.5",
-                "grid=eval10", "paths=20", "tau=0.5", f"hydra.run.dir={tmp_path / 'r'}")
+    p = invoke_cli("montecarlo", "policy=checkpoint", f"checkpoint={ckpt}", "system.sigma=0.5",
+                   "grid=eval10", "paths=20", "tau=0.5", f"hydra.run.dir={tmp_path / 'r'}")
     assert p.returncode == 2 and "trained on system" in p.stderr
     assert len(p.stderr.strip().splitlines()) == 1
 
@@ -69,7 +69,7 @@ def test_montecarlo_rejects_other_system(tmp_path, ckpt):
     (["policy=checkpoint", "checkpoint=/nonexistent.h5"], "no such file"),
 ])
 def test_montecarlo_bad_input(tmp_path, args, needle):
-    p = run_cli("montecarlo", *args, f"hydra.run.dir={tmp_path / 'r'}")
+    p = invoke_cli("montecarlo", *args, f"hydra.run.dir={tmp_path / 'r'}")
     assert p.returncode == 2 and needle in p.stderr, p.stderr
     assert len(p.stderr.strip().splitlines()) == 1
     assert not (tmp_path / "r").exists()
@@ -122,7 +122,7 @@ def test_solve_json_3d_periodic_reach_avoid(tmp_path):
 
 
 def test_solve_refuses_four_dimensions(tmp_path):
-    p = run_cli("solve", "system=cartpole", f"hydra.run.dir={tmp_path / 'r'}")
+    p = invoke_cli("solve", "system=cartpole", f"hydra.run.dir={tmp_path / 'r'}")
     assert p.returncode == 2 and "pirl montecarlo" in p.stderr, p.stderr
     assert len(p.stderr.strip().splitlines()) == 1
 
@@ -152,5 +152,5 @@ def test_evaluate_against_ground_truth(tmp_path, ckpt):
 def test_evaluate_bad_setting(ckpt):
     for arg, needle in (("paths=0", "paths=0 is invalid"), ("bogus=1", "unknown setting"),
                         ("tau=0.25", "whole number"), ("regret_paths=-1", "regret_paths=-1")):
-        p = run_cli("evaluate", str(ckpt), arg)
+        p = invoke_cli("evaluate", str(ckpt), arg)
         assert p.returncode == 2 and needle in p.stderr, p.stderr
