@@ -39,3 +39,22 @@ def test_a_truth_module_importing_learn_breaks_the_contracts(tmp_path):
     assert p.returncode != 0
     assert "pirl_cli.truth.montecarlo -> pirl_cli.learn.model" in p.stdout
     assert "learning and ground truth are independent BROKEN" in p.stdout
+
+
+def test_every_package_folder_is_installed():
+    """``[tool.setuptools] packages`` names every folder of the package (a folder left out is
+    missing from a non-editable install: ``pip install .`` or a wheel), and every top-level
+    module of ``pirl_cli`` sits in a layer of the contract."""
+    import tomllib
+
+    meta = tomllib.loads((REPO / "pyproject.toml").read_text())
+    listed = set(meta["tool"]["setuptools"]["packages"])
+    folders = {".".join(p.parent.relative_to(REPO).parts)
+               for p in (REPO / "pirl_cli").rglob("__init__.py")}
+    assert folders - listed == set()
+    layers = " ".join(meta["tool"]["importlinter"]["contracts"][0]["layers"])
+    top = {f"pirl_cli.{p.stem}" for p in (REPO / "pirl_cli").glob("*.py")
+           if p.stem not in ("__init__", "__main__")}
+    top |= {f"pirl_cli.{p.parent.name}" for p in (REPO / "pirl_cli").glob("*/__init__.py")}
+    named = {w for w in layers.replace("|", " ").replace(":", " ").split()}
+    assert top - named == set()
