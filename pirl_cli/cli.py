@@ -256,6 +256,65 @@ def compare(
 
 
 @app.command(context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
+def plot(
+    ctx: typer.Context,
+    as_json: bool = typer.Option(False, "--json", help="print one JSON document on stdout"),
+) -> None:
+    """Redraw a run's figures: `pirl plot RUN_OR_CKPT [out=DIR] [window=50] [--json]`.
+
+    From the saved files only (no training, no simulation): critic, policy, Monte Carlo,
+    truth and error maps on the critic set (evaluation.h5), learning curves (metrics.h5);
+    axes named by the system's state_names.
+
+    \b
+    Settings (key=value):
+      out=DIR              default: the run directory
+      window=50            moving-mean window of the learning curves
+    """
+    from pirl_cli.jobs.plot import parse_settings, plot_run, print_plot
+
+    try:
+        target, kw = parse_settings(list(ctx.args))
+        result = plot_run(target, **kw)
+    except UserError as exc:
+        fail(f"pirl plot: {exc}")
+    if as_json:
+        _emit_json(result)
+    else:
+        print_plot(result)
+
+
+@app.command(context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
+def export(
+    ctx: typer.Context,
+    checkpoint: str = typer.Argument(..., metavar="CHECKPOINT", help="path of a checkpoint.h5"),
+    as_json: bool = typer.Option(False, "--json", help="print one JSON document on stdout"),
+) -> None:
+    """Export the ensemble: `pirl export CHECKPOINT [out=PATH] [format=...] [--json]`.
+
+    A TorchScript module a controller loads without pirl (torch.jit.load): forward(s) with
+    s [B, 1 + n] float64 (remaining horizon h, then the state) returns (safety [B],
+    control [B, m]), the ensemble's critic and its greedy (DQN) or actor (TD3) policy.
+
+    \b
+    Settings (key=value):
+      out=PATH             default: policy.pt beside the checkpoint
+      format=torchscript   torchscript | onnx (pip install 'pirl-cli[onnx]')
+    """
+    from pirl_cli.jobs.export import export as run_export
+    from pirl_cli.jobs.export import parse_settings, print_export
+
+    try:
+        result = run_export(checkpoint, **parse_settings(list(ctx.args)))
+    except UserError as exc:
+        fail(f"pirl export: {exc}")
+    if as_json:
+        _emit_json(result)
+    else:
+        print_export(result)
+
+
+@app.command(context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
 def reproduce(
     ctx: typer.Context,
     as_json: bool = typer.Option(False, "--json", help="print one JSON document on stdout"),

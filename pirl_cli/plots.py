@@ -45,13 +45,21 @@ def plot_safety_map(
     title: str = "",
     vector_field: bool = True,
     arrows: int = 15,
+    xlabel: str = "$x_1$",
+    ylabel: str = "$x_2$",
+    label: str = "safety probability",
+    vmin: float = 0.0,
+    vmax: float = 1.0,
+    cmap: str = "viridis",
 ) -> Path:
     """Heatmap of a safety-probability grid, colour scale fixed to ``[0, 1]``, with a colorbar.
 
     ``grid[i][j]`` is the value at ``(x1[j], x2[i])`` (as :func:`pirl_cli.truth.montecarlo.to_grid`
     returns it). With a 2-D ``system`` and ``vector_field``, the drift ``f(x, 0)`` is overlaid as
     red arrows on an ``arrows x arrows`` grid (paper Fig. 1). The format follows the suffix of
-    ``path`` (``.png``, ``.pdf``, ``.svg``, ...). Returns the path written.
+    ``path`` (``.png``, ``.pdf``, ``.svg``, ...). ``xlabel``/``ylabel`` name the axes (the
+    system's ``state_names``, :func:`plot_on_set`), ``label``, ``vmin``, ``vmax``, ``cmap`` the
+    colour scale (an error map: ``[-1, 1]``, a diverging map). Returns the path written.
     """
     from matplotlib.figure import Figure
 
@@ -64,8 +72,8 @@ def plot_safety_map(
                          f"{(len(x2), len(x1))}")
     fig = Figure(figsize=(5.2, 4.2))
     ax = fig.add_subplot(1, 1, 1)
-    mesh = ax.pcolormesh(x1, x2, g, vmin=0.0, vmax=1.0, cmap="viridis", shading="nearest")
-    fig.colorbar(mesh, ax=ax, label="safety probability")
+    mesh = ax.pcolormesh(x1, x2, g, vmin=vmin, vmax=vmax, cmap=cmap, shading="nearest")
+    fig.colorbar(mesh, ax=ax, label=label)
     if system is not None and vector_field and system.state_dim == 2:
         a1 = np.linspace(x1.min(), x1.max(), arrows)
         a2 = np.linspace(x2.min(), x2.max(), arrows)
@@ -78,17 +86,19 @@ def plot_safety_map(
                       color="red", angles="xy", pivot="mid", width=0.004)
     ax.set_xlim(x1.min(), x1.max())
     ax.set_ylim(x2.min(), x2.max())
-    ax.set_xlabel("$x_1$")
-    ax.set_ylabel("$x_2$")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
     if title:
         ax.set_title(title)
     return save_figure(fig, path)
 
 
 def plot_on_set(path: str | os.PathLike, es, values, system: System | None = None,
-                title: str = "", label: str = "probability") -> Path | None:
+                title: str = "", label: str = "probability", vmin: float = 0.0,
+                vmax: float = 1.0, cmap: str = "viridis") -> Path | None:
     """Plot per-start ``values`` of an evaluation set; ``None`` for a grid of more than two
-    varying coordinates (nothing to draw)."""
+    varying coordinates (nothing to draw). Axes are named by the system's ``state_names``
+    (issue 22 item 5); ``label``/``vmin``/``vmax``/``cmap``: the colour (or y) scale."""
     from matplotlib.figure import Figure
 
     v = np.asarray(values.detach().cpu().numpy() if isinstance(values, torch.Tensor)
@@ -98,8 +108,11 @@ def plot_on_set(path: str | os.PathLike, es, values, system: System | None = Non
         x1, x2 = es.axes
         grid = es.reshape(v).T  # image order: [len(x2), len(x1)]
         fixed = ", ".join(f"{names[i] if names else i}={x:g}" for i, x in es.fixed.items())
+        xl, yl = ((names[es.dims[0]], names[es.dims[1]]) if names
+                  else (f"x{es.dims[0] + 1}", f"x{es.dims[1] + 1}"))
         path = plot_safety_map(path, x1, x2, grid, system=system if not es.fixed else None,
-                               title=title + (f" ({fixed})" if fixed else ""))
+                               title=title + (f" ({fixed})" if fixed else ""), xlabel=xl,
+                               ylabel=yl, label=label, vmin=vmin, vmax=vmax, cmap=cmap)
         return path
     fig = Figure(figsize=(5.2, 4.2))
     ax = fig.add_subplot(1, 1, 1)
@@ -107,10 +120,11 @@ def plot_on_set(path: str | os.PathLike, es, values, system: System | None = Non
         ax.plot(es.axes[0], v, lw=1.5)
         ax.set_xlabel(names[es.dims[0]] if names else f"x{es.dims[0] + 1}")
         ax.set_ylabel(label)
-        ax.set_ylim(-0.02, 1.02)
+        pad = 0.02 * (vmax - vmin)
+        ax.set_ylim(vmin - pad, vmax + pad)
     elif es.kind == "sample" and es.starts.shape[1] >= 2:
         pts = es.starts.numpy()
-        sc = ax.scatter(pts[:, 0], pts[:, 1], c=v, vmin=0, vmax=1, s=6, cmap="viridis")
+        sc = ax.scatter(pts[:, 0], pts[:, 1], c=v, vmin=vmin, vmax=vmax, s=6, cmap=cmap)
         fig.colorbar(sc, ax=ax, label=label)
         ax.set_xlabel(names[0] if names else "x1")
         ax.set_ylabel(names[1] if names else "x2")

@@ -129,6 +129,25 @@ class Critic:
 
         return pol
 
+    def members_policy(self):
+        """Every member's policy at once, for :func:`pirl_cli.truth.montecarlo.
+        safety_probabilities`: ``(n_remaining [L], x [K, L, n]) -> u [K, L, m]``, row block
+        ``k`` member ``k``'s controls at its own rows, through one batched forward of the K
+        members (bit for bit :meth:`policy` ``(k)`` on those rows: each member's block of the
+        batch is aligned as a standalone batch is, learn/model.py ``aligned``)."""
+        dt, dtype = self.system.dt, self.dtype
+
+        def pol(n_remaining: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+            h = n_remaining.to(dtype) * dt
+            s = torch.cat((h[None, :, None].expand(x.shape[0], -1, 1), x.to(dtype)), dim=-1)
+            with torch.no_grad():
+                return self._members_actions_s(s).to(x.dtype)
+
+        return pol
+
+    def _members_actions_s(self, s: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
     def _actions_h(self, h: torch.Tensor, x: torch.Tensor, member: int) -> torch.Tensor:
         raise NotImplementedError
 
@@ -189,6 +208,10 @@ class DQNCritic(Critic):
 
     def _ensemble_actions_h(self, h, x):
         q = self._q_h(h, x, self.model.theta).mean(0)
+        return self.system.actions.to(q.dtype)[q.argmax(-1)]
+
+    def _members_actions_s(self, s):
+        q = self.model(s)  # [K, L, A]
         return self.system.actions.to(q.dtype)[q.argmax(-1)]
 
 
@@ -258,6 +281,10 @@ class TD3Critic(Critic):
     def _actions_h(self, h, x, member):
         s = self._s(h, x)
         z = self.actor(s.unsqueeze(0), self.actor.theta[member:member + 1])[0][..., :self.m]
+        return self.centre + self.half * torch.tanh(z)
+
+    def _members_actions_s(self, s):
+        z = self.actor(s)[..., :self.m]
         return self.centre + self.half * torch.tanh(z)
 
     def _ensemble_actions_h(self, h, x):

@@ -43,17 +43,21 @@ from omegaconf import OmegaConf
 
 from pirl_cli.config import ConfigError, whole_steps
 from pirl_cli.jobs.critic import Critic
+
+# the printed table and the calibration figure live beside (re-exported: cli imports them here)
+from pirl_cli.jobs.evaluation_report import plot_calibration, print_evaluation  # noqa: F401
 from pirl_cli.jobs.montecarlo import exact_solution
 from pirl_cli.learn.rng import derived_generator
 from pirl_cli.storage import atomic_h5, stamp
 from pirl_cli.systems.evalsets import EvalSet, mean_se
-from pirl_cli.truth.montecarlo import safety_probability
+from pirl_cli.truth.montecarlo import safety_probabilities, safety_probability
 from pirl_cli.truth.regret import regret_decomposition
 
 EVAL_FORMAT = "pirl-evaluation"
 SETTINGS = {"tau": None, "paths": 1000, "paths_policy": 100, "seed": 0,
             "integrator": "euler", "mc": True, "exact": True, "cache_dir": None,
-            "regret_paths": 0, "critic_set": None, "policy_set": None, "control_levels": None}
+            "regret_paths": 0, "critic_set": None, "policy_set": None, "control_levels": None,
+            "progress": None}
 # the exact reference of a TD3 checkpoint (control_levels=null): the DP over this many values per
 # control input over the control box, its continuous-control optimum up to that grid
 TD3_CONTROL_LEVELS = 11
@@ -113,9 +117,15 @@ def parse_settings(args: list[str]) -> dict:
             raise ConfigError(f"{key}={val!r} cannot be parsed") from None
     casts = {"tau": float, "paths": int, "paths_policy": int, "seed": int,
              "integrator": str, "mc": bool, "exact": bool, "cache_dir": str,
-             "regret_paths": int, "critic_set": str, "policy_set": str, "control_levels": int}
+             "regret_paths": int, "critic_set": str, "policy_set": str, "control_levels": int,
+             "progress": str}
     for key, cast in casts.items():
         if out[key] is None:
+            continue
+        if key == "progress":  # true | false | null (auto: on a terminal), pirl_cli.progress
+            from pirl_cli.progress import wanted
+
+            wanted(out[key])
             continue
         if cast is bool and not isinstance(out[key], bool):
             raise ConfigError(f"{key}={out[key]!r} is invalid: use true or false")
@@ -153,8 +163,9 @@ class _Context:
     """What every estimator of one checkpoint is assessed against."""
 
     def __init__(self, system, n_steps: int, cs: EvalSet, ps: EvalSet, sol, paths: int,
-                 paths_policy: int, integrator: str, mc: bool, regret_paths: int):
+                 paths_policy: int, integrator: str, mc: bool, regret_paths: int, bar=None):
         self.system, self.n_steps, self.cs, self.ps, self.sol = system, n_steps, cs, ps, sol
+        self.bar, self.done = bar, 0  # the Monte Carlo's progress: paths simulated so far
         self.paths, self.paths_policy, self.integrator = paths, paths_policy, integrator
         self.mc, self.regret_paths = mc, regret_paths
         # the critic set's states in C minus T: where the headline critic MSEs are taken
@@ -165,9 +176,47 @@ class _Context:
             else None
 
 
-def _assess(ctx: _Context, policy, critic: np.ndarray, actions: np.ndarray, key: tuple) -> dict:
+def _mc(ctx: _Context, policy, es: EvalSet, paths: int, generators: list, what: str,
+        members: bool = False) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Monte Carlo of one policy (or, ``members``, of every member's at once: one batched
+    network forward per block, :func:`pirl_cli.truth.montecarlo.safety_probabilities`) on
+    ``es`` with one generator per policy; reports the paths to the evaluation's progress."""
+    base = ctx.done
+
+    def tick(done: int, _total: int) -> None:
+        if ctx.bar is not None:
+            ctx.bar.update(base + done, f"Monte Carlo: {what} on {es.name}")
+
+    if members:
+        out = safety_probabilities(ctx.system, policy, es.starts, ctx.n_steps, paths,
+                                   integrator=ctx.integrator, generators=generators,
+                                   progress=tick)
+    else:
+        out = [safety_probability(ctx.system, policy, es.starts, ctx.n_steps, paths,
+                                  integrator=ctx.integrator, generator=generators[0],
+                                  progress=tick)]
+    ctx.done = base + len(generators) * int(es.starts.shape[0]) * paths
+    return out
+
+
+def _members_mc(ctx: _Context, critic: Critic, seed: int) -> list[tuple]:
+    """Every member's Monte Carlo on both sets in one lockstep simulation per set, with the
+    streams a standalone evaluation of the member uses (``("mc", seed, "member", its seed,
+    set)``): ``[(critic set (p, se), policy set (p, se)), ...]`` per member."""
+    per_set = []
+    for es, paths in ((ctx.cs, ctx.paths), (ctx.ps, ctx.paths_policy)):
+        gens = [derived_generator("mc", seed, "member", s, es.name) for s in critic.seeds]
+        per_set.append(_mc(ctx, critic.members_policy(), es, paths, gens,
+                           f"{critic.K} members", members=True))
+    return list(zip(*per_set, strict=True))
+
+
+def _assess(ctx: _Context, policy, critic: np.ndarray, actions: np.ndarray, key: tuple,
+            mc: tuple | None = None) -> dict:
     """The numbers of one estimator: its critic on the critic set ``[S]``, its policy's
     controls there ``[S, m]`` and the policy, against Monte Carlo of that policy and ``Psi*``.
+    ``mc``: the policy's Monte Carlo on the two sets if already simulated (the members',
+    :func:`_members_mc`, from the same streams), else it is simulated here.
 
     ``key`` names the estimator's random streams (:func:`pirl_cli.learn.rng.derived_generator`): the
     Monte Carlo on each set and the regret paths each get their own, so a member's numbers
@@ -187,18 +236,18 @@ def _assess(ctx: _Context, policy, critic: np.ndarray, actions: np.ndarray, key:
         m["mse_critic_vs_exact_all_states"] = float(np.mean(sq))
         m[f"exact_mean_{ps.name}"] = float(ctx.exact_p.mean())
     if ctx.mc:
-        p, se = safety_probability(system, policy, cs.starts, ctx.n_steps, ctx.paths,
-                                   integrator=ctx.integrator,
-                                   generator=derived_generator(*key, cs.name))
+        if mc is None:
+            what = "ensemble" if key[2] == "ensemble" else f"policy {key[2:]}"
+            mc = (_mc(ctx, policy, cs, ctx.paths, [derived_generator(*key, cs.name)], what)[0],
+                  _mc(ctx, policy, ps, ctx.paths_policy, [derived_generator(*key, ps.name)],
+                      what)[0])
+        (p, se), (pp, sep) = mc
         m["policy_mc_grid"], m["policy_mc_se_grid"] = p, se
         m["policy_mc_mean"] = float(p.mean())
         (m["mse_critic_vs_mc"], m["mse_critic_vs_mc_se"],
          m["mc_noise_floor"]) = mse_with_se(critic, p, se, ctx.scored)
         (m["mse_critic_vs_mc_all_states"], m["mse_critic_vs_mc_all_states_se"],
          _) = mse_with_se(critic, p, se)
-        pp, sep = safety_probability(system, policy, ps.starts, ctx.n_steps, ctx.paths_policy,
-                                     integrator=ctx.integrator,
-                                     generator=derived_generator(*key, ps.name))
         m[f"policy_mc_mean_{ps.name}"] = float(pp.mean())
         m[f"policy_mc_mean_{ps.name}_se"] = mean_se(sep)
         if ctx.exact_c is not None:
@@ -249,7 +298,7 @@ def evaluate_checkpoint(checkpoint: str | Path, tau: float | None = None, paths:
                         mc: bool = True, exact: bool = True, cache_dir: str | None = None,
                         regret_paths: int = 0, critic_set: str | None = None,
                         policy_set: str | None = None, paths_paper100: int | None = None,
-                        control_levels: int | None = None) -> dict:
+                        control_levels: int | None = None, progress=None) -> dict:
     """Evaluate every member of ``checkpoint`` and, for ``K > 1``, the ensemble; write
     ``evaluation.h5`` (and ``calibration.png``) beside it; return the results.
 
@@ -265,6 +314,12 @@ def evaluate_checkpoint(checkpoint: str | Path, tau: float | None = None, paths:
     ``None``: the system's actions for a DQN checkpoint, :data:`TD3_CONTROL_LEVELS` for a TD3
     one (whose actor chooses from the whole box, so the finite set's optimum is not its bound).
     Set it on a DQN checkpoint to measure its loss to the continuous optimum.
+
+    The members' Monte Carlo runs as one lockstep simulation of the K members per set (one
+    batched network forward per block of a step, issue 22 item 3), each member on its own
+    streams, so member ``k``'s numbers are those of its standalone evaluation.
+    ``progress`` (true | false | null: on a terminal) shows the phases (exact solution, Monte
+    Carlo paths with count and ETA) on stderr (:mod:`pirl_cli.progress`).
     """
     if paths_paper100 is not None:
         paths_policy = paths_paper100
@@ -284,6 +339,8 @@ def evaluate_checkpoint(checkpoint: str | Path, tau: float | None = None, paths:
     if control_levels is None and critic.family == "td3":
         control_levels = TD3_CONTROL_LEVELS
     if exact and system.state_dim <= 3:
+        _note(progress, f"evaluate: exact solution of {system.name} ({n_steps} steps; cached "
+                        f"after its first solve)")
         try:
             sol = exact_solution(system, n_steps, integrator, cache_dir,
                                  control_levels=control_levels)
@@ -294,19 +351,26 @@ def evaluate_checkpoint(checkpoint: str | Path, tau: float | None = None, paths:
                 f"dp over {control_levels} control levels per input"
     else:
         exact_note = "not requested" if not exact else "state dimension > 3"
-    ctx = _Context(system, n_steps, cs, ps, sol, paths, paths_policy, integrator, mc,
-                   regret_paths)
-    with torch.no_grad():
-        value = critic.value(tau, cs.starts).double().numpy()  # [K, S]
-        actions = critic.actions(tau, cs.starts).double().numpy()  # [K, S, m]
-    members = []
-    for k in range(critic.K):
-        m = {"member": k, "seed": critic.seeds[k], "episodes": int(critic.episodes[k])}
-        m.update(_assess(ctx, critic.policy(k), value[k], actions[k],
-                         ("mc", seed, "member", critic.seeds[k])))
-        members.append(m)
-    ensemble = _ensemble(critic, ctx, tau, value, seed, members) if critic.K > 1 else None
-    baseline = _baseline(ctx, seed, [*members, *([ensemble] if ensemble else [])])
+    from pirl_cli.progress import Progress
+
+    estimators = critic.K + (critic.K > 1)
+    total = (estimators * (cs.starts.shape[0] * paths + ps.starts.shape[0] * paths_policy)
+             + (ps.starts.shape[0] * paths_policy if system.has_nominal else 0)) if mc else 0
+    with Progress("evaluate", total, setting=progress, unit="paths") as bar:
+        ctx = _Context(system, n_steps, cs, ps, sol, paths, paths_policy, integrator, mc,
+                       regret_paths, bar)
+        with torch.no_grad():
+            value = critic.value(tau, cs.starts).double().numpy()  # [K, S]
+            actions = critic.actions(tau, cs.starts).double().numpy()  # [K, S, m]
+        mcs = _members_mc(ctx, critic, seed) if mc else [None] * critic.K
+        members = []
+        for k in range(critic.K):
+            m = {"member": k, "seed": critic.seeds[k], "episodes": int(critic.episodes[k])}
+            m.update(_assess(ctx, critic.policy(k), value[k], actions[k],
+                             ("mc", seed, "member", critic.seeds[k]), mcs[k]))
+            members.append(m)
+        ensemble = _ensemble(critic, ctx, tau, value, seed, members) if critic.K > 1 else None
+        baseline = _baseline(ctx, seed, [*members, *([ensemble] if ensemble else [])])
     result = {
         "checkpoint": str(checkpoint),
         "system": system.name,
@@ -343,6 +407,16 @@ def evaluate_checkpoint(checkpoint: str | Path, tau: float | None = None, paths:
     return result
 
 
+def _note(progress, text: str) -> None:
+    """A phase's one line on stderr where progress is shown (:func:`pirl_cli.progress.wanted`)."""
+    import sys
+
+    from pirl_cli.progress import wanted
+
+    if wanted(progress):
+        print(text, file=sys.stderr, flush=True)
+
+
 def _baseline(ctx: _Context, seed: int, estimators: list[dict]) -> dict | None:
     """Monte Carlo of the system's baseline controller (``nominal``) on the policy set, and each
     estimator's advantage over it (the target where no exact solution exists: cart-pole)."""
@@ -351,9 +425,8 @@ def _baseline(ctx: _Context, seed: int, estimators: list[dict]) -> dict | None:
     from pirl_cli.truth.montecarlo import nominal_policy
 
     ps = ctx.ps
-    p, se = safety_probability(ctx.system, nominal_policy(ctx.system), ps.starts, ctx.n_steps,
-                               ctx.paths_policy, integrator=ctx.integrator,
-                               generator=derived_generator("mc", seed, "nominal", ps.name))
+    (p, se), = _mc(ctx, nominal_policy(ctx.system), ps, ctx.paths_policy,
+                   [derived_generator("mc", seed, "nominal", ps.name)], "baseline")
     b = {"controller": "nominal", f"policy_mc_mean_{ps.name}": float(p.mean()),
          f"policy_mc_mean_{ps.name}_se": mean_se(se)}
     for m in estimators:
@@ -442,79 +515,3 @@ def _write_evaluation(out: Path, critic, result: dict, members: list[dict],
                     gc.create_dataset(key, data=np.asarray(c[key]), track_times=False)
                 for key in ("band_coverage", "band_nominal", "points"):
                     gc.attrs[key] = c[key]
-
-
-def plot_calibration(path: Path, cal: dict, K: int) -> Path:
-    """Nominal against observed coverage of the ensemble's bands (the policy set)."""
-    from matplotlib.figure import Figure
-
-    from pirl_cli.plots import save_figure
-
-    fig = Figure(figsize=(4.6, 4.2))
-    ax = fig.add_subplot(1, 1, 1)
-    ax.plot([0, 1], [0, 1], color="grey", ls="--", lw=1, label="calibrated")
-    ax.plot(cal["levels"], cal["coverage"], "o-", label=f"mean ± t·s/√{K}")
-    ax.plot([cal["band_nominal"]], [cal["band_coverage"]], "s", color="C3",
-            label=f"[min, max] of {K} members")
-    ax.set_xlabel("nominal coverage")
-    ax.set_ylabel("fraction of states with Psi* inside")
-    ax.set_xlim(0, 1)
-    ax.set_ylim(0, 1)
-    ax.set_title(f"ensemble calibration ({cal['points']} states)")
-    ax.legend(fontsize=8, loc="upper left")
-    return save_figure(fig, path)
-
-
-def print_evaluation(result: dict) -> None:
-    """A rich table: one column per member, then the ensemble (its critic the members' mean,
-    its policy greedy on their mean Q)."""
-    from rich.console import Console
-    from rich.table import Table
-
-    members = result.get("members") or [result]
-    ens = result.get("ensemble")
-    cs, ps = result["critic_set"]["name"], result["policy_set"]["name"]
-    table = Table(title=f"pirl evaluate: {result['system']} ({result['problem']}), "
-                        f"tau={result['tau']}, {result['integrator']}; critic set {cs} (MC "
-                        f"{result['paths']} paths), policy set {ps} (MC "
-                        f"{result['paths_policy']} paths)")
-    scored, total = result["critic_set_scored_states"], result["critic_set_states"]
-    cols = [("critic mean", "critic_mean", "{:.4f}"),
-            ("policy MC mean", "policy_mc_mean", "{:.4f}"),
-            ("exact mean", "exact_mean", "{:.4f}"),
-            (f"MSE critic-MC (C∖T, {scored})", "mse_critic_vs_mc", "{:.2e}"),
-            (f"MSE critic-exact (C∖T, {scored})", "mse_critic_vs_exact", "{:.2e}"),
-            (f"MSE critic-MC (all {total})", "mse_critic_vs_mc_all_states", "{:.2e}"),
-            (f"MSE critic-exact (all {total})", "mse_critic_vs_exact_all_states", "{:.2e}"),
-            ("MSE MC-exact", "mse_policy_mc_vs_exact", "{:.2e}"),
-            (f"policy {ps}", f"policy_mc_mean_{ps}", "{:.4f}"),
-            (f"exact {ps}", f"exact_mean_{ps}", "{:.4f}"),
-            (f"gap {ps}", f"optimality_gap_{ps}", "{:+.4f}"),
-            ("over baseline", f"advantage_over_baseline_{ps}", "{:+.4f}"),
-            ("gap by regret", "regret_sum", "{:+.4f}")]
-    # one row per metric, one column per member: fits a terminal for up to ~8 members
-    table.add_column("metric")
-    for m in members:
-        table.add_column(f"member {m['member']} (seed {m['seed']})", justify="right")
-    if ens is not None:
-        table.add_column("ensemble", justify="right", style="bold")
-    for head, key, fmt in cols:
-        cells = [fmt.format(m[key]) if key in m else "—" for m in members]
-        if ens is not None:
-            cells.append(fmt.format(ens[key]) if key in ens else "—")
-        table.add_row(head, *cells)
-    console = Console()
-    console.print(table)
-    m0 = members[0]
-    if "mse_critic_vs_mc_se" in m0:
-        console.print(f"MC standard errors (member 0): MSE critic-MC +- "
-                      f"{m0['mse_critic_vs_mc_se']:.1e} (noise floor {m0['mc_noise_floor']:.1e})"
-                      f"; policy {ps} mean +- {m0[f'policy_mc_mean_{ps}_se']:.1e}")
-    if ens is not None and "calibration" in ens:
-        c = ens["calibration"]
-        console.print(f"ensemble band: Psi* inside the members' \\[min, max] at "
-                      f"{c['band_coverage']:.0%} of {ps} (nominal {c['band_nominal']:.0%}); "
-                      f"mean +- t s/sqrt(K) at 90%: {c['coverage'][c['levels'].index(0.9)]:.0%}")
-    console.print(f"exact: {result['exact']}; written: {result['evaluation_file']}")
-    for f in result.get("figures", []):
-        console.print(f"written: {f}")

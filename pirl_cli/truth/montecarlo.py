@@ -26,7 +26,14 @@ from pirl_cli.systems.base import System
 Policy = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 """``policy(n_remaining: LongTensor [B], x: Tensor [B, n]) -> u: Tensor [B, m]``."""
 
+StreamsPolicy = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+"""``policy(n_remaining: LongTensor [L], x: Tensor [J, L, n]) -> u: Tensor [J, L, m]``: J
+policies at once, row block ``j`` stream ``j``'s (:func:`safety_probabilities`)."""
+
 INTEGRATORS = ("euler", "rk4")
+# rows per stream of one block of a simulation step: 8192 x 32 float32 activations (1 MiB) stay
+# in the cache (benchmarks/bench_evaluate.py; 4096-16384 measured alike, whole batches 2x slower)
+CHUNK = 8192
 
 
 
@@ -124,6 +131,7 @@ def safety_probability(
     generator: torch.Generator,
     batch_size: int = 2**20,
     dtype: torch.dtype = torch.float64,
+    chunk: int | None = CHUNK,
     progress: Callable[[int, int], None] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Monte Carlo estimate of ``Psi^u(N dt, x)`` for every start ``x``: the probability of the
@@ -165,10 +173,62 @@ def safety_probability(
             evaluation (``pirl evaluate``, ``pirl montecarlo``, ``pirl solve``'s checks,
             ``pirl reproduce``) runs at the default. float32 draws other noise (another
             stream) and is 1.0-1.5x faster (docs/systems/SYSTEMS.md).
+        chunk: the rows of one step's state handled at once (:data:`CHUNK` by default;
+            None: the whole batch at once, as before issue 22): the policy and the step run on
+            blocks of this many paths, which stay in the CPU's cache (README "Evaluation
+            speed"). The noise is still drawn per step for the whole batch, so the numbers do
+            not depend on it (tests/test_evaluate_speed.py).
         progress: called as ``progress(done_paths, total_paths)`` after every batch.
 
     Returns:
         ``(p, se)``: float64 arrays ``[S]``, the safe fraction and ``sqrt(p (1 - p) / paths)``.
+    """
+    m = system.control_dim
+
+    def one(n_rem: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        u = policy(n_rem, x[0])
+        if u.shape != (x.shape[1], m):
+            raise ValueError(
+                f"the policy returned shape {list(u.shape)}, expected [{x.shape[1]}, {m}]"
+            )
+        return u.unsqueeze(0)
+
+    (p, se), = safety_probabilities(
+        system, one, starts, n_steps, paths,
+        integrator=integrator, substeps=substeps, generators=[generator],
+        batch_size=batch_size, dtype=dtype, chunk=chunk, progress=progress)
+    return p, se
+
+
+def safety_probabilities(
+    system: System,
+    policy: StreamsPolicy,
+    starts: torch.Tensor,
+    n_steps: int,
+    paths: int,
+    *,
+    generators: Sequence[torch.Generator],
+    integrator: str = "euler",
+    substeps: int = 10,
+    batch_size: int = 2**20,
+    dtype: torch.dtype = torch.float64,
+    chunk: int | None = CHUNK,
+    progress: Callable[[int, int], None] | None = None,
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """:func:`safety_probability` of ``J = len(generators)`` policies at once, in lockstep: one
+    call of ``policy`` per block of a step serves all of them (an ensemble's members through
+    one batched network forward, issue 22 item 3).
+
+    Stream ``j`` is simulated exactly as :func:`safety_probability` simulates it alone with
+    ``generators[j]``: the same batches of start-path pairs, its own noise drawn per step for
+    its own surviving paths (``randn(b_j, w)``), dropped paths dropped from its rows only, so
+    its ``(p, se)`` are bit for bit those of a standalone run (the policy's row ``j`` must be
+    stream ``j``'s policy and depend on nothing but its own rows: rows of one stream are
+    padded with zeros up to the longest stream's block, and those outputs are discarded).
+
+    ``policy(n_remaining [L], x [J, L, n]) -> u [J, L, m]``. ``chunk`` (None: whole batches)
+    bounds the rows per stream handed over at once.
+    Returns one ``(p, se)`` per stream.
     """
     if int(paths) != paths or paths < 1:
         raise ValueError(f"paths must be an integer >= 1, got {paths!r}")
@@ -187,20 +247,38 @@ def safety_probability(
             f"starts must have shape [S, {system.state_dim}], got {list(starts.shape)}"
         )
     n_starts = int(starts.shape[0])
+    J = len(generators)
+    if J < 1:
+        raise ValueError("need at least one generator (one per policy)")
+    chunk = batch_size if chunk is None else chunk
+    if int(chunk) != chunk or chunk < 1:
+        raise ValueError(f"chunk must be an integer >= 1, got {chunk!r}")
+    chunk = int(chunk)
     total = n_starts * paths
-    w, m = system.noise_dim, system.control_dim
-    counts = torch.zeros(n_starts, dtype=torch.long)
+    w, m, n = system.noise_dim, system.control_dim, system.state_dim
+    counts = torch.zeros(J, n_starts, dtype=torch.long)
 
     def control(n_rem: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """The streams' controls at their rows ``x [J, L, n]``, checked: ``[J, L, m]``."""
         u = policy(n_rem, x)
-        if u.shape != (x.shape[0], m):
-            raise ValueError(
-                f"the policy returned shape {list(u.shape)}, expected [{x.shape[0]}, {m}]"
-            )
+        if u.shape != (J, x.shape[1], m):
+            raise ValueError(f"the policy returned shape {list(u.shape)}, expected "
+                             f"[{J}, {x.shape[1]}, {m}]")
         return u.to(x.dtype)
 
+    def step(n_rem: torch.Tensor, x: torch.Tensor, xi: torch.Tensor) -> torch.Tensor:
+        """One step of every stream's rows ``x [J, L, n]`` with noise ``xi [J, L, w]``."""
+        L = x.shape[1]
+        u = control(n_rem, x).reshape(J * L, m)
+        xf, xif = x.reshape(J * L, n), xi.reshape(J * L, w)
+        if integrator == "euler":
+            return system.step_euler(xf, u, xif)
+        noise = _noise_increment(system, xf, u, xif)
+        # every RK stage of the step has the same steps to go (n_rem) for every row
+        flat = lambda _n, y: control(n_rem, y.view(J, L, n)).reshape(J * L, m)  # noqa: E731
+        return system.wrap(_rk4_flow(system, flat, n_rem, xf, u, substeps) + noise)
+
     reach = system.reach
-    done = 0
     with torch.no_grad():
         for r0 in range(0, total, batch_size):
             r1 = min(total, r0 + batch_size)
@@ -211,32 +289,53 @@ def safety_probability(
                 hit = ok & system.in_target(x)
                 counts += torch.bincount(sidx[hit], minlength=n_starts)
                 ok &= ~hit
-            x, sidx = x[ok], sidx[ok]
+            xs, sidxs = [x[ok]] * J, [sidx[ok]] * J
             for k in range(n_steps):
-                b = x.shape[0]
-                if b == 0:
+                sizes = [int(a.shape[0]) for a in xs]
+                if max(sizes) == 0:
                     break
-                n_rem = torch.full((b,), n_steps - k, dtype=torch.long)
-                xi = torch.randn(b, w, generator=generator, dtype=dtype)
-                u = control(n_rem, x)
-                if integrator == "euler":
-                    x = system.step_euler(x, u, xi)
-                else:
-                    noise = _noise_increment(system, x, u, xi)
-                    x = system.wrap(_rk4_flow(system, control, n_rem, x, u, substeps) + noise)
-                ok = system.is_safe(x)
-                if reach:
-                    hit = ok & system.in_target(x)
-                    if bool(hit.any()):
-                        counts += torch.bincount(sidx[hit], minlength=n_starts)
-                        ok &= ~hit
-                if not bool(ok.all()):
-                    x, sidx = x[ok], sidx[ok]
+                # each stream's noise for its own surviving paths (as a standalone run draws it)
+                xis = [torch.randn(b, w, generator=g, dtype=dtype) if b else None
+                       for b, g in zip(sizes, generators, strict=True)]
+                new = [torch.empty_like(a) for a in xs]
+                for c0 in range(0, max(sizes), chunk):
+                    lens = [max(0, min(b, c0 + chunk) - c0) for b in sizes]
+                    L = max(lens)
+                    n_rem = torch.full((L,), n_steps - k, dtype=torch.long)
+                    if J == 1:
+                        y = step(n_rem, xs[0][c0:c0 + L][None], xis[0][c0:c0 + L][None])
+                        new[0][c0:c0 + L] = y
+                        continue
+                    xb = torch.zeros(J, L, n, dtype=dtype)
+                    xib = torch.zeros(J, L, w, dtype=dtype)
+                    for j, ln in enumerate(lens):
+                        if ln:
+                            xb[j, :ln] = xs[j][c0:c0 + ln]
+                            xib[j, :ln] = xis[j][c0:c0 + ln]
+                    y = step(n_rem, xb, xib).view(J, L, n)
+                    for j, ln in enumerate(lens):
+                        if ln:
+                            new[j][c0:c0 + ln] = y[j, :ln]
+                for j in range(J):
+                    if not sizes[j]:
+                        continue
+                    x, sidx = new[j], sidxs[j]
+                    ok = system.is_safe(x)
+                    if reach:
+                        hit = ok & system.in_target(x)
+                        if bool(hit.any()):
+                            counts[j] += torch.bincount(sidx[hit], minlength=n_starts)
+                            ok &= ~hit
+                    if not bool(ok.all()):
+                        x, sidx = x[ok], sidx[ok]
+                    xs[j], sidxs[j] = x, sidx
             if not reach:  # safe to the end
-                counts += torch.bincount(sidx, minlength=n_starts)
-            done = r1
+                for j in range(J):
+                    counts[j] += torch.bincount(sidxs[j], minlength=n_starts)
             if progress is not None:
-                progress(done, total)
-    p = counts.to(torch.float64).numpy() / paths
-    se = np.sqrt(p * (1.0 - p) / paths)
-    return p, se
+                progress(r1 * J, total * J)
+    out = []
+    for j in range(J):
+        p = counts[j].to(torch.float64).numpy() / paths
+        out.append((p, np.sqrt(p * (1.0 - p) / paths)))
+    return out
