@@ -2,7 +2,7 @@
 checkpoint of every shipped system with its default settings and the DP cached.
 
     .venv/bin/python benchmarks/bench_evaluate.py [--systems a,b] [--dir DIR] [--episodes 30]
-        [--label NAME] [--out FILE.jsonl] [key=value ...]
+        [--label NAME] [--out FILE.jsonl] [--threads N] [key=value ...]
 
 For every system (default: all of ``pirl_cli.reports.systems.EXPERIMENTS``) it trains, if
 ``DIR/<system>/checkpoint.h5`` is missing, ``pirl train +experiment=<system> episodes=E
@@ -56,9 +56,15 @@ def main() -> int:
     ap.add_argument("--episodes", type=int, default=30)
     ap.add_argument("--label", default="this checkout")
     ap.add_argument("--out", default=None)
+    ap.add_argument("--threads", type=int, default=None,
+                    help="torch threads (1: CPU seconds are work, not other threads' spinning)")
     ap.add_argument("settings", nargs="*")
     args = ap.parse_args()
     settings = parse_settings(args.settings)
+    if args.threads is not None:
+        import torch
+
+        torch.set_num_threads(args.threads)
     rows = []
     for system in [s for s in args.systems.split(",") if s]:
         ckpt = ensure_checkpoint(system, Path(args.dir) / system, args.episodes)
