@@ -170,19 +170,25 @@ def test_safe_box(beard):
 
 
 def test_beard_settings_and_numbers_pinned(sol20):
-    # beard's numbers and settings (hence its cache keys) are what they were before the DP
-    # learnt reach-avoid, periodic axes and curved sets
+    # beard's settings are what they were before the DP learnt reach-avoid, periodic axes and
+    # curved sets, except for the correction of the interpolation bias, which the exact scheme
+    # applies on every grid since issue 19 item 5 (``sharpen``: a new cache key)
     st = sol20.settings
     assert st["resolution"] == [601, 401] and st["box"] == [[-3.0, 3.0], [-1.0, 1.0]]
-    assert not {"problem", "periodic", "target_face", "curved", "sharpen", "sets_version",
+    assert st["sharpen"] is True
+    assert not {"problem", "periodic", "target_face", "curved", "sets_version",
                 "truncation"} & set(st)
-    for name, interp, lookahead in (("paper100", 0.701098, 0.7011027),
-                                    ("eval10", 0.871222, 0.8712224)):
-        starts = Beard().eval_set(name).starts  # the node values' interpolant: as before
+    # the means: before the correction 0.701098 / 0.7011027 (paper100) and 0.871222 /
+    # 0.8712224 (eval10), up to 2.6e-4 below the Richardson extrapolation of the default and
+    # the half-spacing grid (0.7011305, 0.8712576), which the corrected grid meets within
+    # 2.2e-7 (docs/systems/GROUND_TRUTH.md)
+    for name, interp, lookahead in (("paper100", 0.7011259, 0.7011305),
+                                    ("eval10", 0.8712568, 0.8712576)):
+        starts = Beard().eval_set(name).starts  # the node values' interpolant
         assert float(sol20.value(N, starts, lookahead=False).mean()) == \
             pytest.approx(interp, abs=2e-6)
         # value() takes the DP step at the point (issue 19): no interpolation error between
-        # nodes (+4.7e-6 on paper100)
+        # nodes
         assert sol20.mean_on(Beard().eval_set(name)) == pytest.approx(lookahead, abs=2e-6)
     assert sol20.grid_mean("paper100") == sol20.mean_on(Beard().eval_set("paper100"))
     es = Beard().eval_set("eval10")

@@ -9,7 +9,7 @@ import json
 import pytest
 from test_dp_systems import Point2, Ring
 
-from pirl_cli.systems.planar import Planar
+from pirl_cli.systems.dubins import Dubins
 from pirl_cli.truth import dp
 from pirl_cli.truth.dp.settings import OPTIONAL, DPSettings
 from pirl_cli.truth.dp.solver import resolve_settings
@@ -33,10 +33,11 @@ def test_plain_form_round_trips_and_the_record_is_frozen():
 
 def test_cache_key_of_existing_solutions_is_kept():
     """The plain form is the one of before the record (issue 21: no change in behaviour), so
-    a cache written before stays valid: planar's default solve at N = 20 is cached as
-    ``dp-planar-N20-6d42541e4ede739871ef.h5`` by the code before the record. A change of the
-    method that changes its settings (a new entry, a version) changes this key, deliberately."""
-    assert dp.settings_key(dp.resolve(Planar(), 20)) == "6d42541e4ede739871ef"
+    a cache written before stays valid: dubins' default solve at N = 20 is cached as
+    ``dp-dubins-N20-936616029a44f5ae223e.h5`` by the code before the record. A change of the
+    method that changes its settings (a new entry, a version) changes this key, deliberately
+    (planar's default gained ``sharpen`` with issue 19 item 5: 6d42541e4ede739871ef before)."""
+    assert dp.settings_key(dp.resolve(Dubins(), 20)) == "936616029a44f5ae223e"
 
 
 def test_solution_settings_are_the_plain_form():

@@ -152,7 +152,7 @@ def test_interval_dp_converges_to_closed_form_like_sqrt_dt():
         system = _system("interval", dt=float(step))
         n = round(t / step)
         sol = dp.solve(system, n)
-        assert sol.settings["box"] == [[-1.0, 1.0]] and "sharpen" not in sol.settings
+        assert sol.settings["box"] == [[-1.0, 1.0]] and sol.settings["sharpen"] is True
         v = sol.value(n, torch.from_numpy(xs)[:, None]).numpy()
         gaps.append(v - an.interval_safety(t, xs, 1.0, 0.8))
     gaps = np.array(gaps)

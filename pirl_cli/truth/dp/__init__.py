@@ -66,11 +66,13 @@ a tensor grid and ``g_n = max_a E[V_{n-1}(x')]`` continuous (``DPSolution.V`` ho
   Without a system: the interpolant. :func:`boundary_sets` names states near every kind of
   boundary; ``pirl solve convergence=true`` checks there that the DP is not below Monte Carlo
   of its own greedy policy (docs/systems/GROUND_TRUTH.md).
-* Where the grid is coarse against the noise (some spacing ``h_i > s_i / 4``: 3-D grids under
-  the node budget, never beard's default), the node values are corrected for the bias of the
-  interpolant before smoothing (:func:`~.solver.sharpen`: ``g - sum_i D_i g / 12``; the hat
-  basis acts like extra noise of variance ``h_i^2 / 6``), ``settings["sharpen"]``. Measured on
-  dubins_reach (N = 5): it halves the error against Monte Carlo at a given grid.
+* The node values are corrected for the bias of the interpolant before smoothing
+  (:func:`~.tables.sharpen`: ``g - sum_i D_i g / 12``; the hat basis acts like extra noise of
+  variance ``h_i^2 / 6``), ``settings["sharpen"]``: in the exact scheme on every grid (issue 19
+  item 5: the bias is ``O(h^2)`` and low next to every wall, where ``g`` is concave; on beard's
+  default grid it was up to 2.6e-4, corrected 2.2e-7 against the Richardson extrapolation,
+  docs/systems/GROUND_TRUTH.md), in the Gauss--Hermite scheme where some spacing ``h_i > s_i /
+  4``. Measured on dubins_reach (N = 5): it halves the error against Monte Carlo at a given grid.
 
 Scheme ``"exact"`` (used when ``sigma`` is constant and diagonal: beard, interval, reach1d,
 pendulum, dubins)
@@ -118,15 +120,24 @@ from pirl_cli.truth.dp.convergence import boundary_sets, convergence_report, rep
 from pirl_cli.truth.dp.gaussian import hat_expectations, periodic_hat_expectations
 from pirl_cli.truth.dp.grid import default_box, default_resolution
 from pirl_cli.truth.dp.sets import fractions, safe_box, target_face
+from pirl_cli.truth.dp.settings import DPSettings
 from pirl_cli.truth.dp.solution import DPSolution, Policy
-from pirl_cli.truth.dp.solver import SCHEME_VERSION, SCHEMES, reach_truncation, resolve, solve
+from pirl_cli.truth.dp.solver import (
+    SCHEME_VERSION,
+    SCHEMES,
+    reach_truncation,
+    resolve,
+    resolve_settings,
+    solve,
+)
 from pirl_cli.truth.dp.storage import load_solution, save_solution, settings_key, solve_cached
 
 __all__ = [
-    "INTEGRATORS", "SCHEMES", "SCHEME_VERSION", "DPSolution", "Policy", "boundary_sets",
+    "INTEGRATORS", "SCHEMES", "SCHEME_VERSION", "DPSettings", "DPSolution", "Policy",
+    "boundary_sets",
     "control_grid",
     "controls_of", "convergence_report", "default_box", "default_resolution", "fractions",
     "hat_expectations", "load_solution", "periodic_hat_expectations", "reach_truncation",
-    "report_sets", "resolve", "safe_box", "save_solution", "settings_key", "solve",
-    "solve_cached", "step_reach", "target_face", "with_control_grid",
+    "report_sets", "resolve", "resolve_settings", "safe_box", "save_solution", "settings_key",
+    "solve", "solve_cached", "step_reach", "target_face", "with_control_grid",
 ]

@@ -49,6 +49,7 @@ class Axis:
     nz: int = 0  # entries of the z grid (periodic: one period and 3 ghosts, z0 = -pi - hz)
     zper: int = 0  # periodic axis: points per period of the z grid
     W: torch.Tensor | None = None  # [nz, n_aug] exact smoothing matrix
+    smoothed: bool = True  # the step smooths along this axis (not so: exact scheme, s = 0)
 
     @property
     def n(self) -> int:

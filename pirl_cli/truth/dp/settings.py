@@ -51,8 +51,10 @@ class DPSettings:
             (or ``<= c``), a grid end.
         truncation: where the unbounded side opposite a target face was cut (first-passage
             bound below ``tol``, :func:`~.solver.reach_truncation`).
-        sharpen: the node values are corrected for the interpolant's smoothing bias (some
-            spacing ``h_i > s_i / 4``, :func:`~.tables.sharpen`).
+        sharpen: the node values are corrected for the interpolant's smoothing bias
+            (:func:`~.solver.corrects_interpolation_bias`, :func:`~.tables.sharpen`): ``True``
+            along every axis, or the list of the axes it is applied along (the exact scheme's
+            axes with noise, where some have none).
         curved: the representation of curved parts of ``C`` or ``T`` (dual-cell fractions,
             their subsamples and any sub-cell refinement ``refine``).
         sets_version: the version of that representation (where curved sets, a target or
@@ -78,7 +80,7 @@ class DPSettings:
     action_noise: dict | None = None
     target_face: list | tuple | None = None
     truncation: dict | None = None
-    sharpen: bool | None = None
+    sharpen: bool | list[int] | None = None
     curved: dict | None = None
     sets_version: int | None = None
 

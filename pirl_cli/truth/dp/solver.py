@@ -47,6 +47,7 @@ from pirl_cli.truth.dp.tables import (
 SCHEME_VERSION = 1
 SETS_VERSION = 1  # of the representation of curved sets and targets (part of their cache key)
 SCHEMES = ("auto", "exact", "gauss-hermite")
+SHARPEN_EXACT = True  # the exact scheme corrects the interpolation bias on every grid (issue 19)
 TRUNCATION_TOL = 1e-10  # a truncated side of a reach grid: reach probability below this
 
 
@@ -247,6 +248,26 @@ def curved_representation(system, settings: dict, spacing: list[float]) -> dict 
     return curved
 
 
+def corrects_interpolation_bias(exact: bool, spacing: list[float], scale: list[float]) -> bool:
+    """Whether the node values are corrected for the smoothing bias of their interpolant
+    (:func:`~.tables.sharpen`, ``g - sum_i D_i g / 12``).
+
+    In the exact scheme: on every grid (:data:`SHARPEN_EXACT`), along the axes with noise. The
+    Gaussian smoothing of the multilinear interpolant is that of ``g + sum_i h_i^2 / 12
+    d_i^2 g``, a bias of ``O(h^2)`` per step that is *low* where ``g`` is concave, i.e. next to
+    every wall of ``C``, where the DP's own greedy policy is checked against it (issue 19, item
+    5). Measured (docs/systems/GROUND_TRUTH.md): on beard's default grid (``h = s / 6.3``) the
+    uncorrected DP was up to 2.6e-4 below the Richardson extrapolation of it and the half
+    spacing grid, the corrected one within 2.2e-7; two steps in a square at ``h = s / 16``:
+    6.1e-5 below a quadrature reference, corrected 3.2e-6. In the Gauss--Hermite scheme only
+    where the grid is coarse against the noise, some ``h_i > SHARPEN_RATIO s_i``. Along an
+    axis without noise nothing is smoothed, so nothing is corrected (:func:`~.tables.sharpen`).
+    """
+    if exact and SHARPEN_EXACT and any(s > 0 for s in scale):
+        return True
+    return any(s > 0 and h > SHARPEN_RATIO * s for h, s in zip(spacing, scale, strict=True))
+
+
 def resolve_settings(system, n_steps: int, integrator: str = "euler", resolution=None,
                      box=None, scheme: str = "auto", substeps: int = 10,
                      zfactor: float = 8.0, gh_order: int = 16,
@@ -290,8 +311,10 @@ def resolve_settings(system, n_steps: int, integrator: str = "euler", resolution
         target_face=target, truncation=truncation)
     spacing = settings.spacing
     scale = std if std is not None else smallest_std
-    if any(s > 0 and h > SHARPEN_RATIO * s for h, s in zip(spacing, scale, strict=True)):
-        settings = replace(settings, sharpen=True)
+    if corrects_interpolation_bias(exact, spacing, scale):
+        # along every axis (True), or in the exact scheme only along those with noise
+        along = [i for i, s in enumerate(scale) if s > 0] if exact else list(range(d))
+        settings = replace(settings, sharpen=True if len(along) == d else along)
     curved = curved_representation(system, settings.as_dict(), spacing)
     if curved is not None or system.reach or periodic:
         settings = replace(settings, curved=curved, sets_version=SETS_VERSION)

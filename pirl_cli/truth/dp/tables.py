@@ -22,7 +22,7 @@ from pirl_cli.truth.dp.grid import (
 )
 from pirl_cli.truth.dp.sets import curved_axes
 
-SHARPEN_RATIO = 0.25  # the interpolation bias is corrected where some h_i > s_i / 4
+SHARPEN_RATIO = 0.25  # Gauss--Hermite: the interpolation bias is corrected where h_i > s_i / 4
 SUBCELL_RATIO = 0.25  # curved sets: the smoothed table is refined to spacing <= s_i / 4
 MAX_REFINE = 8  # the largest sub-cell refinement factor per axis
 _CHUNK = 2**17  # points per chunk in evaluations
@@ -65,6 +65,7 @@ def build_axes(st: dict, axes_np: list[np.ndarray]) -> list[Axis]:
         if st["scheme"] == "exact":
             s = float(st["noise_std"][i])
             ax.s = s
+            ax.smoothed = s > 0
             if s > 0:
                 z0, hz, nz = st["z_grid"][i]
                 ax.z0, ax.hz, ax.nz = float(z0), float(hz), int(nz)
@@ -186,12 +187,14 @@ def sharpen(g: torch.Tensor, axes: list[Axis]) -> torch.Tensor:
     The Gaussian smoothing of the multilinear interpolant ``I[g]`` of smooth node values is,
     to leading order, that of ``g + sum_i h_i^2 / 12 d_i^2 g`` (the hat basis adds the variance
     ``h_i^2 / 6`` along each axis: in Fourier ``sinc^2(w h / 2) = 1 - w^2 h^2 / 12 + ...``), a
-    bias of ``O(h^2)`` per step that this correction of the node values removes. Applied where
-    the grid is coarse against the noise (:data:`SHARPEN_RATIO`).
+    bias of ``O(h^2)`` per step that this correction of the node values removes. Applied on
+    every grid of the exact scheme, else where the grid is coarse against the noise
+    (:func:`~.solver.corrects_interpolation_bias`, :data:`SHARPEN_RATIO`); never along an axis
+    the step does not smooth (the exact scheme's noiseless axes, evaluated at the point).
     """
     out = g.clone()
     for i, ax in enumerate(axes):
-        if ax.n < 3:
+        if ax.n < 3 or not ax.smoothed:  # no smoothing along it: no bias to correct
             continue
         if ax.periodic:
             d2 = g.roll(1, i) - 2 * g + g.roll(-1, i)
