@@ -31,6 +31,19 @@ def reference(point):
     return dp.solve(point, N, resolution=[151, 151])
 
 
+class interpolant_only:  # noqa: N801 (used as a function)
+    """A DP solution whose :meth:`value` is the interpolant of its node values (no lookahead)."""
+
+    def __init__(self, sol):
+        self._sol = sol
+
+    def __getattr__(self, k):
+        return getattr(self._sol, k)
+
+    def value(self, n, x):
+        return self._sol.value(n, x, lookahead=False)
+
+
 def _plain(monkeypatch):
     """The method before: no sub-cell refinement (and, at the call, no lookahead)."""
     monkeypatch.setattr(tables, "SUBCELL_RATIO", 1e9)
@@ -131,14 +144,6 @@ def test_boundary_check_passes_and_can_fail(point, monkeypatch):
     # an under-resolved DP (plain fractions, the interpolant, h ~ 1.6 s) is caught
     _plain(monkeypatch)
     bad = dp.solve(point, N, resolution=[21, 21])
-
-    class Interp:  # the DP's value as the interpolant of its node values
-        def __getattr__(self, k):
-            return getattr(bad, k)
-
-        def value(self, n, x):
-            return bad.value(n, x, lookahead=False)
-
-    rep = boundary_check(point, Interp(), N, 4000, "euler", 0, sets=sets)
+    rep = boundary_check(point, interpolant_only(bad), N, 4000, "euler", 0, sets=sets)
     assert not rep["passed"] and rep["worst_margin"] < 0
     assert rep["sets"]["near_dC_curved"]["below_2se"] >= 3
