@@ -299,7 +299,7 @@ def export(
     \b
     Settings (key=value):
       out=PATH             default: policy.pt beside the checkpoint
-      format=torchscript   torchscript | onnx (pip install 'pirl-cli[onnx]')
+      format=torchscript   the one format (TorchScript, torch.jit.load)
     """
     from pirl_cli.jobs.export import export as run_export
     from pirl_cli.jobs.export import parse_settings, print_export

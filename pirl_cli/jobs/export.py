@@ -25,7 +25,8 @@ writing. Usage in a controller::
     m = torch.jit.load("policy.pt")
     safety, u = m(torch.tensor([[2.0, 0.1, -0.3]], dtype=torch.float64))
 
-``format=onnx`` (``pip install pirl-cli[onnx]``) writes the same graph as ONNX (opset 17) instead.
+ONNX is not offered: no ONNX runtime is installed here to test an export against, and an
+untested format would be a promise the tests do not keep (``format=`` names the one format).
 """
 
 from __future__ import annotations
@@ -41,7 +42,7 @@ from pirl_cli.learn.model import ALIGN
 
 TRACE_ROWS = 4 * ALIGN  # a multiple of ALIGN: the forward's padding branch is not taken
 CHECK_ROWS = (1, 7, 33, 1000)  # batch sizes the exported module is checked at
-FORMATS = ("torchscript", "onnx")
+FORMATS = ("torchscript",)
 
 
 @torch.jit.script
@@ -114,15 +115,14 @@ def example_inputs(critic: Critic, rows: int, seed: int = 0) -> torch.Tensor:
 
 def export(checkpoint: str | Path, out: str | Path | None = None,
            format: str = "torchscript") -> dict:
-    """Write the ensemble of ``checkpoint`` as a TorchScript (or ONNX) module at ``out``
-    (default ``policy.pt`` / ``policy.onnx`` beside the checkpoint), atomically; return what
-    was written. A traced module that disagrees with the critic at any checked batch size is
-    not written (RuntimeError)."""
+    """Write the ensemble of ``checkpoint`` as a TorchScript module at ``out`` (default
+    ``policy.pt`` beside the checkpoint), atomically; return what was written. A traced
+    module that disagrees with the critic at any checked batch size is not written
+    (RuntimeError)."""
     if format not in FORMATS:
         raise ConfigError(f"format={format!r} is invalid: use one of {', '.join(FORMATS)}")
     critic = Critic.load(checkpoint)
-    out = Path(out) if out is not None else Path(checkpoint).with_name(
-        "policy.pt" if format == "torchscript" else "policy.onnx")
+    out = Path(out) if out is not None else Path(checkpoint).with_name("policy.pt")
     if out.is_dir():
         raise ConfigError(f"out={str(out)!r} is a directory: give a file path")
     module = EnsemblePolicy(critic).eval()
@@ -145,10 +145,7 @@ def export(checkpoint: str | Path, out: str | Path | None = None,
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
     try:
-        if format == "torchscript":
-            traced.save(str(tmp))
-        else:
-            _onnx(module, example, tmp)
+        traced.save(str(tmp))
         os.replace(tmp, out)
     finally:
         if tmp.exists():
@@ -161,19 +158,6 @@ def export(checkpoint: str | Path, out: str | Path | None = None,
             "checked_batch_sizes": list(CHECK_ROWS)}
 
 
-def _onnx(module: torch.nn.Module, example: torch.Tensor, path: Path) -> None:
-    """The same graph as ONNX, the batch dimension dynamic (needs the ``onnx`` extra)."""
-    try:
-        import onnx  # noqa: F401
-    except ImportError:
-        raise ConfigError("format=onnx needs the onnx extra: pip install 'pirl-cli[onnx]'") \
-            from None
-    torch.onnx.export(module, (example,), str(path), input_names=["s"],
-                      output_names=["safety", "control"], opset_version=17,
-                      dynamic_axes={"s": {0: "batch"}, "safety": {0: "batch"},
-                                    "control": {0: "batch"}})
-
-
 def print_export(result: dict) -> None:
     """The written file and its interface, one line each."""
     print(f"pirl export: {result['members']}-member {result['family']} ensemble of "
@@ -182,7 +166,7 @@ def print_export(result: dict) -> None:
 
 
 def parse_settings(args: list[str]) -> dict:
-    """``out=PATH format=torchscript|onnx`` -> keyword arguments of :func:`export`; anything
+    """``out=PATH format=torchscript`` -> keyword arguments of :func:`export`; anything
     else is a ConfigError naming it."""
     out: dict = {}
     for a in args:
