@@ -254,7 +254,9 @@ def test_cli_solve_control_levels_json(tmp_path):
     assert doc["control_levels"] == 21 and doc["controls"]["count"] == 21
     assert doc["controls"]["values"][0][10] == 0.0 and doc["controls"]["box"] == [[-1.0, 1.0]]
     assert doc["settings"]["system"]["control_grid"]["levels"] == 21
-    assert abs(doc["mean_grid99"] - 0.533021) < 1e-5  # the policy set; 5 actions: 0.529427
+    # the policy set: 0.533021 before the interpolation bias was corrected on every grid (issue
+    # 19 item 5), 3.6e-4 below 1601 nodes (0.5333846); now within 1e-6 of it
+    assert abs(doc["mean_grid99"] - 0.533385) < 1e-5
     conv = doc["convergence"]
     assert {"half_spacing", "fine_quadrature", "fine_controls"} <= set(conv)
     fc = conv["fine_controls"]
