@@ -32,7 +32,9 @@ policies at once, row block ``j`` stream ``j``'s (:func:`safety_probabilities`).
 
 INTEGRATORS = ("euler", "rk4")
 # rows per stream of one block of a simulation step: 8192 x 32 float32 activations (1 MiB) stay
-# in the cache (benchmarks/bench_evaluate.py; 4096-16384 measured alike, whole batches 2x slower)
+# in the cache. Measured (one thread, this 2-core machine): the 3x32 tanh network's forward and
+# argmax on 409600 rows took 428 ms at once, 242 / 238 / 206 / 219 ms in blocks of 65536 /
+# 16384 / 4096 / 1024 rows; the whole evaluation: README "Evaluation speed"
 CHUNK = 8192
 
 
