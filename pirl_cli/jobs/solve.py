@@ -33,6 +33,7 @@ from pirl_cli.config import ConfigError, build_system, whole_steps
 from pirl_cli.jobs.montecarlo import cache_dir, set_threads
 from pirl_cli.progress import Progress, callback
 from pirl_cli.truth import dp, montecarlo
+from pirl_cli.truth.dp.confirm import confirm_boundary_check
 
 log = logging.getLogger("pirl")  # Hydra's job logging: stderr and solve.log
 
@@ -239,8 +240,11 @@ def result_table(doc: dict) -> str:
                      f"{cf['max_abs_diff']:.4f})")
     bc = doc.get("boundary_check")
     if bc:
+        replicated = [k for k, st in bc["sets"].items() if "confirmation" in st]
         lines.append(f"  near-boundary check: {'passed' if bc['passed'] else 'FAILED'} "
-                     f"(worst margin {bc['worst_margin']:+.4f})")
+                     f"(worst margin {bc['worst_margin']:+.4f}"
+                     + (f"; replicated on fresh paths: {', '.join(replicated)}" if replicated
+                        else "") + ")")
     if "mc_cross_check" in doc:
         lines.append(f"  Monte Carlo cross-check: max |z| {doc['mc_cross_check']['max_abs_z']:.2f}")
     lines.append(f"  solution: {doc['file']}")
@@ -300,9 +304,13 @@ def run_solve(cfg: DictConfig, run_dir: str | Path) -> dict:
         near = dp.boundary_sets(system)
         result["convergence"] = dp.convergence_report(system, n_steps, base=sol,
                                                       sets={**sets, **near}, **kwargs)
-        result["boundary_check"] = boundary_check(
+        first = boundary_check(
             system, sol, n_steps, int(cfg.get("boundary_paths") or BOUNDARY_PATHS),
             str(cfg.integrator), int(cfg.seed), sets=near)
+        # a set that fails is replicated on 5x fresh paths and judged on those alone
+        # (docs/systems/GROUND_TRUTH.md: one stage raises false alarms on an exact DP)
+        result["boundary_check"] = confirm_boundary_check(
+            system, sol, n_steps, first, str(cfg.integrator), int(cfg.seed))
         checks = cross_check(system, sol, n_steps, int(cfg.mc_paths), str(cfg.integrator),
                              int(cfg.seed))
         result["mc_cross_check"] = {"paths": int(cfg.mc_paths), "points": checks,
