@@ -183,7 +183,9 @@ def _check(result, tmp_path, hydra_dirs):
 @given(ovs=st.lists(override, max_size=3))
 def test_fuzz_train_overrides(tmp_path, ovs):
     run = tmp_path / "run"
-    result = runner.invoke(app, ["train", "episodes=1", "tau=0.2", "tau_D=0.1",
+    # overwrite=true: every example trains into the same directory (a valid example after the
+    # first would otherwise be refused as another run's directory, and check less)
+    result = runner.invoke(app, ["train", "episodes=1", "tau=0.2", "tau_D=0.1", "overwrite=true",
                                  f"hydra.run.dir={run}", *ovs])
     _check(result, tmp_path, [run])
 
