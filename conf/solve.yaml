@@ -11,7 +11,7 @@ defaults:
 tau: 2.0            # outlook horizon (a whole number of dt steps)
 integrator: euler   # euler | rk4: the discrete-time chain the DP solves
 resolution: null    # grid points per axis; null = the default (s/12 across faces, s/6 along
-                    # open axes, within 2^20 nodes in 3-D: dubins [109, 109, 88])
+                    # open axes, within 2^21 nodes in 3-D: dubins [137, 137, 108])
 box: null           # DP grid box; null = the default (safe set, widened where unbounded; a
                     # reach grid cut where the reach probability is below 1e-10)
 control_levels: null  # null: maximise over the system's actions; an int L >= 2: over a grid of

@@ -33,11 +33,15 @@ def test_plain_form_round_trips_and_the_record_is_frozen():
 
 def test_cache_key_of_existing_solutions_is_kept():
     """The plain form is the one of before the record (issue 21: no change in behaviour), so
-    a cache written before stays valid: dubins' default solve at N = 20 is cached as
-    ``dp-dubins-N20-936616029a44f5ae223e.h5`` by the code before the record. A change of the
-    method that changes its settings (a new entry, a version) changes this key, deliberately
-    (planar's default gained ``sharpen`` with issue 19 item 5: 6d42541e4ede739871ef before)."""
-    assert dp.settings_key(dp.resolve(Dubins(), 20)) == "936616029a44f5ae223e"
+    a cache written before stays valid: dubins' solve at N = 20 on the grid that was its
+    default then (109 x 109 x 88) is cached as ``dp-dubins-N20-936616029a44f5ae223e.h5`` by the
+    code before the record. A change of the method that changes its settings (a new entry, a
+    version, a default grid) changes the key, deliberately (planar's default gained ``sharpen``
+    with issue 19 item 5: 6d42541e4ede739871ef before; the 3-D default grid became
+    137 x 137 x 108 with the 2^21 node budget)."""
+    assert dp.settings_key(dp.resolve(Dubins(), 20, resolution=[109, 109, 88])) == \
+        "936616029a44f5ae223e"
+    assert dp.resolve(Dubins(), 20)["resolution"] == [137, 137, 108]
 
 
 def test_solution_settings_are_the_plain_form():

@@ -30,8 +30,10 @@ import torch
 TWO_PI = 2.0 * math.pi
 FACE, TARGET, OPEN, PERIODIC = "face", "target", "open", "periodic"
 _CUT = (FACE, TARGET)  # ends beyond which the interpolant of the nodes is not used
-# default node budgets per dimension (the default spacing is coarsened uniformly to fit)
-NODE_BUDGET = {1: 2**22, 2: 2**22, 3: 2**20}
+# default node budgets per dimension (the default spacing is coarsened uniformly to fit); 3-D:
+# 2^21 since issue 19 (at 2^20, [109, 109, 88], dubins_reach's walls failed the near-boundary
+# check, docs/systems/GROUND_TRUTH.md; at 2^21, [137, 137, 108], dubins and dubins_reach pass)
+NODE_BUDGET = {1: 2**22, 2: 2**22, 3: 2**21}
 
 
 @dataclass
@@ -265,8 +267,8 @@ def default_resolution(box: list[list[float]], faces: list[bool],
     scheme uses ``divisor = 4`` (``s / 4`` and ``s / 2``): its error near ``dC`` is set by the
     quadrature, and it costs ``gh_order^w`` evaluations per node. A periodic axis gets a
     multiple of 4 nodes over ``[-pi, pi)``. If the product exceeds ``budget`` (default
-    :data:`NODE_BUDGET`: 2^20 nodes in 3-D) every spacing is multiplied by the same factor
-    until it fits (dubins: ``[111, 111, 88]``).
+    :data:`NODE_BUDGET`: 2^21 nodes in 3-D) every spacing is multiplied by the same factor
+    until it fits (dubins: ``[137, 137, 108]``).
     """
     d = len(box)
     periodic = periodic or [False] * d
