@@ -43,6 +43,19 @@ def _emit_json(doc: object) -> None:
     sys.stdout.flush()
 
 
+def _report(command: str, as_json: bool, run, show) -> None:
+    """``result = run()`` (a user error: one line, exit 2), then one JSON document with
+    ``--json``, else ``show(result)``."""
+    try:
+        result = run()
+    except UserError as exc:
+        fail(f"pirl {command}: {exc}")
+    if as_json:
+        _emit_json(result)
+    else:
+        show(result)
+
+
 def _json_default(o: object):
     import numpy as np
 
@@ -273,15 +286,11 @@ def plot(
     """
     from pirl_cli.jobs.plot import parse_settings, plot_run, print_plot
 
-    try:
+    def run() -> dict:
         target, kw = parse_settings(list(ctx.args))
-        result = plot_run(target, **kw)
-    except UserError as exc:
-        fail(f"pirl plot: {exc}")
-    if as_json:
-        _emit_json(result)
-    else:
-        print_plot(result)
+        return plot_run(target, **kw)
+
+    _report("plot", as_json, run, print_plot)
 
 
 @app.command(context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
@@ -304,14 +313,29 @@ def export(
     from pirl_cli.jobs.export import export as run_export
     from pirl_cli.jobs.export import parse_settings, print_export
 
-    try:
-        result = run_export(checkpoint, **parse_settings(list(ctx.args)))
-    except UserError as exc:
-        fail(f"pirl export: {exc}")
-    if as_json:
-        _emit_json(result)
-    else:
-        print_export(result)
+    _report("export", as_json, lambda: run_export(checkpoint, **parse_settings(list(ctx.args))),
+            print_export)
+
+
+def _campaign_settings(args: list[str]) -> tuple[dict[str, str], bool]:
+    """A campaign's ``key=value`` settings and its ``quick`` flag (a stray word: one line)."""
+    stray = [a for a in args if "=" not in a]
+    if stray:
+        raise ValueError(f"unexpected argument {stray[0]!r}; settings are key=value")
+    settings = dict(a.split("=", 1) for a in args)
+    return settings, settings.pop("quick", "false").lower() in ("1", "true", "yes")
+
+
+def _set_ints(s, settings: dict[str, str], ints: tuple[str, ...]) -> None:
+    """Pop the integer settings ``ints`` into ``s`` (``seed`` >= 0, the others >= 1)."""
+    for key in [k for k in settings if k in ints]:
+        val = settings.pop(key)
+        try:
+            setattr(s, key, int(val))
+        except ValueError:
+            raise ValueError(f"{key}={val!r} is invalid: need an integer") from None
+        if getattr(s, key) < (0 if key == "seed" else 1):
+            raise ValueError(f"{key}={val!r} is invalid: need a positive integer")
 
 
 @app.command(context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
@@ -344,27 +368,15 @@ def reproduce(
 
     ints = ("seeds", "seed", "episodes", "paths", "paths_paper100", "paths_maps", "n_jobs",
             "window")
-    settings = dict(a.split("=", 1) for a in ctx.args if "=" in a)
     try:
-        stray = [a for a in ctx.args if "=" not in a]
-        if stray:
-            raise ValueError(f"unexpected argument {stray[0]!r}; settings are key=value")
-        quick = settings.pop("quick", "false").lower() in ("1", "true", "yes")
+        settings, quick = _campaign_settings(list(ctx.args))
         out = Path(settings.pop("out", "outputs/reproduction-quick" if quick
                                 else "outputs/reproduction"))
         s = Settings.quick(out) if quick else Settings(out=out)
         s.launcher = settings.pop("launcher", s.launcher)
         s.progress = settings.pop("progress", None)
-        extra = [f"{k}={v}" for k, v in settings.items() if k not in ints]
-        for key, val in settings.items():
-            if key not in ints:
-                continue
-            try:
-                setattr(s, key, int(val))
-            except ValueError:
-                raise ValueError(f"{key}={val!r} is invalid: need an integer") from None
-            if getattr(s, key) < (0 if key == "seed" else 1):
-                raise ValueError(f"{key}={val!r} is invalid: need a positive integer")
+        _set_ints(s, settings, ints)
+        extra = [f"{k}={v}" for k, v in settings.items()]
         s.extra = tuple(extra)
         # the sweeps' overrides, checked before anything runs (every +experiment's variant)
         for experiment in ("fig4", "baselines"):
@@ -412,12 +424,8 @@ def systems(
     from pirl_cli.reports.systems import run as run_systems
 
     ints = ("seeds", "seed", "episodes", "paths", "paths_policy", "n_jobs")
-    settings = dict(a.split("=", 1) for a in ctx.args if "=" in a)
     try:
-        stray = [a for a in ctx.args if "=" not in a]
-        if stray:
-            raise ValueError(f"unexpected argument {stray[0]!r}; settings are key=value")
-        quick = settings.pop("quick", "false").lower() in ("1", "true", "yes")
+        settings, quick = _campaign_settings(list(ctx.args))
         out = Path(settings.pop("out", "outputs/systems-quick" if quick else "docs/systems"))
         s = Settings.quick(out) if quick else Settings(out=out)
         s.progress = settings.pop("progress", None)
@@ -437,14 +445,7 @@ def systems(
                     raise ValueError(f"control_levels={val!r} is invalid: need an integer >= 2 "
                                      f"(values per control input), or null")
                 s.control_levels = int(val)
-        for key in [k for k in settings if k in ints]:
-            val = settings.pop(key)
-            try:
-                setattr(s, key, int(val))
-            except ValueError:
-                raise ValueError(f"{key}={val!r} is invalid: need an integer") from None
-            if getattr(s, key) < (0 if key == "seed" else 1):
-                raise ValueError(f"{key}={val!r} is invalid: need a positive integer")
+        _set_ints(s, settings, ints)
         s.extra = tuple(f"{k}={v}" for k, v in settings.items())
         from pirl_cli.jobs import tasks
 
