@@ -47,6 +47,7 @@ from pirl_cli.jobs.critic import Critic
 # the printed table and the calibration figure live beside (re-exported: cli imports them here)
 from pirl_cli.jobs.evaluation_report import plot_calibration, print_evaluation  # noqa: F401
 from pirl_cli.jobs.montecarlo import exact_solution
+from pirl_cli.jobs.rundir import file_sha256
 from pirl_cli.learn.rng import derived_generator
 from pirl_cli.storage import atomic_h5, stamp
 from pirl_cli.systems.evalsets import EvalSet, mean_se
@@ -86,18 +87,6 @@ def summary_keys(policy_set: str) -> tuple[str, ...]:
             f"policy_mc_mean_{policy_set}_se", f"exact_mean_{policy_set}",
             f"optimality_gap_{policy_set}", f"advantage_over_baseline_{policy_set}",
             *CRITIC_KEYS[N_CRITIC_KEYS:])
-
-
-def checkpoint_sha256(path: str | Path) -> str:
-    """The sha256 of a checkpoint file's bytes: ``evaluation.h5`` records the checkpoint it was
-    computed from (issue 22 item 1), so a derived file of another run is recognised as stale."""
-    import hashlib
-
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def parse_settings(args: list[str]) -> dict:
@@ -385,7 +374,7 @@ def evaluate_checkpoint(checkpoint: str | Path, tau: float | None = None, paths:
         "exact": exact_note,
         "control_levels": control_levels,
         "seed": seed,
-        "checkpoint_sha256": checkpoint_sha256(checkpoint),
+        "checkpoint_sha256": file_sha256(checkpoint),
         "critic_mse_states": SCORED_STATES,
         "critic_set_states": int(cs.starts.shape[0]),
         "critic_set_scored_states": int(ctx.scored.sum()),
