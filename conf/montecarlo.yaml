@@ -8,6 +8,8 @@ policy: nominal     # nominal | checkpoint | optimal | constant | random
 checkpoint: null    # policy=checkpoint: path of a checkpoint.h5
 member: null        # policy=checkpoint: null = every member, an index, or ensemble (greedy on
                     # the members' mean Q)
+policy_forward: fast  # policy=checkpoint: the network's inference forward (tanh as
+                    # 2 sigmoid(2z) - 1, 5-10x faster) | exact (the training forward bit for bit)
 u: 0.0              # policy=constant: the control value
 control_levels: null  # policy=optimal: the DP over a grid of this many values per control input
                     # over system.control_box (as pirl solve control_levels=L); null: the

@@ -152,6 +152,7 @@ def evaluate(
       regret_paths=0       > 0: the policy's gap split by steps to go
       critic_set=null policy_set=null   other evaluation sets of the system
       control_levels=null  the DP over a control grid (TD3 checkpoints: 11)
+      policy_forward=fast  fast | exact: the simulated policies' network forward
       progress=null        null: a bar on a terminal; true: always; false: never
     """
     from pirl_cli.jobs.evaluate import evaluate_checkpoint, parse_settings, print_evaluation
@@ -184,6 +185,7 @@ def montecarlo(
       policy=nominal       nominal | checkpoint | optimal | constant | random
       checkpoint=PATH      policy=checkpoint: a checkpoint.h5
       member=null          policy=checkpoint: null (all), an index, or ensemble
+      policy_forward=fast  policy=checkpoint: fast | exact network forward
       u=0.0                policy=constant: the control
       control_levels=null  policy=optimal: the DP over a control grid
       grid=null            an evaluation set (null: the policy set), or custom

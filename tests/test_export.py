@@ -68,13 +68,14 @@ def test_exported_module_matches_pirl_without_pirl(run, tmp_path):
         assert got["control"].shape == (rows, critic.system.control_dim)
         assert torch.equal(got["safety"], want_safety)
         assert torch.equal(got["control"], want_control)
-        # the control is the ensemble policy pirl simulates (h on the step grid n dt)
+        # the control is the ensemble policy pirl simulates with the exact forward
+        # (policy_forward=exact; h on the step grid n dt)
         n = torch.randint(0, 6, (rows,), generator=torch.Generator().manual_seed(rows))
         h = (n.to(critic.dtype) * critic.system.dt).double()  # as the policy computes h
         s_grid = torch.cat((h[:, None], s[:, 1:]), 1)
         got = _load_without_pirl(tmp_path, run.with_name("policy.pt"), s_grid)
         np.testing.assert_array_equal(
-            got["control"].numpy(), critic.policy("ensemble")(n, s[:, 1:]).double().numpy())
+            got["control"].numpy(), critic.policy("ensemble", "exact")(n, s[:, 1:]).double().numpy())
 
 
 def test_safety_is_the_ensemble_critic_of_evaluate(run, tmp_path):

@@ -115,44 +115,66 @@ class Critic:
     def ensemble_q_value(self, h, x: torch.Tensor) -> torch.Tensor:
         raise NotImplementedError
 
-    def policy(self, member: int | str) -> Policy:
+    def policy(self, member: int | str, forward: str = "fast") -> Policy:
         """Member ``k``'s policy, or the ensemble's (``"ensemble"``), as
-        ``(n_remaining [B], x [B, n]) -> u [B, m]``."""
-        dt, dtype = self.system.dt, self.dtype
+        ``(n_remaining [B], x [B, n]) -> u [B, m]``; ``forward`` (:data:`FORWARDS`): the
+        network's inference form (``fast``, :func:`pirl_cli.learn.model.tanh_inplace`) or the
+        training forward (``exact``)."""
+        dt, dtype, fast = self.system.dt, self.dtype, _fast(forward)
 
         def pol(n_remaining: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
             h = n_remaining.to(dtype) * dt  # as the trainer computes the network input
             with torch.no_grad():
                 if member == "ensemble":
-                    return self._ensemble_actions_h(h, x).to(x.dtype)
-                return self._actions_h(h, x, member).to(x.dtype)
+                    return self._ensemble_actions_h(h, x, fast).to(x.dtype)
+                return self._actions_h(h, x, member, fast).to(x.dtype)
 
         return pol
 
-    def members_policy(self):
+    def members_policy(self, forward: str = "fast"):
         """Every member's policy at once, for :func:`pirl_cli.truth.montecarlo.
         safety_probabilities`: ``(n_remaining [L], x [K, L, n]) -> u [K, L, m]``, row block
         ``k`` member ``k``'s controls at its own rows, through one batched forward of the K
         members (bit for bit :meth:`policy` ``(k)`` on those rows: each member's block of the
-        batch is aligned as a standalone batch is, learn/model.py ``aligned``)."""
-        dt, dtype = self.system.dt, self.dtype
+        batch is aligned as a standalone batch is, learn/model.py ``aligned``). ``forward``: as
+        for :meth:`policy`. ``streams`` (optional, ``LongTensor [J]``): the members whose rows
+        ``x [J, L, n]`` holds, in that order (the others have no paths left)."""
+        dt, dtype, fast = self.system.dt, self.dtype, _fast(forward)
 
-        def pol(n_remaining: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        def pol(n_remaining: torch.Tensor, x: torch.Tensor,
+                streams: torch.Tensor | None = None) -> torch.Tensor:
             h = n_remaining.to(dtype) * dt
             s = torch.cat((h[None, :, None].expand(x.shape[0], -1, 1), x.to(dtype)), dim=-1)
             with torch.no_grad():
-                return self._members_actions_s(s).to(x.dtype)
+                return self._members_actions_s(s, fast, streams).to(x.dtype)
 
+        pol.streams = True  # accepts ``streams`` (truth.montecarlo.safety_probabilities)
         return pol
 
-    def _members_actions_s(self, s: torch.Tensor) -> torch.Tensor:
+    def _members_actions_s(self, s: torch.Tensor, fast: bool = False,
+                           streams: torch.Tensor | None = None) -> torch.Tensor:
         raise NotImplementedError
 
-    def _actions_h(self, h: torch.Tensor, x: torch.Tensor, member: int) -> torch.Tensor:
+    def _actions_h(self, h: torch.Tensor, x: torch.Tensor, member: int,
+                   fast: bool = False) -> torch.Tensor:
         raise NotImplementedError
 
-    def _ensemble_actions_h(self, h: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    def _ensemble_actions_h(self, h: torch.Tensor, x: torch.Tensor,
+                            fast: bool = False) -> torch.Tensor:
         raise NotImplementedError
+
+
+# the network forward of the policies that Monte Carlo simulates (evaluate's and montecarlo's
+# ``policy_forward``): ``fast`` evaluates tanh as ``2 sigmoid(2 z) - 1`` (5-10x faster on the CPU
+# measured; within 1.8e-7 of torch.tanh, so a greedy action can differ only where two actions'
+# Q are that close: README "Evaluation speed"), ``exact`` is the training forward bit for bit
+FORWARDS = ("fast", "exact")
+
+
+def _fast(forward: str) -> bool:
+    if forward not in FORWARDS:
+        raise ValueError(f"policy_forward={forward!r} is unknown; allowed: {', '.join(FORWARDS)}")
+    return forward == "fast"
 
 
 def _model(cfg, system: System, in_dim: int, out_dim: int, members: int,
@@ -197,21 +219,23 @@ class DQNCritic(Critic):
     def ensemble_q_value(self, h, x):
         return self.ensemble_q(h, x).max(-1).values
 
-    def _q_h(self, h: torch.Tensor, x: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
+    def _q_h(self, h: torch.Tensor, x: torch.Tensor, theta: torch.Tensor,
+             fast: bool = False) -> torch.Tensor:
         dtype = self.model.theta.dtype
         s = torch.cat((h.to(dtype)[:, None], x.to(dtype)), dim=-1)
-        return self.model(s.unsqueeze(0).expand(theta.shape[0], -1, -1), theta)
+        return self.model(s.unsqueeze(0).expand(theta.shape[0], -1, -1), theta, fast)
 
-    def _actions_h(self, h, x, member):
-        q = self._q_h(h, x, self.model.theta[member:member + 1])[0]
+    def _actions_h(self, h, x, member, fast=False):
+        q = self._q_h(h, x, self.model.theta[member:member + 1], fast)[0]
         return self.system.actions.to(q.dtype)[q.argmax(-1)]  # ties: the lowest index
 
-    def _ensemble_actions_h(self, h, x):
-        q = self._q_h(h, x, self.model.theta).mean(0)
+    def _ensemble_actions_h(self, h, x, fast=False):
+        q = self._q_h(h, x, self.model.theta, fast).mean(0)
         return self.system.actions.to(q.dtype)[q.argmax(-1)]
 
-    def _members_actions_s(self, s):
-        q = self.model(s)  # [K, L, A]
+    def _members_actions_s(self, s, fast=False, streams=None):
+        theta = None if streams is None else self.model.theta[streams]
+        q = self.model(s, theta, fast)  # [J, L, A]
         return self.system.actions.to(q.dtype)[q.argmax(-1)]
 
 
@@ -240,15 +264,15 @@ class TD3Critic(Critic):
         self.centre, self.half = (box[:, 1] + box[:, 0]) / 2, (box[:, 1] - box[:, 0]) / 2
         self.value_of = str(cfg.algorithm.value)
 
-    def _pi(self, s: torch.Tensor) -> torch.Tensor:
+    def _pi(self, s: torch.Tensor, fast: bool = False) -> torch.Tensor:
         """``[K, B, m]`` for ``s [B, 1 + n]``."""
-        z = self.actor(s.unsqueeze(0).expand(self.K, -1, -1))[..., :self.m]
+        z = self.actor(s.unsqueeze(0).expand(self.K, -1, -1), None, fast)[..., :self.m]
         return self.centre + self.half * torch.tanh(z)
 
-    def _q(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+    def _q(self, s: torch.Tensor, a: torch.Tensor, fast: bool = False) -> torch.Tensor:
         """Every member's value of controls ``a [K, B, m]`` at ``s [B, 1 + n]``: ``[K, B]``."""
         inp = torch.cat((s.unsqueeze(0).expand(self.K, -1, -1), a), -1)
-        q = self.critic(torch.cat((inp, inp)))[..., 0].view(2, self.K, -1)
+        q = self.critic(torch.cat((inp, inp)), None, fast)[..., 0].view(2, self.K, -1)
         return q.min(0).values if self.value_of == "min" else q.mean(0)
 
     def value(self, h, x):
@@ -258,11 +282,12 @@ class TD3Critic(Critic):
     def actions(self, h, x):
         return self._pi(_inputs(h, x, self.actor.theta.dtype))
 
-    def _candidates(self, s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def _candidates(self, s: torch.Tensor, fast: bool = False
+                    ) -> tuple[torch.Tensor, torch.Tensor]:
         """The members' controls at ``s`` and the members' mean value of each: ``[K, B, m]``,
         ``[K, B]`` (candidate ``c``, state ``b``)."""
-        pis = self._pi(s)  # [K(candidate), B, m]
-        vals = torch.stack([self._q(s, pis[c].expand(self.K, -1, -1)).mean(0)
+        pis = self._pi(s, fast)  # [K(candidate), B, m]
+        vals = torch.stack([self._q(s, pis[c].expand(self.K, -1, -1), fast).mean(0)
                             for c in range(self.K)])
         return pis, vals
 
@@ -278,16 +303,18 @@ class TD3Critic(Critic):
         dtype = self.actor.theta.dtype
         return torch.cat((h.to(dtype)[:, None], x.to(dtype)), dim=-1)
 
-    def _actions_h(self, h, x, member):
+    def _actions_h(self, h, x, member, fast=False):
         s = self._s(h, x)
-        z = self.actor(s.unsqueeze(0), self.actor.theta[member:member + 1])[0][..., :self.m]
+        z = self.actor(s.unsqueeze(0), self.actor.theta[member:member + 1],
+                       fast)[0][..., :self.m]
         return self.centre + self.half * torch.tanh(z)
 
-    def _members_actions_s(self, s):
-        z = self.actor(s)[..., :self.m]
+    def _members_actions_s(self, s, fast=False, streams=None):
+        theta = None if streams is None else self.actor.theta[streams]
+        z = self.actor(s, theta, fast)[..., :self.m]
         return self.centre + self.half * torch.tanh(z)
 
-    def _ensemble_actions_h(self, h, x):
+    def _ensemble_actions_h(self, h, x, fast=False):
         s = self._s(h, x)
-        pis, vals = self._candidates(s)
+        pis, vals = self._candidates(s, fast)
         return pis.gather(0, vals.argmax(0)[None, :, None].expand(1, -1, pis.shape[-1]))[0]

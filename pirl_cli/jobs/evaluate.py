@@ -42,7 +42,7 @@ import yaml
 from omegaconf import OmegaConf
 
 from pirl_cli.config import ConfigError, whole_steps
-from pirl_cli.jobs.critic import Critic
+from pirl_cli.jobs.critic import FORWARDS, Critic
 
 # the printed table and the calibration figure live beside (re-exported: cli imports them here)
 from pirl_cli.jobs.evaluation_report import plot_calibration, print_evaluation  # noqa: F401
@@ -58,7 +58,7 @@ EVAL_FORMAT = "pirl-evaluation"
 SETTINGS = {"tau": None, "paths": 1000, "paths_policy": 100, "seed": 0,
             "integrator": "euler", "mc": True, "exact": True, "cache_dir": None,
             "regret_paths": 0, "critic_set": None, "policy_set": None, "control_levels": None,
-            "progress": None}
+            "policy_forward": "fast", "progress": None}
 # the exact reference of a TD3 checkpoint (control_levels=null): the DP over this many values per
 # control input over the control box, its continuous-control optimum up to that grid
 TD3_CONTROL_LEVELS = 11
@@ -107,7 +107,7 @@ def parse_settings(args: list[str]) -> dict:
     casts = {"tau": float, "paths": int, "paths_policy": int, "seed": int,
              "integrator": str, "mc": bool, "exact": bool, "cache_dir": str,
              "regret_paths": int, "critic_set": str, "policy_set": str, "control_levels": int,
-             "progress": str}
+             "policy_forward": str, "progress": str}
     for key, cast in casts.items():
         if out[key] is None:
             continue
@@ -128,6 +128,10 @@ def parse_settings(args: list[str]) -> dict:
     if out["control_levels"] is not None and out["control_levels"] < 2:
         raise ConfigError(f"control_levels={out['control_levels']} is invalid: need an integer "
                           f">= 2 (values per control input over the control box), or null")
+    if out["policy_forward"] not in FORWARDS:
+        raise ConfigError(f"policy_forward={out['policy_forward']!r} is invalid: use "
+                          f"{' or '.join(FORWARDS)} (the network forward of the simulated "
+                          f"policies)")
     if out["regret_paths"] < 0:
         raise ConfigError(f"regret_paths={out['regret_paths']} is invalid: need 0 (off) or "
                           f"the number of paths per start of the regret decomposition")
@@ -152,8 +156,10 @@ class _Context:
     """What every estimator of one checkpoint is assessed against."""
 
     def __init__(self, system, n_steps: int, cs: EvalSet, ps: EvalSet, sol, paths: int,
-                 paths_policy: int, integrator: str, mc: bool, regret_paths: int, bar=None):
+                 paths_policy: int, integrator: str, mc: bool, regret_paths: int, bar=None,
+                 forward: str = "fast"):
         self.system, self.n_steps, self.cs, self.ps, self.sol = system, n_steps, cs, ps, sol
+        self.forward = forward  # the simulated policies' network forward (FORWARDS)
         self.bar, self.done = bar, 0  # the Monte Carlo's progress: paths simulated so far
         self.paths, self.paths_policy, self.integrator = paths, paths_policy, integrator
         self.mc, self.regret_paths = mc, regret_paths
@@ -195,7 +201,7 @@ def _members_mc(ctx: _Context, critic: Critic, seed: int) -> list[tuple]:
     per_set = []
     for es, paths in ((ctx.cs, ctx.paths), (ctx.ps, ctx.paths_policy)):
         gens = [derived_generator("mc", seed, "member", s, es.name) for s in critic.seeds]
-        per_set.append(_mc(ctx, critic.members_policy(), es, paths, gens,
+        per_set.append(_mc(ctx, critic.members_policy(ctx.forward), es, paths, gens,
                            f"{critic.K} members", members=True))
     return list(zip(*per_set, strict=True))
 
@@ -287,7 +293,8 @@ def evaluate_checkpoint(checkpoint: str | Path, tau: float | None = None, paths:
                         mc: bool = True, exact: bool = True, cache_dir: str | None = None,
                         regret_paths: int = 0, critic_set: str | None = None,
                         policy_set: str | None = None, paths_paper100: int | None = None,
-                        control_levels: int | None = None, progress=None) -> dict:
+                        control_levels: int | None = None, policy_forward: str = "fast",
+                        progress=None) -> dict:
     """Evaluate every member of ``checkpoint`` and, for ``K > 1``, the ensemble; write
     ``evaluation.h5`` (and ``calibration.png``) beside it; return the results.
 
@@ -303,6 +310,11 @@ def evaluate_checkpoint(checkpoint: str | Path, tau: float | None = None, paths:
     ``None``: the system's actions for a DQN checkpoint, :data:`TD3_CONTROL_LEVELS` for a TD3
     one (whose actor chooses from the whole box, so the finite set's optimum is not its bound).
     Set it on a DQN checkpoint to measure its loss to the continuous optimum.
+
+    ``policy_forward`` (:data:`pirl_cli.jobs.critic.FORWARDS`): the network forward of the
+    policies the Monte Carlo simulates, ``fast`` (tanh as ``2 sigmoid(2 z) - 1``, 5-10x faster
+    on the CPU measured, within 1.8e-7 of it) or ``exact`` (the training forward bit for bit);
+    the critic's reported values and greedy maps always use the exact one.
 
     The members' Monte Carlo runs as one lockstep simulation of the K members per set (one
     batched network forward per block of a step, issue 22 item 3), each member on its own
@@ -347,7 +359,7 @@ def evaluate_checkpoint(checkpoint: str | Path, tau: float | None = None, paths:
              + (ps.starts.shape[0] * paths_policy if system.has_nominal else 0)) if mc else 0
     with Progress("evaluate", total, setting=progress, unit="paths") as bar:
         ctx = _Context(system, n_steps, cs, ps, sol, paths, paths_policy, integrator, mc,
-                       regret_paths, bar)
+                       regret_paths, bar, policy_forward)
         with torch.no_grad():
             value = critic.value(tau, cs.starts).double().numpy()  # [K, S]
             actions = critic.actions(tau, cs.starts).double().numpy()  # [K, S, m]
@@ -355,7 +367,7 @@ def evaluate_checkpoint(checkpoint: str | Path, tau: float | None = None, paths:
         members = []
         for k in range(critic.K):
             m = {"member": k, "seed": critic.seeds[k], "episodes": int(critic.episodes[k])}
-            m.update(_assess(ctx, critic.policy(k), value[k], actions[k],
+            m.update(_assess(ctx, critic.policy(k, ctx.forward), value[k], actions[k],
                              ("mc", seed, "member", critic.seeds[k]), mcs[k]))
             members.append(m)
         ensemble = _ensemble(critic, ctx, tau, value, seed, members) if critic.K > 1 else None
@@ -374,6 +386,7 @@ def evaluate_checkpoint(checkpoint: str | Path, tau: float | None = None, paths:
         "exact": exact_note,
         "control_levels": control_levels,
         "seed": seed,
+        "policy_forward": policy_forward,
         "checkpoint_sha256": file_sha256(checkpoint),
         "critic_mse_states": SCORED_STATES,
         "critic_set_states": int(cs.starts.shape[0]),
@@ -438,7 +451,7 @@ def _ensemble(critic, ctx: _Context, tau, value, seed, members) -> dict:
         acts = critic.ensemble_actions(tau, starts).double().numpy()
         q_mean = critic.ensemble_q_value(tau, starts).double().numpy()
     e = {"members": critic.K, "seeds": list(critic.seeds)}
-    e.update(_assess(ctx, critic.policy("ensemble"), value.mean(0), acts,
+    e.update(_assess(ctx, critic.policy("ensemble", ctx.forward), value.mean(0), acts,
                      ("mc", seed, "ensemble", *critic.seeds)))
     e["critic_std_grid"] = value.std(0, ddof=1)
     e["critic_min_grid"] = value.min(0)
@@ -463,7 +476,7 @@ def _write_evaluation(out: Path, critic, result: dict, members: list[dict],
     with atomic_h5(out) as f:
         stamp(f, EVAL_FORMAT, OmegaConf.to_yaml(critic.cfg))
         for key in ("checkpoint", "tau", "integrator", "paths", "paths_policy", "exact",
-                    "seed", "problem", "checkpoint_sha256", "critic_mse_states",
+                    "seed", "policy_forward", "problem", "checkpoint_sha256", "critic_mse_states",
                     "critic_set_states", "critic_set_scored_states"):
             f.attrs[key] = result[key]
         f.attrs["control_levels"] = -1 if result["control_levels"] is None else \

@@ -10,7 +10,9 @@ the state ``x`` (the network's own input ``[h, x]``, docs/design.md §3), and re
   chose) -- what ``pirl evaluate`` reports as the ensemble's ``critic_grid``;
 - ``control``: the ensemble's policy -- DQN: the action greedy on the members' mean ``Q``; TD3:
   among the members' actor controls the one with the highest mean value over the members
-  (:mod:`pirl_cli.jobs.critic`).
+  (:mod:`pirl_cli.jobs.critic`), through the training forward (``torch.tanh``): the policy that
+  ``pirl evaluate policy_forward=exact`` simulates (its default ``fast`` forward rounds tanh
+  differently, within 1.8e-7, README "Evaluation speed").
 
 How: the module is a trace (``torch.jit.trace``) of exactly those :class:`~pirl_cli.jobs.critic.
 Critic` methods, so it runs the model's own forward (its input map, its periodic encoding,
@@ -96,7 +98,8 @@ class EnsemblePolicy(torch.nn.Module):
 def reference(critic: Critic, s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """pirl's own ensemble estimate and control at ``s [B, 1 + n]`` (what the export must
     reproduce): the critic's ``value(h, x).mean(0)`` and its ensemble policy (the
-    ``policy("ensemble")`` that ``pirl evaluate`` simulates)."""
+    ``policy("ensemble", "exact")`` that ``pirl evaluate policy_forward=exact`` simulates; the
+    default ``fast`` forward differs from it by rounding, README "Evaluation speed")."""
     h, x = s[:, 0], s[:, 1:]
     with torch.no_grad():
         return (critic.value(h, x).double().mean(0),

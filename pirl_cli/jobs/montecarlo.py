@@ -110,7 +110,7 @@ def policies_from_cfg(cfg: DictConfig, overrides: list[str], generator: torch.Ge
         raise ConfigError(f"control_levels={levels!r} applies to policy=optimal only (the DP "
                           f"over a control grid); drop it for policy={cfg.policy}")
     if cfg.policy == "checkpoint":
-        from pirl_cli.jobs.critic import Critic
+        from pirl_cli.jobs.critic import FORWARDS, Critic
 
         if not cfg.checkpoint:
             raise ConfigError("policy=checkpoint needs checkpoint=PATH (a checkpoint.h5)")
@@ -122,12 +122,16 @@ def policies_from_cfg(cfg: DictConfig, overrides: list[str], generator: torch.Ge
                 f"({critic.system.describe()}), not the requested {requested.describe()}; drop "
                 f"the system override")
         member = cfg.get("member")
+        forward = str(cfg.get("policy_forward", "fast"))
+        if forward not in FORWARDS:
+            raise ConfigError(f"policy_forward={forward!r} is invalid: use one of "
+                              f"{', '.join(FORWARDS)}")
         # the streams are keyed on the resolved set's name (grid=null: the policy set), as in
         # `pirl evaluate`: the same set gives the same numbers
         grid = set_from_cfg(cfg, critic.system).name
         if member == "ensemble":
             return critic.system, [(f"ensemble of {critic.K} (seeds {critic.seeds})",
-                                    critic.policy("ensemble"),
+                                    critic.policy("ensemble", forward),
                                     derived_generator("mc", int(cfg.seed), "ensemble",
                                                       *critic.seeds, grid))]
         if member is not None and (not isinstance(member, int) or not 0 <= member < critic.K):
@@ -135,7 +139,7 @@ def policies_from_cfg(cfg: DictConfig, overrides: list[str], generator: torch.Ge
                               f"{critic.K - 1} or ensemble")
         ks = range(critic.K) if member is None else [member]
         # each member its own stream, the one `pirl evaluate` uses on the same named grid
-        return critic.system, [(f"member{k} (seed {critic.seeds[k]})", critic.policy(k),
+        return critic.system, [(f"member{k} (seed {critic.seeds[k]})", critic.policy(k, forward),
                                 derived_generator("mc", int(cfg.seed), "member",
                                                   critic.seeds[k], grid)) for k in ks]
     system = build_system(cfg.system)

@@ -72,6 +72,10 @@ class Activation:
     d2: Callable[[Tensor, Tensor, Tensor], Tensor]  # (z, y, phi') -> phi''(z)
     d3: Callable[[Tensor, Tensor, Tensor, Tensor], Tensor]  # (z, y, phi', phi'') -> phi'''
 
+    # the same function for inference only, faster, overwriting its argument (None: ``phi``);
+    # see :func:`tanh_inplace`
+    fast: Callable[[Tensor], Tensor] | None = None
+
     def derivs(self, z: Tensor, y: Tensor) -> tuple[Tensor, Tensor]:
         d1 = self.d1(z, y)
         return d1, self.d2(z, y, d1)
@@ -168,10 +172,26 @@ class InputMap:
         W_eff = W * self.scale[:, None]
         return W_eff, b - torch.matmul(self.shift, W_eff).unsqueeze(1)
 
+def tanh_inplace(z: Tensor) -> Tensor:
+    """``tanh(z) = 2 sigmoid(2 z) - 1``, computed in place in ``z`` (which it returns).
+
+    Why: on the CPU measured (AMD EPYC Zen1, torch 2.13) ``torch.tanh`` takes 3-4.5 ns per
+    float32 element and ``torch.sigmoid`` 0.2-0.7 ns, so this form is 5-10x faster, and tanh
+    was half the time of a Monte Carlo of a network policy (README "Evaluation speed"). It
+    differs from ``torch.tanh`` by at most 1.8e-7 in float32 (absolute, 3 ulp of 1; relative
+    accuracy is lost only where ``|tanh z|`` is itself below ~1e-7, where no later layer can see
+    it). For inference only (the policies that Monte Carlo simulates): training's forward, jet
+    and reverse pass keep ``torch.tanh`` (``tests/test_fast_forward.py``).
+    """
+    z.mul_(2.0)
+    torch.sigmoid(z, out=z)
+    return z.mul_(2.0).sub_(1.0)
+
+
 ACTIVATIONS: dict[str, Activation] = {
     # tanh' = 1 - y^2, tanh'' = -2 y tanh', tanh''' = tanh' (4 - 6 tanh')
     "tanh": Activation(torch.tanh, lambda z, y: 1.0 - y * y, lambda z, y, d1: -2.0 * y * d1,
-                       lambda z, y, d1, d2: d1 * (4.0 - 6.0 * d1)),
+                       lambda z, y, d1, d2: d1 * (4.0 - 6.0 * d1), fast=tanh_inplace),
     "sin": Activation(torch.sin, lambda z, y: torch.cos(z), lambda z, y, d1: -y,
                       lambda z, y, d1, d2: -d1),
     # softplus' = sigmoid, softplus'' = s (1 - s), softplus''' = s (1 - s) (1 - 2 s)
@@ -324,11 +344,12 @@ class EnsembleMLP(nn.Module):
             layers[0] = self.input_map.fold(*layers[0])
         return layers
 
-    def forward(self, s: Tensor, theta: Tensor | None = None) -> Tensor:
-        """``Q(s, .)`` for ``s [K, B, in_dim]`` -> ``[K, B, out_dim]`` (``theta`` default: own).
+    def forward(self, s: Tensor, theta: Tensor | None = None, fast: bool = False) -> Tensor:
+        """``Q(s, .)`` for ``s [K, B, in_dim]`` -> ``[K, B, out_dim]`` (``theta`` default: own;
+        ``fast``: see :meth:`forward_layers`).
 
         The batch is padded to ``aligned(B)`` rows and trimmed (see :data:`ALIGN`)."""
-        return self.forward_layers(self.effective_layers(theta), s)
+        return self.forward_layers(self.effective_layers(theta), s, fast)
 
     def encode(self, s: Tensor) -> Tensor:
         """The first layer's input ``phi(s) [..., d + p]``: ``s`` with ``cos`` in the periodic
@@ -341,17 +362,22 @@ class EnsembleMLP(nn.Module):
         out[..., self._periodic_index] = torch.cos(x)
         return out
 
-    def forward_layers(self, layers: list[tuple[Tensor, Tensor]], s: Tensor) -> Tensor:
+    def forward_layers(self, layers: list[tuple[Tensor, Tensor]], s: Tensor,
+                       fast: bool = False) -> Tensor:
         """:meth:`forward` through given layers ``[(W, b), ...]`` (e.g. views of a target
         network cached by the caller, so the hot path does not rebuild them every step);
-        ``s`` is the raw input (the periodic encoding is applied here)."""
+        ``s`` is the raw input (the periodic encoding is applied here).
+
+        ``fast``: the activation's inference form (:attr:`Activation.fast`, e.g.
+        :func:`tanh_inplace`; not differentiable), for the policies a Monte Carlo simulates."""
         B = s.shape[1]
         a = self.encode(pad_rows(s))
         last = len(layers) - 1
+        phi = (self.act.fast or self._phi) if fast else self._phi
         for i, (w, b) in enumerate(layers):
             a = torch.baddbmm(b, a, w)
             if i < last:
-                a = self._phi(a)
+                a = phi(a)
         return a if a.shape[1] == B else a[:, :B]
 
     def reference_jet(

@@ -31,11 +31,14 @@ StreamsPolicy = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 policies at once, row block ``j`` stream ``j``'s (:func:`safety_probabilities`)."""
 
 INTEGRATORS = ("euler", "rk4")
-# rows per stream of one block of a simulation step: 8192 x 32 float32 activations (1 MiB) stay
-# in the cache. Measured (one thread, this 2-core machine): the 3x32 tanh network's forward and
-# argmax on 409600 rows took 428 ms at once, 242 / 238 / 206 / 219 ms in blocks of 65536 /
-# 16384 / 4096 / 1024 rows; the whole evaluation: README "Evaluation speed"
+# rows of one block of a simulation step, over all streams (each of J streams gets CHUNK // J,
+# at least MIN_CHUNK): 8192 x 32 float32 activations (1 MiB) stay in the cache. Measured (one
+# thread, this 2-core machine): the 3x32 tanh network's forward and argmax on 409600 rows took
+# 428 ms at once, 242 / 238 / 206 / 219 ms in blocks of 65536 / 16384 / 4096 / 1024 rows; 8
+# streams of a 3x64 network in blocks of 8 x 8192 rows 1.2-1.3x the time of 8 x 1024; the whole
+# evaluation: README "Evaluation speed"
 CHUNK = 8192
+MIN_CHUNK = 512
 
 
 
@@ -228,8 +231,12 @@ def safety_probabilities(
     stream ``j``'s policy and depend on nothing but its own rows: rows of one stream are
     padded with zeros up to the longest stream's block, and those outputs are discarded).
 
-    ``policy(n_remaining [L], x [J, L, n]) -> u [J, L, m]``. ``chunk`` (None: whole batches)
-    bounds the rows per stream handed over at once.
+    ``policy(n_remaining [L], x [J, L, n]) -> u [J, L, m]``. A policy with the attribute
+    ``streams = True`` is called as ``policy(n_remaining, x [J', L, n], streams)`` with only
+    the ``J'`` streams that still have rows in the block (``streams``: their indices, a
+    ``LongTensor [J']``), so that streams whose paths have all ended cost nothing.
+    ``chunk`` (None: whole batches) bounds the rows of a block over all streams: each stream
+    hands over ``max(MIN_CHUNK, chunk // J)`` rows at once (rounded up to 16).
     Returns one ``(p, se)`` per stream.
     """
     if int(paths) != paths or paths < 1:
@@ -255,29 +262,36 @@ def safety_probabilities(
     chunk = batch_size if chunk is None else chunk
     if int(chunk) != chunk or chunk < 1:
         raise ValueError(f"chunk must be an integer >= 1, got {chunk!r}")
-    chunk = int(chunk)
+    # rows per stream and block, a multiple of 16 (the network's row alignment)
+    chunk = -(-max(min(int(chunk), MIN_CHUNK), int(chunk) // J) // 16) * 16
+    subsets = bool(getattr(policy, "streams", False))
     total = n_starts * paths
     w, m, n = system.noise_dim, system.control_dim, system.state_dim
     counts = torch.zeros(J, n_starts, dtype=torch.long)
 
-    def control(n_rem: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-        """The streams' controls at their rows ``x [J, L, n]``, checked: ``[J, L, m]``."""
-        u = policy(n_rem, x)
-        if u.shape != (J, x.shape[1], m):
+    def control(n_rem: torch.Tensor, x: torch.Tensor, streams: torch.Tensor | None
+                ) -> torch.Tensor:
+        """The controls of streams ``streams`` (None: all) at their rows ``x [J', L, n]``,
+        checked: ``[J', L, m]``."""
+        u = policy(n_rem, x) if streams is None else policy(n_rem, x, streams)
+        if u.shape != (x.shape[0], x.shape[1], m):
             raise ValueError(f"the policy returned shape {list(u.shape)}, expected "
-                             f"[{J}, {x.shape[1]}, {m}]")
+                             f"[{x.shape[0]}, {x.shape[1]}, {m}]")
         return u.to(x.dtype)
 
-    def step(n_rem: torch.Tensor, x: torch.Tensor, xi: torch.Tensor) -> torch.Tensor:
-        """One step of every stream's rows ``x [J, L, n]`` with noise ``xi [J, L, w]``."""
-        L = x.shape[1]
-        u = control(n_rem, x).reshape(J * L, m)
-        xf, xif = x.reshape(J * L, n), xi.reshape(J * L, w)
+    def step(n_rem: torch.Tensor, x: torch.Tensor, xi: torch.Tensor,
+             streams: torch.Tensor | None = None) -> torch.Tensor:
+        """One step of the rows ``x [J', L, n]`` of streams ``streams`` (None: all) with noise
+        ``xi [J', L, w]``."""
+        Jb, L = x.shape[0], x.shape[1]
+        u = control(n_rem, x, streams).reshape(Jb * L, m)
+        xf, xif = x.reshape(Jb * L, n), xi.reshape(Jb * L, w)
         if integrator == "euler":
             return system.step_euler(xf, u, xif)
         noise = _noise_increment(system, xf, u, xif)
         # every RK stage of the step has the same steps to go (n_rem) for every row
-        flat = lambda _n, y: control(n_rem, y.view(J, L, n)).reshape(J * L, m)  # noqa: E731
+        flat = lambda _n, y: control(n_rem, y.view(Jb, L, n), streams).reshape(  # noqa: E731
+            Jb * L, m)
         return system.wrap(_rk4_flow(system, flat, n_rem, xf, u, substeps) + noise)
 
     reach = system.reach
@@ -308,16 +322,20 @@ def safety_probabilities(
                         y = step(n_rem, xs[0][c0:c0 + L][None], xis[0][c0:c0 + L][None])
                         new[0][c0:c0 + L] = y
                         continue
-                    xb = torch.zeros(J, L, n, dtype=dtype)
-                    xib = torch.zeros(J, L, w, dtype=dtype)
-                    for j, ln in enumerate(lens):
-                        if ln:
-                            xb[j, :ln] = xs[j][c0:c0 + ln]
-                            xib[j, :ln] = xis[j][c0:c0 + ln]
-                    y = step(n_rem, xb, xib).view(J, L, n)
-                    for j, ln in enumerate(lens):
-                        if ln:
-                            new[j][c0:c0 + ln] = y[j, :ln]
+                    # the streams with rows in this block (all of them for a policy that
+                    # cannot take a subset); the others' rows are zeros, outputs discarded
+                    act = [j for j, ln in enumerate(lens) if ln or not subsets]
+                    xb = torch.zeros(len(act), L, n, dtype=dtype)
+                    xib = torch.zeros(len(act), L, w, dtype=dtype)
+                    for i, j in enumerate(act):
+                        if lens[j]:
+                            xb[i, :lens[j]] = xs[j][c0:c0 + lens[j]]
+                            xib[i, :lens[j]] = xis[j][c0:c0 + lens[j]]
+                    sub = torch.tensor(act, dtype=torch.long) if subsets else None
+                    y = step(n_rem, xb, xib, sub).view(len(act), L, n)
+                    for i, j in enumerate(act):
+                        if lens[j]:
+                            new[j][c0:c0 + lens[j]] = y[i, :lens[j]]
                 for j in range(J):
                     if not sizes[j]:
                         continue

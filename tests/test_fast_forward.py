@@ -1,0 +1,123 @@
+"""The Monte Carlo's fast policy forward (issue 22 item 3): ``tanh`` as ``2 sigmoid(2 z) - 1``
+(:func:`pirl_cli.learn.model.tanh_inplace`) for the simulated policies only, and the lockstep
+simulation that skips members whose paths have all ended.
+
+- the fast tanh is within 1.8e-7 of ``torch.tanh`` (float32) and the training forward is
+  untouched by it;
+- the fast greedy policy picks the exact forward's action except where two actions' Q are within
+  a few 1e-7 of each other;
+- handing the simulation only the streams with rows left changes no number;
+- ``policy_forward`` is recorded in ``evaluation.h5`` and a bad value is one line.
+"""
+
+from __future__ import annotations
+
+import h5py
+import numpy as np
+import pytest
+import torch
+from conftest import invoke_cli, make_cfg
+
+from pirl_cli.jobs.critic import Critic
+from pirl_cli.jobs.train import train
+from pirl_cli.learn.model import ACTIVATIONS, EnsembleMLP, tanh_inplace
+from pirl_cli.learn.rng import derived_generator
+from pirl_cli.truth import montecarlo as mc
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    d = tmp_path_factory.mktemp("fast")
+    train(make_cfg("progress=false", "num_seeds=3", "seed=11", "episodes=8", "tau=0.5",
+                   "tau_D=0.5"), d)
+    return d / "checkpoint.h5"
+
+
+@pytest.mark.parametrize("dtype,tol", [(torch.float32, 1.8e-7), (torch.float64, 5e-16)])
+def test_fast_tanh_is_tanh(dtype, tol):
+    z = torch.cat((torch.linspace(-30, 30, 200001, dtype=dtype),
+                   torch.randn(100000, generator=torch.Generator().manual_seed(0), dtype=dtype)))
+    want = torch.tanh(z.double())
+    buf = z.clone()
+    got = tanh_inplace(buf)
+    assert got.data_ptr() == buf.data_ptr()  # in place
+    err = (got.double() - want).abs().max().item()
+    assert err <= tol
+    assert bool((got.abs() <= 1).all())  # no value outside [-1, 1]
+    assert ACTIVATIONS["tanh"].fast is tanh_inplace
+
+
+def test_training_forward_is_untouched():
+    """``fast=False`` (every training path's default) is the torch.tanh forward bit for bit."""
+    m = EnsembleMLP(3, [16, 16], 4, "tanh", [torch.Generator().manual_seed(k) for k in range(2)])
+    s = torch.randn(2, 37, 3, generator=torch.Generator().manual_seed(1))
+    a = s
+    for i, (w, b) in enumerate(m.layers()):
+        a = torch.baddbmm(b, torch.cat((a, a.new_zeros(2, 11, a.shape[-1])), 1)
+                          if a.shape[1] == 37 else a, w)
+        if i < m.num_layers - 1:
+            a = torch.tanh(a)
+    with torch.no_grad():
+        assert torch.equal(m(s), a[:, :37].detach())
+        fast = m(s, None, True)
+    assert not torch.equal(fast, m(s).detach())  # another rounding ...
+    assert (fast - m(s).detach()).abs().max().item() < 1e-5  # ... of the same function
+
+
+def test_fast_greedy_differs_only_at_near_ties(run):
+    critic = Critic.load(run)
+    g = torch.Generator().manual_seed(2)
+    box = critic.system.omega_P
+    x = box.from_unit(torch.rand(20000, box.dim, generator=g, dtype=torch.float64))
+    n = torch.randint(0, 6, (20000,), generator=g)
+    for k in (0, "ensemble"):
+        fast = critic.policy(k, "fast")(n, x)
+        exact = critic.policy(k, "exact")(n, x)
+        flipped = (fast != exact).any(-1)
+        h = n.to(critic.dtype) * critic.system.dt
+        q = critic._q_h(h, x, critic.model.theta if k == "ensemble"
+                        else critic.model.theta[k:k + 1]).mean(0)
+        top2 = q.topk(2, dim=-1).values
+        near = (top2[:, 0] - top2[:, 1]) < 1e-5
+        assert bool((~flipped | near).all())  # a flip only where the two best are near-tied
+        assert flipped.float().mean().item() < 1e-3
+
+
+def test_only_streams_with_rows_are_handed_over(run):
+    """A streams-capable policy (given only the members with rows left) and the same policy
+    without that ability (given every member, padded) give the same numbers."""
+    critic = Critic.load(run)
+    es = critic.system.eval_set("eval10")
+    pol = critic.members_policy()
+    calls = []
+
+    def counting(n_rem, x, streams):
+        calls.append(int(streams.numel()))
+        return pol(n_rem, x, streams)
+
+    counting.streams = True
+
+    def plain(n_rem, x):  # no ``streams`` attribute: always all members
+        return pol(n_rem, x)
+
+    kw = dict(batch_size=500, chunk=96, dtype=torch.float64)
+    gens = lambda: [derived_generator("mc", 0, "member", s, "sub") for s in critic.seeds]  # noqa: E731
+    a = mc.safety_probabilities(critic.system, counting, es.starts, 5, 30, generators=gens(),
+                                **kw)
+    b = mc.safety_probabilities(critic.system, plain, es.starts, 5, 30, generators=gens(), **kw)
+    for (pa, sa), (pb, sb) in zip(a, b, strict=True):
+        np.testing.assert_array_equal(pa, pb)
+        np.testing.assert_array_equal(sa, sb)
+    assert min(calls) < critic.K  # some blocks had members without rows: they were skipped
+
+
+def test_policy_forward_recorded_and_validated(run):
+    from pirl_cli.jobs.evaluate import evaluate_checkpoint
+
+    evaluate_checkpoint(run, paths=3, paths_policy=1, exact=False, policy_forward="exact")
+    with h5py.File(run.with_name("evaluation.h5")) as f:
+        assert f.attrs["policy_forward"] == "exact"
+    res = invoke_cli("evaluate", str(run), "policy_forward=float16")
+    assert res.returncode != 0
+    assert "policy_forward='float16' is invalid" in res.stderr + res.stdout
+    assert "Traceback" not in res.stderr + res.stdout
