@@ -79,6 +79,19 @@ class AlgorithmConfig:
     bellman_rule: str = "gauss_hermite"
     bellman_nodes: int = 5
     bellman_network: str = "target"  # the Q' of its targets: target (network) | online
+    # DQN: where the physics terms (PDE and Bellman) are imposed (pirl_cli.learn.collocation,
+    # issue 20 item 3): uniform (the paper's) | lhs (Latin hypercube) | replay (replay states
+    # plus jitter) | boundary (a band within collocation_band_steps steps' reach of dC / dT)
+    collocation: str = "uniform"
+    collocation_jitter: float = 0.05  # replay: jitter std, a fraction of omega_P's width
+    collocation_band_fraction: float = 0.5  # boundary: the band's share (the rest uniform)
+    collocation_band_steps: float = 3.0  # boundary: k of the band min(d_C, -d_T) <= k r(x)
+    collocation_band_candidates: int = 16  # boundary: uniform candidates per band point
+    # DQN: the physics weights (lam, bellman_weight) constant, or times the sigmoid ramp
+    # 1 / (1 + exp(-(t - center) / width)) in the member's update count t
+    weight_schedule: str = "constant"
+    weight_schedule_center: float = 5000.0
+    weight_schedule_width: float = 1000.0
     family: str = "dqn"  # dqn (DQN-PIRL, finite actions) | td3 (TD3-PIRL, the control box)
     actor_lr: float = 1e-3  # td3: the actor's learning rate (the same cosine schedule)
     policy_delay: int = 2  # td3: critic updates per actor and target update
@@ -306,6 +319,33 @@ def validate_train(cfg: DictConfig, system=None) -> dict:
               "need an integer in 1..16 (Gauss nodes per noise axis)")
         _need(a.bellman_network in ("target", "online"), "algorithm.bellman_network",
               a.bellman_network, "use target (the target network) or online")
+    _need(a.collocation in ("uniform", "lhs", "replay", "boundary"), "algorithm.collocation",
+          a.collocation, "use uniform, lhs, replay or boundary")
+    _need(a.weight_schedule in ("constant", "sigmoid"), "algorithm.weight_schedule",
+          a.weight_schedule, "use constant or sigmoid")
+    if a.family == "td3":
+        _need(a.collocation == "uniform", "algorithm.collocation", a.collocation,
+              "td3 samples its collocation points uniformly only (use uniform)")
+        _need(a.weight_schedule == "constant", "algorithm.weight_schedule", a.weight_schedule,
+              "td3 keeps its physics weight constant (use constant)")
+    if a.collocation == "replay":
+        _need(a.collocation_jitter >= 0 and math.isfinite(a.collocation_jitter),
+              "algorithm.collocation_jitter", a.collocation_jitter,
+              "need >= 0 (a fraction of omega_P's width)")
+    if a.collocation == "boundary":
+        _need(0 <= a.collocation_band_fraction <= 1, "algorithm.collocation_band_fraction",
+              a.collocation_band_fraction, "need a fraction in [0, 1] of the points in the band")
+        _need(a.collocation_band_steps > 0 and math.isfinite(a.collocation_band_steps),
+              "algorithm.collocation_band_steps", a.collocation_band_steps,
+              "need > 0 (the band's reach in steps)")
+        _need(1 <= a.collocation_band_candidates <= 256, "algorithm.collocation_band_candidates",
+              a.collocation_band_candidates, "need an integer in 1..256")
+    if a.weight_schedule == "sigmoid":
+        _need(math.isfinite(a.weight_schedule_center), "algorithm.weight_schedule_center",
+              a.weight_schedule_center, "need a finite update count")
+        _need(a.weight_schedule_width > 0 and math.isfinite(a.weight_schedule_width),
+              "algorithm.weight_schedule_width", a.weight_schedule_width,
+              "need > 0 (updates)")
     if a.family == "td3":
         _need(a.reward == "sparse", "algorithm.reward", a.reward, "td3 uses the sparse reward")
         _need(not a.double_q, "algorithm.double_q", a.double_q,
@@ -409,4 +449,12 @@ def train_settings(cfg: DictConfig, system=None
                        bellman_weight=float(a.bellman_weight),
                        batch_bellman=int(a.batch_bellman), bellman_rule=str(a.bellman_rule),
                        bellman_nodes=int(a.bellman_nodes),
-                       bellman_network=str(a.bellman_network))
+                       bellman_network=str(a.bellman_network),
+                       collocation=str(a.collocation),
+                       collocation_jitter=float(a.collocation_jitter),
+                       collocation_band_fraction=float(a.collocation_band_fraction),
+                       collocation_band_steps=float(a.collocation_band_steps),
+                       collocation_band_candidates=int(a.collocation_band_candidates),
+                       weight_schedule=str(a.weight_schedule),
+                       weight_schedule_center=float(a.weight_schedule_center),
+                       weight_schedule_width=float(a.weight_schedule_width))

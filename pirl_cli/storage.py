@@ -18,11 +18,15 @@ Checkpoint (``checkpoint.h5``), format ``pirl-checkpoint`` version :data:`FORMAT
 
 Metrics (``metrics.h5``): group ``episodes`` with one dataset per column, each ``[K, E]``
 (member, episode): ``return``, ``safe``, ``length``, ``epsilon``, ``loss_data``, ``loss_pde``,
-``loss_boundary``, ``loss_total`` (weighted), ``updates``; ``counts [K]``, the number of records
+``loss_boundary``, ``loss_bellman`` (the chain's Bellman term, raw; 0 without it), ``loss_total``
+(weighted), ``updates``; ``counts [K]``, the number of records
 of each member. Members of a run in progress (a periodic checkpoint) can have done different
 numbers of episodes: ``E = max(counts)`` and member ``k``'s row is valid up to ``counts[k]``,
 padded after it (NaN in float columns, -1 in ``length`` and ``updates``); a finished run has
 ``counts = [episodes] * K`` and no padding. attrs ``columns``, ``config``, ``seeds``.
+A column added after a file was written (:data:`ADDED_COLUMNS`: ``loss_bellman``, issue 20) is
+read from an older file as NaN (not recorded), by :func:`read_metrics` and
+:func:`arrays_to_records` (compare, plot and resume of such a file work as before).
 
 Version 2 added the per-member stream positions, ``counters/steps`` and ``counts``. Version 1
 files are still read for evaluation (their weights are unchanged) but cannot be resumed.
@@ -47,7 +51,9 @@ READABLE_VERSIONS = (1, 2)  # versions whose weights and metrics are read (1: no
 CHECKPOINT_FORMAT = "pirl-checkpoint"
 METRICS_FORMAT = "pirl-metrics"
 METRIC_COLUMNS = ("return", "safe", "length", "epsilon", "loss_data", "loss_pde",
-                  "loss_boundary", "loss_total", "updates")
+                  "loss_boundary", "loss_bellman", "loss_total", "updates")
+# columns added after metrics files were first written: an older file without one reads NaN
+ADDED_COLUMNS = ("loss_bellman",)
 INT_COLUMNS = ("length", "updates")
 
 
@@ -188,11 +194,25 @@ def stamp(f: h5py.File, fmt: str, config_yaml: str) -> None:
 
 
 # --- episode records ------------------------------------------------------------------------
+_LEGACY_COLUMNS = tuple(c for c in METRIC_COLUMNS if c not in ADDED_COLUMNS)
+
+
+def _full_record(r: tuple) -> tuple:
+    """A record in :data:`METRIC_COLUMNS` order; one in the order from before
+    :data:`ADDED_COLUMNS` (shorter by them) gets NaN there."""
+    if len(r) != len(_LEGACY_COLUMNS) or len(r) == len(METRIC_COLUMNS):
+        return r
+    named = dict(zip(_LEGACY_COLUMNS, r, strict=True))
+    return tuple(named.get(c, np.nan) for c in METRIC_COLUMNS)
+
+
 def records_to_arrays(records: list[list[tuple]]) -> dict[str, np.ndarray]:
-    """Per-member records (tuples in :data:`METRIC_COLUMNS` order) as ``[K, max E]`` arrays
-    padded after each member's last record, plus ``counts [K]`` (see the module docstring)."""
+    """Per-member records (tuples in :data:`METRIC_COLUMNS` order, or in the order from before
+    :data:`ADDED_COLUMNS`: NaN there) as ``[K, max E]`` arrays padded after each member's last
+    record, plus ``counts [K]`` (see the module docstring)."""
     counts = np.array([len(r) for r in records], dtype=np.int64)
     E = int(counts.max()) if counts.size else 0
+    records = [[_full_record(r) for r in rec] for rec in records]
     out: dict[str, np.ndarray] = {}
     for j, col in enumerate(METRIC_COLUMNS):
         if col in INT_COLUMNS:
@@ -208,7 +228,9 @@ def records_to_arrays(records: list[list[tuple]]) -> dict[str, np.ndarray]:
 
 
 def arrays_to_records(arrays: dict) -> list[list[tuple]]:
-    """The inverse of :func:`records_to_arrays` (``counts`` absent: every row is full)."""
+    """The inverse of :func:`records_to_arrays` (``counts`` absent: every row is full; a column
+    of :data:`ADDED_COLUMNS` absent: NaN, an older file's)."""
+    arrays = with_added_columns(arrays)
     cols = [np.asarray(arrays[c]) for c in METRIC_COLUMNS]
     K, E = cols[0].shape
     for c, a in zip(METRIC_COLUMNS, cols, strict=True):
@@ -219,6 +241,16 @@ def arrays_to_records(arrays: dict) -> list[list[tuple]]:
         raise ValueError(f"metrics counts {counts.tolist()} do not fit tables of shape {(K, E)}")
     return [[tuple(c[k, e].item() for c in cols) for e in range(int(counts[k]))]
             for k in range(K)]
+
+
+def with_added_columns(tables: dict) -> dict:
+    """``tables`` with every column of :data:`ADDED_COLUMNS` it lacks filled with NaN (the
+    shape of its ``return`` column): a file written before the column existed."""
+    missing = [c for c in ADDED_COLUMNS if c not in tables]
+    if not missing or "return" not in tables:
+        return tables
+    shape = np.asarray(tables["return"]).shape
+    return {**tables, **{c: np.full(shape, np.nan, dtype=np.float64) for c in missing}}
 
 
 def write_metrics(group: h5py.Group, records: list[list[tuple]]) -> None:
@@ -239,7 +271,7 @@ def read_metrics(path: str | os.PathLike) -> tuple[dict[str, np.ndarray], np.nda
             counts = f["counts"][()] if "counts" in f else np.full(K, E, dtype=np.int64)
         except (KeyError, ValueError) as exc:
             raise StorageError(f"{path}: metrics file is incomplete ({exc})") from None
-    return tables, np.asarray(counts, dtype=np.int64)
+    return with_added_columns(tables), np.asarray(counts, dtype=np.int64)
 
 
 def common_episodes(tables: dict[str, np.ndarray], counts: np.ndarray) -> dict[str, np.ndarray]:

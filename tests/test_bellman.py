@@ -24,6 +24,7 @@ from pirl_cli.learn import bellman as bl
 from pirl_cli.learn.losses import BellmanBlock, fused_terms_and_grad, reference_loss_terms
 from pirl_cli.learn.model import EnsembleMLP
 from pirl_cli.learn.workspace import JetWorkspace
+from pirl_cli.storage import METRIC_COLUMNS
 from pirl_cli.truth import dp
 
 CONF = Path(__file__).resolve().parent.parent / "conf" / "system"
@@ -234,7 +235,15 @@ def test_bellman_changes_the_run_and_pde_ignores_the_bellman_keys():
     assert not torch.equal(base.theta, bel.theta)
     # the weighted term is in the total: total = data + lam pde + mu boundary + w bellman
     rec = [r for r in bel.records[0] if r[-1] > 0]
-    assert all(r[7] > r[4] + r[6] for r in rec)
+    col = {c: METRIC_COLUMNS.index(c) for c in METRIC_COLUMNS}
+    assert all(r[col["loss_total"]] > r[col["loss_data"]] + r[col["loss_boundary"]]
+               for r in rec)
+    # the raw Bellman term is its own column (issue 20): total = data + mu boundary + w bellman
+    # (lam pde = 0 without the PDE term), summed per update then averaged
+    for r in rec:
+        assert r[col["loss_bellman"]] > 0 and r[col["loss_pde"]] == 0
+        assert r[col["loss_total"]] == pytest.approx(
+            r[col["loss_data"]] + r[col["loss_boundary"]] + r[col["loss_bellman"]], rel=1e-5)
 
 
 def test_resume_of_a_bellman_run_equals_the_straight_run(tmp_path):

@@ -9,7 +9,10 @@ is frozen, see :mod:`pirl_cli.learn.ensemble`):
    absorbing (outside the safe set, or in the target) has its value, so its one transition is
    terminal with that reward (as Monte Carlo counts it);
 3. one no-grad forward of the online network at ``[S_B; S_P; s_k]``: the greedy action for the
-   environment and the greedy actions ``a*`` of the collocation points (held constant);
+   environment and the greedy actions ``a*`` of the collocation points (held constant); the
+   collocation points are drawn as ``algorithm.collocation`` says (:mod:`.collocation`:
+   uniform, Latin hypercube, replay states with jitter, or a band near ``dC``), and the
+   physics weights follow ``algorithm.weight_schedule``;
 4. epsilon-greedy action, one Euler--Maruyama step, reward, termination (:mod:`.problem`);
 5. store the transition; sample ``S_D`` from the member's replay memory;
 6. TD targets from the target network; ``L_D``, ``L_P``, ``L_B`` (:mod:`.losses`), and with
@@ -25,6 +28,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from pirl_cli.learn import collocation as colloc
+from pirl_cli.learn import problem
 from pirl_cli.learn.bellman import bellman_points, bellman_targets, make_rule
 from pirl_cli.learn.ensemble import EnsembleRun, StepInputs, common_chunk_inputs
 from pirl_cli.learn.losses import BellmanBlock, fused_terms_and_grad, td_target
@@ -68,6 +73,20 @@ class DQNTrainer(EnsembleRun):
             self.bellman_rule = make_rule(settings.bellman_rule, settings.bellman_nodes, w - 1)
             self.n_tau = int(round(self.tau / system.dt))  # whole (validate_train)
             self.bellman_sum = torch.zeros(K, dtype=torch.float64)  # raw term, summed
+        # where the physics terms are imposed (pirl_cli.learn.collocation): a mode other than
+        # uniform appends its further uniforms, so uniform's row is what it was
+        self.colloc = settings.collocation
+        R = settings.collocation_band_candidates
+        self.nb_P = colloc.n_band(self.nP, settings.collocation_band_fraction)
+        self.nb_Bel = colloc.n_band(self.nBel, settings.collocation_band_fraction)
+        if self.colloc != "uniform":
+            if self.with_pde:
+                sizes["pde_extra"] = colloc.extra_uniforms(self.colloc, self.nP, 1 + n,
+                                                           self.nb_P, R)
+            if self.with_bellman:
+                sizes["bellman_extra"] = colloc.extra_uniforms(self.colloc, self.nBel, 1 + n,
+                                                               self.nb_Bel, R)
+            sizes = {k: v for k, v in sizes.items() if v}
         self._lay_out_row(sizes, generators)
         self.actions = system.actions.to(dtype)
         self.A = system.num_actions
@@ -91,11 +110,44 @@ class DQNTrainer(EnsembleRun):
         torch.mul(self.steps_left.to(self.dtype), self.system.dt, out=inputs.s_env_h)
         inputs.s_env_x.copy_(self.x)
         workspace.s_BP.copy_(inputs.at(inputs.s_BP, row))
+        if self.colloc == "replay":
+            self._replay_collocation(inputs, row)
         q_greedy = workspace.greedy(inputs.theta)  # no gradient through the argmax
         workspace.greedy_actions(q_greedy)
         explore = inputs.at(inputs.explore_u, row) < self.epsilon
         a = torch.where(explore, inputs.at(inputs.a_rand, row), workspace.a_env)
         return workspace.s_env, a, self.actions[a]
+
+    def _replay_collocation(self, inputs: DQNStepInputs, row) -> None:
+        """``algorithm.collocation=replay``: the collocation states of this step from each
+        member's replay memory as it is now (:func:`pirl_cli.learn.collocation.replay_points`),
+        written over the uniform ones of the workspace's rows (those stay where a memory is
+        empty)."""
+        ws, nB, nBel = inputs.workspace, self.nB, self.nBel
+        states, size = self.replay.s[..., 1:], self.replay.size
+        jitter = self.settings.collocation_jitter
+        if self.with_bellman:
+            rows = ws.s_BP[:, nB:nB + nBel, 1:]
+            x = colloc.replay_points(self.system, states, size, inputs.at(inputs.bel_idx, row),
+                                     inputs.at(inputs.bel_jit, row), jitter, rows)
+            rows.copy_(x)
+            inputs.bel_x_now = x
+        if self.with_pde:
+            rows = ws.s_BP[:, nB + nBel:, 1:]
+            rows.copy_(colloc.replay_points(self.system, states, size,
+                                            inputs.at(inputs.pde_idx, row),
+                                            inputs.at(inputs.pde_jit, row), jitter, rows))
+
+    def _weights(self) -> tuple[float | torch.Tensor, float | torch.Tensor]:
+        """The physics weights of this update, ``(lam, bellman_weight)``: constant, or per
+        member times the schedule's factor at its update count
+        (:func:`pirl_cli.learn.collocation.schedule_factor`)."""
+        st = self.settings
+        fac = colloc.schedule_factor(st.weight_schedule, self.updates,
+                                     st.weight_schedule_center, st.weight_schedule_width)
+        if fac is None:
+            return self.lam, st.bellman_weight
+        return (self.lam * fac).to(self.dtype), (st.bellman_weight * fac).to(self.dtype)
 
     def update(self, inputs: DQNStepInputs, row, upd: torch.Tensor, everyone: bool) -> None:
         """5. sample ``S_D``; 6. the TD targets, ``L_D``, ``L_P``, ``L_B``; 7. one Adam step
@@ -107,30 +159,32 @@ class DQNTrainer(EnsembleRun):
                     else None)
         y_D = td_target(self.model.forward_layers(inputs.target_layers(self), s2_D), r_D, done_D,
                         q_online)
-        block = self._bellman_block(inputs, row) if self.with_bellman else None
+        lam, bel_weight = self._weights()
+        block = self._bellman_block(inputs, row, bel_weight) if self.with_bellman else None
         terms, grad = fused_terms_and_grad(
             workspace, self.system, inputs.theta, inputs.q_B, s_D=s_D, a_D=a_D, y_D=y_D,
             s_P=inputs.s_P_rows, a_P=workspace.a_P if workspace.nc else None,
             a_B=None if self.boundary_all else inputs.a_B,
-            target_B=inputs.at(inputs.target_B, row), lam=self.lam, mu=self.mu,
+            target_B=inputs.at(inputs.target_B, row), lam=lam, mu=self.mu,
             bellman=block)
         if block is not None:
             self.bellman_sum += block.term.double() * upd.to(torch.float64)
         # 7. members are independent: the gradient of the sum is each member's own gradient
         self.opt.step(grad, upd, everyone=everyone)
+        bel = None if block is None else block.term
         if everyone:
             self.theta_hat.lerp_(inputs.theta, self.eta)
-            self.ep_loss += terms
+            self.add_losses(terms, bel, None)
             self.ep_updates += 1
             self.updates += 1
         else:
             w = (self.eta * upd.to(self.theta.dtype)).unsqueeze(-1)
             self.theta_hat.lerp_(inputs.theta, w)
-            self.ep_loss += terms.double() * upd.to(torch.float64).unsqueeze(-1)
+            self.add_losses(terms, bel, upd)
             self.ep_updates += upd
             self.updates += upd
 
-    def _bellman_block(self, inputs: DQNStepInputs, row) -> BellmanBlock:
+    def _bellman_block(self, inputs: DQNStepInputs, row, weight) -> BellmanBlock:
         """The Bellman term's targets at this step's collocation points (no gradient), from
         the target network (``algorithm.bellman_network=target``) or the online one."""
         layers = (inputs.online_layers(self) if self.settings.bellman_network == "online"
@@ -141,10 +195,11 @@ class DQNTrainer(EnsembleRun):
             s = torch.cat(((m.to(y.dtype) * dt).unsqueeze(-1), y), dim=-1)  # problem.to_input
             return self.model.forward_layers(layers, s).amax(dim=-1)
 
-        y, valid = bellman_targets(self.system, inputs.at(inputs.bel_steps, row),
-                                   inputs.at(inputs.bel_x, row), self.bellman_rule, v_next,
+        x = inputs.bel_x_now if self.colloc == "replay" else inputs.at(inputs.bel_x, row)
+        y, valid = bellman_targets(self.system, inputs.at(inputs.bel_steps, row), x,
+                                   self.bellman_rule, v_next,
                                    normal_nodes=self.settings.bellman_nodes)
-        return BellmanBlock(y, valid, self.settings.bellman_weight)
+        return BellmanBlock(y, valid, weight)
 
     # --- state for checkpoints ----------------------------------------------------------
     def state(self) -> dict:
@@ -229,13 +284,40 @@ def _chunk_inputs(tr: DQNTrainer, b: torch.Tensor) -> dict[str, torch.Tensor]:
     out = common_chunk_inputs(tr, b)
     s_B = out.pop("s_B")
     if tr.with_bellman:
-        steps, s_bel = bellman_points(tr.system, tr.n_tau,
-                                      b[:, tr.slices["bellman"]].reshape(b.shape[0], tr.nBel, -1))
+        u = _colloc_unit(tr, b, "bellman", tr.nBel, tr.nb_Bel, out, "bel")
+        steps, s_bel = bellman_points(tr.system, tr.n_tau, u)
         out["bel_steps"], out["bel_x"] = steps, s_bel[..., 1:]
         s_B = torch.cat((s_B, s_bel), dim=1)
     if tr.with_pde:
-        s_B = torch.cat((s_B, out.pop("s_P")), dim=1)
+        s_P = out.pop("s_P")
+        if tr.colloc in ("lhs", "boundary"):
+            s_P = problem.pde_points(tr.system, tr.tau,
+                                     _colloc_unit(tr, b, "pde", tr.nP, tr.nb_P, out, "pde"))
+        elif tr.colloc == "replay":
+            _colloc_unit(tr, b, "pde", tr.nP, tr.nb_P, out, "pde")
+        s_B = torch.cat((s_B, s_P), dim=1)
     out["a_rand"] = torch.clamp((b[:, tr.slices["action"]].squeeze(-1) * tr.A).long(),
                                 max=tr.A - 1)
     out["s_BP"] = s_B
     return out
+
+
+def _colloc_unit(tr: DQNTrainer, b: torch.Tensor, block: str, m: int, nb: int, out: dict,
+                 prefix: str) -> torch.Tensor:
+    """A collocation block's points in unit coordinates ``[C, m, 1 + n]`` from one member's
+    chunk ``b [C, row]`` (:func:`pirl_cli.learn.collocation.unit_points`); for ``replay`` the
+    uniform ones, and the index uniforms and jitter normals of the step's replay draws go to
+    ``out[prefix + "_idx"]``, ``out[prefix + "_jit"]``."""
+    C = b.shape[0]
+    u = b[:, tr.slices[block]].reshape(C, m, -1)
+    if tr.colloc == "uniform":
+        return u
+    extra = b[:, tr.slices[block + "_extra"]] if block + "_extra" in tr.slices else None
+    if tr.colloc == "replay":
+        out[prefix + "_idx"], out[prefix + "_jit"] = colloc.replay_draws(
+            extra, m, tr.system.state_dim)
+        return u
+    st = tr.settings
+    return colloc.unit_points(tr.colloc, tr.system, u, extra,
+                              band_fraction=st.collocation_band_fraction,
+                              band_steps=st.collocation_band_steps)

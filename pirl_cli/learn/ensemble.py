@@ -28,7 +28,9 @@ from pirl_cli.learn import problem
 from pirl_cli.learn.rng import ChunkTables, MemberStreams, normals
 from pirl_cli.learn.settings import RunSettings
 
-LOSS_TERMS = ("data", "pde", "boundary")
+# the raw loss terms of an episode's records (pirl_cli.storage.METRIC_COLUMNS), then the total;
+# "bellman" (the chain's Bellman term, issue 20) is 0 in a run without it
+LOSS_TERMS = ("data", "pde", "boundary", "bellman")
 
 
 class NonFiniteLoss(RuntimeError):
@@ -230,14 +232,15 @@ class EnsembleRun:
         """Record the episodes of the members in ``ended [K]`` and reset their partial sums.
 
         A record is ``(return, safe, length, epsilon, loss_data, loss_pde, loss_boundary,
-        loss_total, updates)`` (:data:`pirl_cli.storage.METRIC_COLUMNS`); the losses are the
-        means over the episode's updates of the raw terms and of the weighted total (NaN
-        without updates).
+        loss_bellman, loss_total, updates)`` (:data:`pirl_cli.storage.METRIC_COLUMNS`); the
+        losses are the means over the episode's updates of the raw terms and of the weighted
+        total (NaN without updates).
         """
         ks = torch.nonzero(ended).flatten().tolist()
         for k in ks:
             nu = int(self.ep_updates[k])
-            losses = (self.ep_loss[k] / nu).tolist() if nu else [math.nan] * 4
+            losses = (self.ep_loss[k] / nu).tolist() if nu else \
+                [math.nan] * (len(LOSS_TERMS) + 1)
             if nu and not all(math.isfinite(v) for v in losses):
                 raise NonFiniteLoss(self._non_finite_message(k, losses))
             self.records[k].append((float(self.ep_return[k]), float(safe_end[k]),
@@ -281,9 +284,34 @@ class EnsembleRun:
                 "steps": self.steps, "ep_return": self.ep_return, "ep_length": self.ep_length,
                 "ep_loss": self.ep_loss, "ep_updates": self.ep_updates}
 
+    def add_losses(self, terms: torch.Tensor, bellman: torch.Tensor | None,
+                   upd: torch.Tensor | None) -> None:
+        """Add one update's terms to the episode's partial sums ``ep_loss [K, 5]``: ``terms [K,
+        4]`` (data, pde, boundary, weighted total: :func:`pirl_cli.learn.losses.
+        fused_terms_and_grad`) and the raw Bellman term ``bellman [K]`` (None: 0), for the
+        members ``upd`` (None: all). Column by column, so that each sum is the one it was
+        before the Bellman column existed."""
+        el = self.ep_loss
+        if upd is None:
+            el[:, :3] += terms[:, :3]
+            el[:, 4] += terms[:, 3]
+            if bellman is not None:
+                el[:, 3] += bellman
+            return
+        w = upd.to(torch.float64)
+        t = terms.double() * w.unsqueeze(-1)
+        el[:, :3] += t[:, :3]
+        el[:, 4] += t[:, 3]
+        if bellman is not None:
+            el[:, 3] += bellman.double() * w
+
     def load_counters(self, c: dict) -> None:
         for key, cur in self.counters().items():
             val = torch.as_tensor(np.asarray(c[key])).to(cur.dtype)
+            if key == "ep_loss" and val.ndim == 2 and val.shape[1] == cur.shape[1] - 1:
+                # a checkpoint from before the Bellman column: its partial sum is not known
+                # (0: the episode in progress reports the Bellman term of its updates since)
+                val = torch.cat((val[:, :3], torch.zeros_like(val[:, :1]), val[:, 3:]), dim=1)
             if val.shape != cur.shape:
                 raise ValueError(f"counters.{key} has shape {tuple(val.shape)}, expected "
                                  f"{tuple(cur.shape)}")

@@ -154,7 +154,7 @@ class BellmanBlock:
 
     y: torch.Tensor
     valid: torch.Tensor
-    weight: float
+    weight: float | torch.Tensor
     term: torch.Tensor | None = None
 
 
@@ -194,7 +194,7 @@ def fused_terms_and_grad(
     s_D: torch.Tensor, a_D: torch.Tensor, y_D: torch.Tensor,
     s_P: torch.Tensor | None, a_P: torch.Tensor | None,
     a_B: torch.Tensor | None, target_B: torch.Tensor,
-    lam: float, mu: float, u_P: torch.Tensor | None = None,
+    lam: float | torch.Tensor, mu: float, u_P: torch.Tensor | None = None,
     bellman: BellmanBlock | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The hand-differentiated hot path of :func:`reference_loss_terms` (same mathematics).
@@ -211,6 +211,9 @@ def fused_terms_and_grad(
     indices ``a_P`` as the control of the residual; ``a_P`` then only selects the output
     (a single-output critic: zeros).
 
+    ``lam`` may be a tensor ``[K]``, one PDE weight per member (a weight schedule in each
+    member's update count, :mod:`pirl_cli.learn.collocation`).
+
     ``bellman`` (:class:`BellmanBlock`): the model-based Bellman term on the last ``B`` boundary
     rows of the workspace (``q_B`` then holds ``Q`` at all ``n_B + B`` rows), added to ``total``
     with its weight; its raw value goes to ``bellman.term``. It is first-order: its gradient
@@ -222,8 +225,15 @@ def fused_terms_and_grad(
     nD, nB, nP = ws.n_D, ws.n_B - n_bel, ws.nc
     if n_bel:
         q_B, q_bel = q_B[:, :nB], q_B[:, nB:]
-    key = (float(lam), float(mu))
-    if lb.key != key:  # d/dr of mean(r^2) = 2 r / n, times the term's weight
+    if isinstance(lam, torch.Tensor):  # one weight per member (algorithm.weight_schedule)
+        lb.key = None
+        lamk = lam.to(dtype)
+        coef = torch.empty(lamk.shape[0], nD + nP + nB, dtype=dtype)
+        coef[:, :nD] = 2.0 / nD
+        coef[:, nD:nD + nP] = (lamk * 2.0 / max(nP, 1)).unsqueeze(-1)
+        coef[:, nD + nP:] = 2.0 * mu / nB
+        lb.coef, lb.lam, lb.mu = coef, lamk, torch.tensor(mu, dtype=dtype)
+    elif lb.key != (key := (float(lam), float(mu))):  # d/dr of mean(r^2) = 2 r / n, weighted
         lb.key = key
         lb.coef = torch.cat([torch.full((n,), c, dtype=dtype) for n, c in
                              ((nD, 2.0 / nD), (nP, 2.0 * lam / max(nP, 1)), (nB, 2.0 * mu / nB))])
@@ -284,13 +294,16 @@ def _bellman_part(bellman: BellmanBlock, q_bel: torch.Tensor, gB: torch.Tensor,
     r = torch.where(bellman.valid.unsqueeze(-1), q_bel - bellman.y, torch.zeros_like(q_bel))
     term = (r * r).mean(dim=(-1, -2))
     bellman.term = term
-    total.add_(term * bellman.weight)
+    weight = bellman.weight  # a float, or one per member [K] (algorithm.weight_schedule)
+    total.add_(term * weight)
+    if isinstance(weight, torch.Tensor):
+        weight = weight.to(r.dtype)[:, None, None]
     K, nB = gB.shape[0], gB.shape[1]
     g = torch.zeros(K, nB + q_bel.shape[1], q_bel.shape[2], dtype=q_bel.dtype)
     if a_B_u is None:
         g[:, :nB] = gB
     else:
         g[:, :nB].scatter_(2, a_B_u, gB.reshape(a_B_u.shape))
-    g[:, nB:] = r * (2.0 * bellman.weight / r[0].numel())
+    g[:, nB:] = r * (2.0 * weight / r[0].numel())
     return g, None
 

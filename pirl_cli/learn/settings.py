@@ -79,6 +79,15 @@ class DQNSettings(RunSettings):
     bellman_rule: str  # gauss_hermite | cubature3 | cubature5 (pirl_cli.learn.bellman)
     bellman_nodes: int  # Gauss nodes across dC's nearest face (and per axis along it)
     bellman_network: str  # the Q' of its targets: target | online
+    # where the physics terms are imposed and how much (pirl_cli.learn.collocation, issue 20)
+    collocation: str = "uniform"  # uniform | lhs | replay | boundary
+    collocation_jitter: float = 0.05  # replay: std, a fraction of omega_P's width
+    collocation_band_fraction: float = 0.5  # boundary: the band's share of the points
+    collocation_band_steps: float = 3.0  # boundary: k, the band's reach in steps
+    collocation_band_candidates: int = 16  # boundary: candidates per band point
+    weight_schedule: str = "constant"  # constant | sigmoid (the physics weights)
+    weight_schedule_center: float = 5000.0  # sigmoid: c, in updates
+    weight_schedule_width: float = 1000.0  # sigmoid: w, in updates
 
 
 @dataclass(frozen=True)

@@ -199,7 +199,7 @@ class TD3Trainer(EnsembleRun):
         upd2 = two(upd)
         self.opt.step(grad, upd2)
         t = terms.double()
-        self.ep_loss += 0.5 * (t[:K] + t[K:]) * upd.to(torch.float64).unsqueeze(-1)
+        self.add_losses(0.5 * (t[:K] + t[K:]), None, upd)  # no Bellman term (pde only)
         self.ep_updates += upd
         self.updates += upd
         # 8. delayed actor and target updates
