@@ -121,3 +121,17 @@ def test_policy_forward_recorded_and_validated(run):
     assert res.returncode != 0
     assert "policy_forward='float16' is invalid" in res.stderr + res.stdout
     assert "Traceback" not in res.stderr + res.stdout
+
+
+def test_threads_change_nothing(run):
+    """The blocks of a step on 1 or 3 Python threads (one torch thread each): same numbers."""
+    critic = Critic.load(run)
+    es = critic.system.eval_set("eval10")
+    gens = lambda: [derived_generator("mc", 0, "member", s, "thr") for s in critic.seeds]  # noqa: E731
+    before = torch.get_num_threads()
+    runs = [mc.safety_probabilities(critic.system, critic.members_policy(), es.starts, 5, 40,
+                                    generators=gens(), chunk=64, threads=t) for t in (1, 3)]
+    assert torch.get_num_threads() == before  # restored
+    for (pa, sa), (pb, sb) in zip(*runs, strict=True):
+        np.testing.assert_array_equal(pa, pb)
+        np.testing.assert_array_equal(sa, sb)

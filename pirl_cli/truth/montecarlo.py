@@ -17,6 +17,7 @@ The start states usually come from a system's evaluation sets (:mod:`pirl_cli.sy
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import torch
@@ -138,6 +139,7 @@ def safety_probability(
     dtype: torch.dtype = torch.float64,
     chunk: int | None = CHUNK,
     progress: Callable[[int, int], None] | None = None,
+    threads: int | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Monte Carlo estimate of ``Psi^u(N dt, x)`` for every start ``x``: the probability of the
     system's problem under the policy.
@@ -184,6 +186,8 @@ def safety_probability(
             speed"). The noise is still drawn per step for the whole batch, so the numbers do
             not depend on it (tests/test_evaluate_speed.py).
         progress: called as ``progress(done_paths, total_paths)`` after every batch.
+        threads: the blocks of a step run on this many Python threads, each with one torch
+            thread (None: ``torch.get_num_threads()``); the numbers do not depend on it.
 
     Returns:
         ``(p, se)``: float64 arrays ``[S]``, the safe fraction and ``sqrt(p (1 - p) / paths)``.
@@ -201,7 +205,7 @@ def safety_probability(
     (p, se), = safety_probabilities(
         system, one, starts, n_steps, paths,
         integrator=integrator, substeps=substeps, generators=[generator],
-        batch_size=batch_size, dtype=dtype, chunk=chunk, progress=progress)
+        batch_size=batch_size, dtype=dtype, chunk=chunk, progress=progress, threads=threads)
     return p, se
 
 
@@ -219,6 +223,7 @@ def safety_probabilities(
     dtype: torch.dtype = torch.float64,
     chunk: int | None = CHUNK,
     progress: Callable[[int, int], None] | None = None,
+    threads: int | None = None,
 ) -> list[tuple[np.ndarray, np.ndarray]]:
     """:func:`safety_probability` of ``J = len(generators)`` policies at once, in lockstep: one
     call of ``policy`` per block of a step serves all of them (an ensemble's members through
@@ -237,6 +242,7 @@ def safety_probabilities(
     ``LongTensor [J']``), so that streams whose paths have all ended cost nothing.
     ``chunk`` (None: whole batches) bounds the rows of a block over all streams: each stream
     hands over ``max(MIN_CHUNK, chunk // J)`` rows at once (rounded up to 16).
+    ``threads``: as for :func:`safety_probability`.
     Returns one ``(p, se)`` per stream.
     """
     if int(paths) != paths or paths < 1:
@@ -295,65 +301,92 @@ def safety_probabilities(
         return system.wrap(_rk4_flow(system, flat, n_rem, xf, u, substeps) + noise)
 
     reach = system.reach
-    with torch.no_grad():
-        for r0 in range(0, total, batch_size):
-            r1 = min(total, r0 + batch_size)
-            sidx = torch.arange(r0, r1, dtype=torch.long) // paths  # start index of each path
-            x = starts[sidx]
-            ok = system.is_safe(x)
-            if reach:  # X_0 in T: reached at once
-                hit = ok & system.in_target(x)
-                counts += torch.bincount(sidx[hit], minlength=n_starts)
-                ok &= ~hit
-            xs, sidxs = [x[ok]] * J, [sidx[ok]] * J
-            for k in range(n_steps):
-                sizes = [int(a.shape[0]) for a in xs]
-                if max(sizes) == 0:
-                    break
-                # each stream's noise for its own surviving paths (as a standalone run draws it)
-                xis = [torch.randn(b, w, generator=g, dtype=dtype) if b else None
-                       for b, g in zip(sizes, generators, strict=True)]
-                new = [torch.empty_like(a) for a in xs]
-                for c0 in range(0, max(sizes), chunk):
-                    lens = [max(0, min(b, c0 + chunk) - c0) for b in sizes]
-                    L = max(lens)
-                    n_rem = torch.full((L,), n_steps - k, dtype=torch.long)
-                    if J == 1:
-                        y = step(n_rem, xs[0][c0:c0 + L][None], xis[0][c0:c0 + L][None])
-                        new[0][c0:c0 + L] = y
-                        continue
-                    # the streams with rows in this block (all of them for a policy that
-                    # cannot take a subset); the others' rows are zeros, outputs discarded
-                    act = [j for j, ln in enumerate(lens) if ln or not subsets]
-                    xb = torch.zeros(len(act), L, n, dtype=dtype)
-                    xib = torch.zeros(len(act), L, w, dtype=dtype)
-                    for i, j in enumerate(act):
-                        if lens[j]:
-                            xb[i, :lens[j]] = xs[j][c0:c0 + lens[j]]
-                            xib[i, :lens[j]] = xis[j][c0:c0 + lens[j]]
-                    sub = torch.tensor(act, dtype=torch.long) if subsets else None
-                    y = step(n_rem, xb, xib, sub).view(len(act), L, n)
-                    for i, j in enumerate(act):
-                        if lens[j]:
-                            new[j][c0:c0 + lens[j]] = y[i, :lens[j]]
-                for j in range(J):
-                    if not sizes[j]:
-                        continue
-                    x, sidx = new[j], sidxs[j]
-                    ok = system.is_safe(x)
-                    if reach:
-                        hit = ok & system.in_target(x)
-                        if bool(hit.any()):
-                            counts[j] += torch.bincount(sidx[hit], minlength=n_starts)
-                            ok &= ~hit
-                    if not bool(ok.all()):
-                        x, sidx = x[ok], sidx[ok]
-                    xs[j], sidxs[j] = x, sidx
-            if not reach:  # safe to the end
-                for j in range(J):
-                    counts[j] += torch.bincount(sidxs[j], minlength=n_starts)
-            if progress is not None:
-                progress(r1 * J, total * J)
+    # the blocks of a step are independent (their noise is drawn before): with T > 1 torch
+    # threads they run on T Python threads, one torch thread each (torch releases the GIL in
+    # its kernels), which uses the cores better than T threads inside each small kernel; every
+    # block is computed by the same single-threaded kernels either way, so no number changes
+    torch_threads = torch.get_num_threads()
+    workers = torch_threads if threads is None else int(threads)
+    pool = ThreadPoolExecutor(workers) if workers > 1 else None
+    if pool is not None:
+        torch.set_num_threads(1)
+    try:
+        with torch.no_grad():
+            for r0 in range(0, total, batch_size):
+                r1 = min(total, r0 + batch_size)
+                # the start index of each path
+                sidx = torch.arange(r0, r1, dtype=torch.long) // paths
+                x = starts[sidx]
+                ok = system.is_safe(x)
+                if reach:  # X_0 in T: reached at once
+                    hit = ok & system.in_target(x)
+                    counts += torch.bincount(sidx[hit], minlength=n_starts)
+                    ok &= ~hit
+                xs, sidxs = [x[ok]] * J, [sidx[ok]] * J
+                for k in range(n_steps):
+                    sizes = [int(a.shape[0]) for a in xs]
+                    if max(sizes) == 0:
+                        break
+                    # each stream's noise for its own surviving paths (as a standalone run
+                    # draws it)
+                    xis = [torch.randn(b, w, generator=g, dtype=dtype) if b else None
+                           for b, g in zip(sizes, generators, strict=True)]
+                    new = [torch.empty_like(a) for a in xs]
+
+                    def block(c0: int, k: int = k, sizes: list = sizes, xs: list = xs,
+                              xis: list = xis, new: list = new) -> None:
+                        """Rows ``c0 .. c0 + chunk`` of every stream one step on (into ``new``)."""
+                        lens = [max(0, min(b, c0 + chunk) - c0) for b in sizes]
+                        L = max(lens)
+                        n_rem = torch.full((L,), n_steps - k, dtype=torch.long)
+                        if J == 1:
+                            y = step(n_rem, xs[0][c0:c0 + L][None], xis[0][c0:c0 + L][None])
+                            new[0][c0:c0 + L] = y
+                            return
+                        # the streams with rows in this block (all of them for a policy that
+                        # cannot take a subset); the others' rows are zeros, outputs discarded
+                        act = [j for j, ln in enumerate(lens) if ln or not subsets]
+                        xb = torch.zeros(len(act), L, n, dtype=dtype)
+                        xib = torch.zeros(len(act), L, w, dtype=dtype)
+                        for i, j in enumerate(act):
+                            if lens[j]:
+                                xb[i, :lens[j]] = xs[j][c0:c0 + lens[j]]
+                                xib[i, :lens[j]] = xis[j][c0:c0 + lens[j]]
+                        sub = torch.tensor(act, dtype=torch.long) if subsets else None
+                        y = step(n_rem, xb, xib, sub).view(len(act), L, n)
+                        for i, j in enumerate(act):
+                            if lens[j]:
+                                new[j][c0:c0 + lens[j]] = y[i, :lens[j]]
+
+                    block = torch.no_grad()(block)  # grad mode is per thread
+                    blocks = range(0, max(sizes), chunk)
+                    if pool is not None and len(blocks) > 1:
+                        list(pool.map(block, blocks))  # disjoint rows of ``new``; re-raises
+                    else:
+                        for c0 in blocks:
+                            block(c0)
+                    for j in range(J):
+                        if not sizes[j]:
+                            continue
+                        x, sidx = new[j], sidxs[j]
+                        ok = system.is_safe(x)
+                        if reach:
+                            hit = ok & system.in_target(x)
+                            if bool(hit.any()):
+                                counts[j] += torch.bincount(sidx[hit], minlength=n_starts)
+                                ok &= ~hit
+                        if not bool(ok.all()):
+                            x, sidx = x[ok], sidx[ok]
+                        xs[j], sidxs[j] = x, sidx
+                if not reach:  # safe to the end
+                    for j in range(J):
+                        counts[j] += torch.bincount(sidxs[j], minlength=n_starts)
+                if progress is not None:
+                    progress(r1 * J, total * J)
+    finally:
+        if pool is not None:
+            pool.shutdown()
+            torch.set_num_threads(torch_threads)
     out = []
     for j in range(J):
         p = counts[j].to(torch.float64).numpy() / paths
