@@ -74,8 +74,8 @@ def test_exported_module_matches_pirl_without_pirl(run, tmp_path):
         h = (n.to(critic.dtype) * critic.system.dt).double()  # as the policy computes h
         s_grid = torch.cat((h[:, None], s[:, 1:]), 1)
         got = _load_without_pirl(tmp_path, run.with_name("policy.pt"), s_grid)
-        np.testing.assert_array_equal(
-            got["control"].numpy(), critic.policy("ensemble", "exact")(n, s[:, 1:]).double().numpy())
+        want = critic.policy("ensemble", "exact")(n, s[:, 1:]).double().numpy()
+        np.testing.assert_array_equal(got["control"].numpy(), want)
 
 
 def test_safety_is_the_ensemble_critic_of_evaluate(run, tmp_path):
