@@ -119,10 +119,24 @@ def test_solve_states_its_grid_shows_progress_and_prints_a_table(tmp_path):
                 "progress=true", "threads=1", f"hydra.run.dir={run}")
     assert p.returncode == 0, p.stderr
     assert "pirl solve: interval, grid" in p.stderr and "memory about" in p.stderr
+    # the time, stated once the first backward step is done (before the other 4)
+    assert re.search(r"the first of 5 backward steps took [\d.]+ s: about \d+ s in all",
+                     p.stderr), p.stderr
     assert ("5", "5") in [m.groups() for m in COUNT.finditer(p.stderr)]  # 5 steps of dt 0.1
     assert ETA.search(p.stderr)
     assert "mean Psi*" in p.stdout and f"solution: {run / 'solution.h5'}" in p.stdout
     assert "solve: 5/5 steps" in (run / "solve.log").read_text()
+
+
+def test_solve_says_a_cached_solution_needs_no_time(tmp_path):
+    cache = tmp_path / "cache"
+    for i in range(2):
+        p = run_cli("solve", "system=interval", "tau=0.3", "cache=true", f"cache_dir={cache}",
+                    "plot=false", "progress=false", "threads=1",
+                    f"hydra.run.dir={tmp_path / str(i)}")
+        assert p.returncode == 0, p.stderr
+    assert "time: none, the solution is cached" in p.stderr, p.stderr
+    assert "backward steps took" not in p.stderr
 
 
 def test_compare_table_fits_80_columns(tmp_path, capsys):

@@ -33,6 +33,7 @@ from pirl_cli.config import ConfigError, build_system, whole_steps
 from pirl_cli.jobs.montecarlo import cache_dir, set_threads
 from pirl_cli.progress import Progress, callback
 from pirl_cli.truth import dp, montecarlo
+from pirl_cli.truth.dp import storage as dp_storage
 from pirl_cli.truth.dp.confirm import confirm_boundary_check
 
 log = logging.getLogger("pirl")  # Hydra's job logging: stderr and solve.log
@@ -192,11 +193,12 @@ def _kwargs(cfg: DictConfig) -> dict:
     return kwargs
 
 
-def estimate(system, n_steps: int, kwargs: dict) -> dict:
+def estimate(system, n_steps: int, kwargs: dict, cached: str | None = None) -> dict:
     """The memory of a DP solve, stated before it starts (issue 22 item 2); a ConfigError,
     one line, only if it cannot fit. ``V_0..V_N`` (float64) and the greedy tables (int16) of
     every node, plus the step means and the Q table of every node and action (float64,
-    ``DP_WORK_COPIES`` copies for the smoothing's temporaries)."""
+    ``DP_WORK_COPIES`` copies for the smoothing's temporaries). ``cached``: the file of the
+    solution where the cache holds it (then no time is needed)."""
     from pirl_cli.jobs.montecarlo import _available_bytes, mib
     from pirl_cli.truth.dp import solver
 
@@ -215,9 +217,25 @@ def estimate(system, n_steps: int, kwargs: dict) -> dict:
                           f"resolution= or tau=")
     line = (f"pirl solve: {system.name}, grid {' x '.join(map(str, res))} ({nodes} nodes) x "
             f"{A} actions x {n_steps} steps, {st['scheme']} scheme; memory about {mib(need)}; "
-            f"time: the ETA follows the first backward step (a cached solution is reused when "
-            f"cache=true)")
+            + (f"time: none, the solution is cached ({cached})" if cached is not None else
+               "time: estimated from the first backward step, stated when it is done"))
     return {"bytes": int(need), "line": line, "resolution": res}
+
+
+def timed(progress, n_steps: int, say):
+    """``progress`` that also states, once the first backward step is done, the time the
+    whole solve will take (N times that step: the steps cost the same, the setup before the
+    first is already in it)."""
+    t0 = time.perf_counter()
+
+    def update(n: int, total: int) -> None:
+        if n == 1:
+            t1 = time.perf_counter() - t0
+            say(f"pirl solve: the first of {n_steps} backward steps took {t1:.1f} s: about "
+                f"{t1 * n_steps:.0f} s in all")
+        progress(n, total)
+
+    return update
 
 
 def result_table(doc: dict) -> str:
@@ -260,13 +278,18 @@ def run_solve(cfg: DictConfig, run_dir: str | Path) -> dict:
     system = validate_solve(cfg)
     n_steps = whole_steps(float(cfg.tau), system.dt, "tau")
     kwargs = _kwargs(cfg)
-    log.info(estimate(system, n_steps, kwargs)["line"])
+    cached = None
+    if cfg.cache:
+        path, _ = dp_storage.cache_path(system, n_steps, cache_dir(cfg.cache_dir), **kwargs)
+        cached = str(path) if path.exists() else None
+    log.info(estimate(system, n_steps, kwargs, cached)["line"])
     with Progress("solve", n_steps, setting=cfg.get("progress"), unit="steps") as bar:
+        step = timed(callback(bar), n_steps, log.info)
         if cfg.cache:
             sol = dp.solve_cached(system, n_steps, cache_dir=cache_dir(cfg.cache_dir),
-                                  progress=callback(bar), **kwargs)
+                                  progress=step, **kwargs)
         else:
-            sol = dp.solve(system, n_steps, progress=callback(bar), **kwargs)
+            sol = dp.solve(system, n_steps, progress=step, **kwargs)
     solve_s = time.perf_counter() - t0
     run_dir = Path(run_dir)
     dp.save_solution(run_dir / "solution.h5", sol)

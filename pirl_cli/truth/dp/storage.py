@@ -66,14 +66,10 @@ def load_solution(path: str | os.PathLike, system=None) -> DPSolution:
     return DPSolution(axes=axes, V=V, greedy=greedy, settings=settings, system=system)
 
 
-def solve_cached(system, n_steps: int, *, cache_dir: str | os.PathLike,
-                 progress: Callable[[int, int], None] | None = None, **settings) -> DPSolution:
-    """:func:`pirl_cli.truth.dp.solve` with an HDF5 cache in ``cache_dir`` keyed by
-    :func:`settings_key`.
-
-    The key covers ``system.describe()`` (so a system must describe every parameter that
-    changes its dynamics or its sets), ``n_steps``, the integrator, grid, scheme and versions.
-    """
+def cache_path(system, n_steps: int, cache_dir: str | os.PathLike, **settings
+               ) -> tuple[Path, str]:
+    """``(file, key)`` of the cached solution of these settings in ``cache_dir`` (the file
+    need not exist): :func:`settings_key` of the resolved settings."""
     from pirl_cli.truth.dp import solver
 
     st = solver.resolve(system, n_steps, settings.get("integrator", "euler"),
@@ -82,7 +78,18 @@ def solve_cached(system, n_steps: int, *, cache_dir: str | os.PathLike,
                         settings.get("zfactor", 8.0), settings.get("gh_order", 16),
                         settings.get("max_z"))
     key = settings_key(st)
-    path = Path(cache_dir) / f"dp-{system.name}-N{int(n_steps)}-{key}.h5"
+    return Path(cache_dir) / f"dp-{system.name}-N{int(n_steps)}-{key}.h5", key
+
+
+def solve_cached(system, n_steps: int, *, cache_dir: str | os.PathLike,
+                 progress: Callable[[int, int], None] | None = None, **settings) -> DPSolution:
+    """:func:`pirl_cli.truth.dp.solve` with an HDF5 cache in ``cache_dir`` keyed by
+    :func:`settings_key`.
+
+    The key covers ``system.describe()`` (so a system must describe every parameter that
+    changes its dynamics or its sets), ``n_steps``, the integrator, grid, scheme and versions.
+    """
+    path, key = cache_path(system, n_steps, cache_dir, **settings)
     if path.exists():
         try:
             sol = load_solution(path, system)
