@@ -5,6 +5,7 @@ each row, pictures and REPORT.md; bad settings are one line and exit 2."""
 from __future__ import annotations
 
 import json
+import re
 
 import pytest
 from conftest import invoke_cli, run_cli
@@ -42,6 +43,17 @@ def test_systems_compares_algorithms_on_a_tiny_budget(tmp_path):
     text = (out / "REPORT.md").read_text()
     assert "| interval_noisy (td3_pirl) |" in text and "exact DP over 5 control levels" in text
     assert (out / "interval_noisy_td3_pirl_critic_truth_error.png").stat().st_size > 0
+    # the time split: training, exact solutions, evaluation and its share of the wall time
+    assert re.search(r"training [\d.]+ min, exact solutions [\d.]+ min \(cached after their "
+                     r"first solve\), evaluation [\d.]+ min: \d+% of the wall time", text)
+    # evaluations run costliest first: the TD3 ensemble (K^2 critic forwards) before the DQN
+    from pirl_cli.jobs.critic import Critic
+    from pirl_cli.reports.systems import evaluation_cost
+
+    ckpts = {Critic.load(c).family: str(c) for c in (out / "runs").glob("*/checkpoint.h5")}
+    assert sorted(ckpts) == ["dqn", "td3"]
+    s = Settings(out=out, paths=10, paths_policy=2)
+    assert evaluation_cost(ckpts["td3"], s) > evaluation_cost(ckpts["dqn"], s) > 0
 
 
 @pytest.mark.parametrize("arg,needle", [("systems=nope", "unknown system 'nope'"),

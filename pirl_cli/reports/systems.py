@@ -155,20 +155,23 @@ def run(s: Settings) -> dict:
                 exact_solution(c.system, round(float(c.cfg.tau) / c.system.dt),
                                control_levels=reference_levels(c, s))
             bar.advance(info=f"exact {c.system.name}")
+        t_exact = time.perf_counter() - t0 - t_train
         evals = {}
+        # the costliest evaluations first, so that the last one does not run alone
+        queue = sorted(names, key=lambda n: -evaluation_cost(by_name[n]["checkpoint"], s))
         jobs = Parallel(n_jobs=s.n_jobs, batch_size=1, return_as="generator")(
             delayed(_evaluate)(by_name[n]["checkpoint"], s.paths, s.paths_policy,
-                               s.control_levels) for n in names)
-        for n, ev in zip(names, jobs, strict=True):  # in order, as each finishes
+                               s.control_levels) for n in queue)
+        for n, ev in zip(queue, jobs, strict=True):  # in order, as each finishes
             evals[n] = ev
             bar.advance(info=f"evaluated {n}")
-    t_eval = time.perf_counter() - t0 - t_train
+    t_eval = time.perf_counter() - t0 - t_train - t_exact
     rows = [row(n, by_name[n], evals[n]) for n in names]
     for (exp, alg), r in zip(keys, rows, strict=True):
         r["experiment"], r["algorithm"] = exp, alg
     figs = [f for n in names for f in pictures(s.out, n, evals[n])]
     wall = time.perf_counter() - t0
-    report = write_report(s, rows, figs, wall, t_train, t_eval)
+    report = write_report(s, rows, figs, wall, t_train, t_eval, t_exact)
     return {"out": str(s.out), "report": str(report), "rows": rows, "wall_s": wall}
 
 
@@ -282,10 +285,29 @@ def kept_from(text: str, replaced: set[str]) -> tuple[dict[str, str], list[str]]
     return rows, pics
 
 
-def write_report(s: Settings, rows: list[dict], figs: list[str], wall, t_train, t_eval) -> Path:
+def evaluation_cost(ckpt: str, s: Settings) -> float:
+    """A run's evaluation cost in network multiply-adds if every path lived to the horizon
+    (:func:`_evaluate`'s sets and paths; the ensemble's policy costs K forwards per path and
+    step, a TD3 ensemble's K^2 twin-critic forwards): what orders the evaluations."""
+    from pirl_cli.jobs.critic import Critic
+
+    c = Critic.load(ckpt)
+    cs, ps = (c.system.eval_set(n) for n in c.system.eval_names()[:2])
+    paths_policy = s.paths_policy or policy_paths(ps.size)
+    hidden = [int(h) for h in c.cfg.network.hidden]
+    macs = sum(a * b for a, b in zip(hidden[:-1], hidden[1:], strict=True)) + 8 * hidden[0]
+    per_step = 2 * c.K + (2 * c.K * c.K if c.family == "td3" else 0)  # members + ensemble
+    n_steps = round(float(c.cfg.tau) / c.system.dt)
+    return float(cs.size * s.paths + ps.size * paths_policy) * n_steps * per_step * macs
+
+
+def write_report(s: Settings, rows: list[dict], figs: list[str], wall, t_train, t_eval,
+                 t_exact: float = 0.0) -> Path:
     lines = ["# pirl: the systems library against its ground truth", "",
-             f"Wall time: **{wall / 60:.1f} min** (training {t_train / 60:.1f} min, evaluation "
-             f"{t_eval / 60:.1f} min) on {platform.machine()} with {os.cpu_count()} cores, "
+             f"Wall time: **{wall / 60:.1f} min** (training {t_train / 60:.1f} min, exact "
+             f"solutions {t_exact / 60:.1f} min (cached after their first solve), evaluation "
+             f"{t_eval / 60:.1f} min: {100 * t_eval / wall:.0f}% of the wall time) on "
+             f"{platform.machine()} with {os.cpu_count()} cores, "
              f"torch {torch.__version__}. Each system: `pirl train +experiment=NAME` (its "
              f"documented default) with {s.seeds} seeds from {s.seed}"
              + (" (held out: whatever tuning the defaults had used seeds 0-15)"
