@@ -46,7 +46,7 @@ from pirl_cli.jobs.critic import FORWARDS, Critic
 
 # the printed table and the calibration figure live beside (re-exported: cli imports them here)
 from pirl_cli.jobs.evaluation_report import plot_calibration, print_evaluation  # noqa: F401
-from pirl_cli.jobs.montecarlo import exact_solution
+from pirl_cli.jobs.montecarlo import exact_solution, exact_values
 from pirl_cli.jobs.rundir import file_sha256
 from pirl_cli.learn.rng import derived_generator
 from pirl_cli.storage import atomic_h5, stamp
@@ -157,7 +157,7 @@ class _Context:
 
     def __init__(self, system, n_steps: int, cs: EvalSet, ps: EvalSet, sol, paths: int,
                  paths_policy: int, integrator: str, mc: bool, regret_paths: int, bar=None,
-                 forward: str = "fast"):
+                 forward: str = "fast", exact: dict | None = None):
         self.system, self.n_steps, self.cs, self.ps, self.sol = system, n_steps, cs, ps, sol
         self.forward = forward  # the simulated policies' network forward (FORWARDS)
         self.bar, self.done = bar, 0  # the Monte Carlo's progress: paths simulated so far
@@ -165,10 +165,9 @@ class _Context:
         self.mc, self.regret_paths = mc, regret_paths
         # the critic set's states in C minus T: where the headline critic MSEs are taken
         self.scored = (system.is_safe(cs.starts) & ~system.in_target(cs.starts)).numpy()
-        self.exact_c = sol.value(n_steps, cs.starts).double().numpy() if sol is not None \
-            else None
-        self.exact_p = sol.value(n_steps, ps.starts).double().numpy() if sol is not None \
-            else None
+        # Psi* on the two sets (``exact``: {set name: values}, None without an exact solution)
+        self.exact_c = None if exact is None else exact[cs.name]
+        self.exact_p = None if exact is None else exact[ps.name]
 
 
 def _mc(ctx: _Context, policy, es: EvalSet, paths: int, generators: list, what: str,
@@ -336,15 +335,22 @@ def evaluate_checkpoint(checkpoint: str | Path, tau: float | None = None, paths:
         ps = system.eval_set(policy_set or names[1])
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
-    sol = None
+    sol, exact_v = None, None
     if control_levels is None and critic.family == "td3":
         control_levels = TD3_CONTROL_LEVELS
     if exact and system.state_dim <= 3:
         _note(progress, f"evaluate: exact solution of {system.name} ({n_steps} steps; cached "
                         f"after its first solve)")
         try:
-            sol = exact_solution(system, n_steps, integrator, cache_dir,
-                                 control_levels=control_levels)
+            if regret_paths > 0:  # the regret needs the whole solution (its Q tables)
+                sol = exact_solution(system, n_steps, integrator, cache_dir,
+                                     control_levels=control_levels)
+                exact_v = {es.name: sol.value(n_steps, es.starts).double().numpy()
+                           for es in (cs, ps)}
+            else:  # the values on the two sets, from the value cache where it has them
+                exact_v, sol = exact_values(system, n_steps, {cs.name: cs.starts,
+                                                              ps.name: ps.starts},
+                                            integrator, cache_dir, control_levels)
         except (ValueError, NotImplementedError) as exc:  # e.g. a safe set DP cannot grid
             exact_note = f"no exact solution: {exc}"
         else:
@@ -359,7 +365,7 @@ def evaluate_checkpoint(checkpoint: str | Path, tau: float | None = None, paths:
              + (ps.starts.shape[0] * paths_policy if system.has_nominal else 0)) if mc else 0
     with Progress("evaluate", total, setting=progress, unit="paths") as bar:
         ctx = _Context(system, n_steps, cs, ps, sol, paths, paths_policy, integrator, mc,
-                       regret_paths, bar, policy_forward)
+                       regret_paths, bar, policy_forward, exact_v)
         with torch.no_grad():
             value = critic.value(tau, cs.starts).double().numpy()  # [K, S]
             actions = critic.actions(tau, cs.starts).double().numpy()  # [K, S, m]
@@ -457,7 +463,7 @@ def _ensemble(critic, ctx: _Context, tau, value, seed, members) -> dict:
     e["critic_min_grid"] = value.min(0)
     e["critic_max_grid"] = value.max(0)
     e["critic_max_mean_q_grid"] = q_mean
-    if ctx.sol is not None:
+    if ctx.exact_c is not None:
         e["band_coverage"] = float(np.mean((ctx.exact_c >= value.min(0))
                                            & (ctx.exact_c <= value.max(0))))
         with torch.no_grad():

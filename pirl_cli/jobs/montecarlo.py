@@ -71,6 +71,27 @@ def exact_solution(system, n_steps: int, integrator: str = "euler",
     return dp.solve(system, n_steps, integrator=integrator, progress=progress)
 
 
+def exact_values(system, n_steps: int, sets: dict, integrator: str = "euler",
+                 cache: str | Path | None = None, control_levels: int | None = None,
+                 progress=None) -> tuple[dict, dp.DPSolution | None]:
+    """``Psi*`` (:func:`exact_solution`'s) at the start states of named sets, ``{name:
+    starts}``, read from the value cache beside the cached solution where it holds them
+    (:func:`pirl_cli.truth.dp.storage.values_cached`): ``({name: values [S]}, the solution or
+    None where it was not read)``."""
+    from pirl_cli.truth.dp.storage import values_cached
+
+    if integrator not in dp.INTEGRATORS:
+        raise ConfigError(f"integrator={integrator!r} is invalid: use one of "
+                          f"{', '.join(dp.INTEGRATORS)}")
+    if control_levels is not None:
+        try:
+            system = dp.with_control_grid(system, control_levels)
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from None
+    return values_cached(system, n_steps, sets, cache_dir=cache_dir(cache),
+                         integrator=integrator, progress=progress)
+
+
 def set_from_cfg(cfg: DictConfig, system):
     """The start states of ``pirl montecarlo``: ``grid=NAME`` an evaluation set of the system
     (default: its policy set), ``grid=custom`` a grid over ``box`` (one ``[lo, hi]`` or fixed

@@ -100,3 +100,53 @@ def solve_cached(system, n_steps: int, *, cache_dir: str | os.PathLike,
     sol = solve(system, n_steps, progress=progress, **settings)
     save_solution(path, sol)
     return sol
+
+
+def values_cached(system, n_steps: int, sets: dict, *, cache_dir: str | os.PathLike,
+                  progress: Callable[[int, int], None] | None = None,
+                  **settings) -> tuple[dict[str, np.ndarray], DPSolution | None]:
+    """``V_N`` at the start states of named sets, ``{name: starts [S, n]}``, from the value
+    cache beside the cached solution (``<solution>.values.h5``: per set its starts and
+    values), without reading the solution where every set is there with the same starts;
+    otherwise the solution (:func:`solve_cached`) computes the missing ones and the cache
+    is rewritten. Returns ``(values [S] float64 per name, the solution or None where it was
+    not needed)``.
+
+    Why: reading a 3-D solution (every ``V_n`` of 2M nodes, 0.34 GB on dubins) and the first
+    interpolation on it took 7 s of each dubins evaluation; the values of the same sets are all
+    an evaluation reads from it.
+    """
+    import h5py
+    import torch
+
+    from pirl_cli.storage import atomic_h5
+
+    path, key = cache_path(system, n_steps, cache_dir, **settings)
+    side = path.with_suffix(".values.h5")
+    have: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    if side.exists() and path.exists():
+        try:
+            with h5py.File(side, "r") as f:
+                if f.attrs.get("key") == key:
+                    have = {n: (g["starts"][()], g["value"][()]) for n, g in f.items()}
+        except (OSError, KeyError, ValueError):
+            have = {}  # unreadable: recomputed and rewritten
+    out, sol = {}, None
+    for name, starts in sets.items():
+        st = np.asarray(torch.as_tensor(starts, dtype=torch.float64))
+        if name in have and have[name][0].shape == st.shape and np.array_equal(have[name][0], st):
+            out[name] = have[name][1]
+            continue
+        if sol is None:
+            sol = solve_cached(system, n_steps, cache_dir=cache_dir, progress=progress,
+                               **settings)
+        out[name] = sol.value(n_steps, torch.as_tensor(st)).double().numpy()
+        have[name] = (st, out[name])
+    if sol is not None:
+        with atomic_h5(side) as f:
+            f.attrs["key"] = key
+            for name, (st, v) in have.items():
+                g = f.create_group(name)
+                g.create_dataset("starts", data=st, track_times=False)
+                g.create_dataset("value", data=v, track_times=False)
+    return out, sol
