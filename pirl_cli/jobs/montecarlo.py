@@ -51,20 +51,27 @@ def set_threads(cfg: DictConfig) -> None:
         torch.set_num_threads(int(cfg.threads))
 
 
+def _reference_system(system, integrator: str, control_levels: int | None):
+    """The system whose DP is the exact reference: ``system``, or with a grid of
+    ``control_levels`` values per control input (ConfigErrors, one line, for bad values)."""
+    if integrator not in dp.INTEGRATORS:
+        raise ConfigError(f"integrator={integrator!r} is invalid: use one of "
+                          f"{', '.join(dp.INTEGRATORS)}")
+    if control_levels is not None:
+        try:
+            return dp.with_control_grid(system, control_levels)
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from None
+    return system
+
+
 def exact_solution(system, n_steps: int, integrator: str = "euler",
                    cache: str | Path | None = None, use_cache: bool = True,
                    progress=None, control_levels: int | None = None) -> dp.DPSolution:
     """``Psi*`` of the discrete-time chain by DP, cached by its settings; ``control_levels=L``:
     over a grid of ``L`` values per control input over the control box (``pirl solve
     control_levels=L``; the solution's system and greedy policy then carry that grid)."""
-    if integrator not in dp.INTEGRATORS:
-        raise ConfigError(f"integrator={integrator!r} is invalid: use one of "
-                          f"{', '.join(dp.INTEGRATORS)}")
-    if control_levels is not None:
-        try:
-            system = dp.with_control_grid(system, control_levels)
-        except ValueError as exc:
-            raise ConfigError(str(exc)) from None
+    system = _reference_system(system, integrator, control_levels)
     if use_cache:
         return dp.solve_cached(system, n_steps, cache_dir=cache_dir(cache), integrator=integrator,
                                progress=progress)
@@ -80,14 +87,7 @@ def exact_values(system, n_steps: int, sets: dict, integrator: str = "euler",
     None where it was not read)``."""
     from pirl_cli.truth.dp.storage import values_cached
 
-    if integrator not in dp.INTEGRATORS:
-        raise ConfigError(f"integrator={integrator!r} is invalid: use one of "
-                          f"{', '.join(dp.INTEGRATORS)}")
-    if control_levels is not None:
-        try:
-            system = dp.with_control_grid(system, control_levels)
-        except ValueError as exc:
-            raise ConfigError(str(exc)) from None
+    system = _reference_system(system, integrator, control_levels)
     return values_cached(system, n_steps, sets, cache_dir=cache_dir(cache),
                          integrator=integrator, progress=progress)
 
