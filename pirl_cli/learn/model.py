@@ -370,14 +370,50 @@ class EnsembleMLP(nn.Module):
 
         ``fast``: the activation's inference form (:attr:`Activation.fast`, e.g.
         :func:`tanh_inplace`; not differentiable), for the policies a Monte Carlo simulates."""
+        if fast:
+            return self._forward_fast(layers, s)
         B = s.shape[1]
         a = self.encode(pad_rows(s))
         last = len(layers) - 1
-        phi = (self.act.fast or self._phi) if fast else self._phi
+        phi = self._phi
         for i, (w, b) in enumerate(layers):
             a = torch.baddbmm(b, a, w)
             if i < last:
                 a = phi(a)
+        return a if a.shape[1] == B else a[:, :B]
+
+    def _forward_fast(self, layers: list[tuple[Tensor, Tensor]], s: Tensor) -> Tensor:
+        """The inference form of :meth:`forward_layers` (no gradient; the same function up to
+        rounding, ``tests/test_fast_forward.py``), for the policies a Monte Carlo simulates.
+
+        - tanh networks run on sigmoids: with ``a = tanh(z) = 2 u - 1``, ``u = sigmoid(2 z)``,
+          a layer that reads ``a`` reads ``u`` through ``(2 W, b - 1^T W)`` (``a W = u (2 W) -
+          1^T W``), and a layer that feeds a tanh is scaled by 2 (``u = sigmoid(2 z)``), so
+          each hidden layer is one product and one in-place sigmoid (``torch.tanh`` took 3-4.5
+          ns per float32 element on the CPU measured, ``torch.sigmoid`` 0.2-0.7); other
+          activations use their :attr:`Activation.fast` form or ``phi``;
+        - the output layer (as many columns as actions) is taken as its transpose,
+          ``Q^T = W^T a^T + b^T``, and copied back: MKL's batched product with a narrow output
+          runs at a tenth of its speed (32 -> 5 with the argmax: 0.15 ms instead of 0.29 for
+          8 x 1024 rows).
+        """
+        B = s.shape[1]
+        a = self.encode(pad_rows(s))
+        last = len(layers) - 1
+        sig = self.act.fast is tanh_inplace
+        phi = self.act.fast or self._phi
+        for i, (w, b) in enumerate(layers):
+            if sig:
+                if i > 0:  # the input is u = (a + 1) / 2
+                    w, b = 2.0 * w, b - w.sum(1, keepdim=True)
+                if i < last:  # feeds a tanh: u = sigmoid(2 z)
+                    w, b = 2.0 * w, 2.0 * b
+            if i == last:
+                a = torch.baddbmm(b.transpose(1, 2), w.transpose(1, 2).contiguous(),
+                                  a.transpose(1, 2)).transpose(1, 2).contiguous()
+                break
+            a = torch.baddbmm(b, a, w)
+            a = torch.sigmoid(a, out=a) if sig else phi(a)
         return a if a.shape[1] == B else a[:, :B]
 
     def reference_jet(
