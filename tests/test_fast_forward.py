@@ -135,3 +135,22 @@ def test_threads_change_nothing(run):
     for (pa, sa), (pb, sb) in zip(*runs, strict=True):
         np.testing.assert_array_equal(pa, pb)
         np.testing.assert_array_equal(sa, sb)
+
+
+def test_threads_change_nothing_on_reach_avoid():
+    """The per-stream noise draws and the reach/leave bookkeeping on threads: same counts."""
+    from pirl_cli.systems.reach1d import Reach1D
+
+    system = Reach1D()
+    es = system.eval_set(system.eval_names()[0])
+
+    def pol(n_rem, x):  # three policies: the constant controls -1, 0, 1 (one per stream)
+        return torch.tensor([-1.0, 0.0, 1.0], dtype=x.dtype)[:, None, None].expand(
+            x.shape[0], x.shape[1], 1)
+
+    gens = lambda: [torch.Generator().manual_seed(7 + j) for j in range(3)]  # noqa: E731
+    runs = [mc.safety_probabilities(system, pol, es.starts, 8, 50, generators=gens(), chunk=64,
+                                    threads=t) for t in (1, 3)]
+    for (pa, _), (pb, _) in zip(*runs, strict=True):
+        np.testing.assert_array_equal(pa, pb)
+    assert len({tuple(p) for p, _ in runs[0]}) == 3  # three different policies

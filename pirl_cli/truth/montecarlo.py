@@ -310,6 +310,14 @@ def safety_probabilities(
     pool = ThreadPoolExecutor(workers) if workers > 1 else None
     if pool is not None:
         torch.set_num_threads(1)
+
+    def each(fn: Callable[[int], object]) -> list:
+        """``[fn(j) for j in range(J)]``, on the pool where there is one (the streams'
+        generators, rows and counts are their own)."""
+        if pool is None or J == 1:
+            return [fn(j) for j in range(J)]
+        return list(pool.map(fn, range(J)))
+
     try:
         with torch.no_grad():
             for r0 in range(0, total, batch_size):
@@ -329,8 +337,8 @@ def safety_probabilities(
                         break
                     # each stream's noise for its own surviving paths (as a standalone run
                     # draws it)
-                    xis = [torch.randn(b, w, generator=g, dtype=dtype) if b else None
-                           for b, g in zip(sizes, generators, strict=True)]
+                    xis = each(lambda j, sizes=sizes: torch.randn(  # noqa: E731
+                        sizes[j], w, generator=generators[j], dtype=dtype) if sizes[j] else None)
                     new = [torch.empty_like(a) for a in xs]
 
                     def block(c0: int, k: int = k, sizes: list = sizes, xs: list = xs,
@@ -365,9 +373,11 @@ def safety_probabilities(
                     else:
                         for c0 in blocks:
                             block(c0)
-                    for j in range(J):
+                    def settle(j: int, sizes: list = sizes, new: list = new, xs: list = xs,
+                               sidxs: list = sidxs, counts: torch.Tensor = counts) -> None:
+                        """Stream ``j``'s paths that left C (or reached T) leave its rows."""
                         if not sizes[j]:
-                            continue
+                            return
                         x, sidx = new[j], sidxs[j]
                         ok = system.is_safe(x)
                         if reach:
@@ -378,6 +388,8 @@ def safety_probabilities(
                         if not bool(ok.all()):
                             x, sidx = x[ok], sidx[ok]
                         xs[j], sidxs[j] = x, sidx
+
+                    each(settle)
                 if not reach:  # safe to the end
                     for j in range(J):
                         counts[j] += torch.bincount(sidxs[j], minlength=n_starts)
