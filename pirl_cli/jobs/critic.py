@@ -49,6 +49,9 @@ def _inputs(h, x: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
 class Critic:
     """The K members of one checkpoint (use :meth:`load`)."""
 
+    # rows per Monte Carlo block for the ensemble's policy (None: the simulation's default)
+    ENSEMBLE_BLOCK_ROWS: int | None = None
+
     def __init__(self, cfg: DictConfig, system: System, seeds: list[int],
                  episodes: np.ndarray, path: Path):
         self.cfg, self.system = cfg, system
@@ -129,6 +132,8 @@ class Critic:
                     return self._ensemble_actions_h(h, x, fast).to(x.dtype)
                 return self._actions_h(h, x, member, fast).to(x.dtype)
 
+        if member == "ensemble" and self.ENSEMBLE_BLOCK_ROWS:
+            pol.block_rows = self.ENSEMBLE_BLOCK_ROWS  # truth.montecarlo's block size
         return pol
 
     def members_policy(self, forward: str = "fast"):
@@ -241,6 +246,11 @@ class DQNCritic(Critic):
 
 class TD3Critic(Critic):
     """Twin critics ``Q_i([h, x, a])`` and an actor ``pi([h, x])`` per member."""
+
+    # the ensemble's policy evaluates 2 K critics at each of the K members' controls: blocks of
+    # 2048 rows keep that in the cache (K = 8, beard: 166 ms per 16384 rows against 256 in
+    # blocks of 8192)
+    ENSEMBLE_BLOCK_ROWS = 2048
 
     def __init__(self, cfg, system, seeds, episodes, path, weights: dict, actor: dict):
         super().__init__(cfg, system, seeds, episodes, path)

@@ -202,6 +202,8 @@ def safety_probability(
             )
         return u.unsqueeze(0)
 
+    if getattr(policy, "block_rows", None):
+        one.block_rows = policy.block_rows
     (p, se), = safety_probabilities(
         system, one, starts, n_steps, paths,
         integrator=integrator, substeps=substeps, generators=[generator],
@@ -241,7 +243,8 @@ def safety_probabilities(
     the ``J'`` streams that still have rows in the block (``streams``: their indices, a
     ``LongTensor [J']``), so that streams whose paths have all ended cost nothing.
     ``chunk`` (None: whole batches) bounds the rows of a block over all streams: each stream
-    hands over ``max(MIN_CHUNK, chunk // J)`` rows at once (rounded up to 16).
+    hands over ``max(MIN_CHUNK, chunk // J)`` rows at once (rounded up to 16); a policy with
+    an attribute ``block_rows`` lowers ``chunk`` to it.
     ``threads``: as for :func:`safety_probability`.
     Returns one ``(p, se)`` per stream.
     """
@@ -268,6 +271,9 @@ def safety_probabilities(
     chunk = batch_size if chunk is None else chunk
     if int(chunk) != chunk or chunk < 1:
         raise ValueError(f"chunk must be an integer >= 1, got {chunk!r}")
+    # a policy may ask for smaller blocks (``block_rows``: an ensemble's policy whose forward
+    # multiplies the rows, jobs/critic.py)
+    chunk = min(chunk, int(getattr(policy, "block_rows", None) or chunk))
     # rows per stream and block, a multiple of 16 (the network's row alignment)
     chunk = -(-max(min(int(chunk), MIN_CHUNK), int(chunk) // J) // 16) * 16
     subsets = bool(getattr(policy, "streams", False))
