@@ -170,9 +170,10 @@ class Critic:
 
 
 # the network forward of the policies that Monte Carlo simulates (evaluate's and montecarlo's
-# ``policy_forward``): ``fast`` evaluates tanh as ``2 sigmoid(2 z) - 1`` (5-10x faster on the CPU
-# measured; within 1.8e-7 of torch.tanh, so a greedy action can differ only where two actions'
-# Q are that close: README "Evaluation speed"), ``exact`` is the training forward bit for bit
+# ``policy_forward``): ``fast`` runs a tanh network on sigmoids (``tanh z = 2 sigmoid(2 z) - 1``
+# folded into the weights, learn/model.py ``EnsembleMLP._forward_fast``; the same function up to
+# float32 rounding, so a greedy action can differ only where two actions' Q are within ~1e-6:
+# README "Evaluation speed"), ``exact`` is the training forward bit for bit
 FORWARDS = ("fast", "exact")
 
 

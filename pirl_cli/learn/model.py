@@ -181,7 +181,9 @@ def tanh_inplace(z: Tensor) -> Tensor:
     differs from ``torch.tanh`` by at most 1.8e-7 in float32 (absolute, 3 ulp of 1; relative
     accuracy is lost only where ``|tanh z|`` is itself below ~1e-7, where no later layer can see
     it). For inference only (the policies that Monte Carlo simulates): training's forward, jet
-    and reverse pass keep ``torch.tanh`` (``tests/test_fast_forward.py``).
+    and reverse pass keep ``torch.tanh`` (``tests/test_fast_forward.py``). A whole tanh network
+    goes further in :meth:`EnsembleMLP._forward_fast`, which folds the ``2 z`` and the ``2 u -
+    1`` into the weights and leaves one sigmoid per hidden layer.
     """
     z.mul_(2.0)
     torch.sigmoid(z, out=z)
