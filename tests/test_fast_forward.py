@@ -83,6 +83,33 @@ def test_fast_greedy_differs_only_at_near_ties(run):
         assert flipped.float().mean().item() < 1e-3
 
 
+def test_actions_first_output_is_the_same_numbers(run):
+    """``forward_fast_t`` is the fast forward's ``Q`` with the actions first, bit for bit, and
+    the greedy policies read from it pick what ``argmax(-1)`` of the ``[K, B, A]`` layout picks
+    (members and the members' mean), so no Monte Carlo stream moves."""
+    critic = Critic.load(run)
+    g = torch.Generator().manual_seed(4)
+    s = torch.randn(critic.K, 1001, 1 + critic.system.state_dim, generator=g)
+    with torch.no_grad():
+        q = critic.model(s, None, True)  # [K, B, A]
+        qt = critic.model.forward_fast_t(s)  # [K, A, B]
+    assert qt.shape == (critic.K, q.shape[2], 1001)
+    assert torch.equal(qt.transpose(1, 2), q)
+    acts = critic.system.actions.to(q.dtype)
+    assert torch.equal(critic._greedy(s, None, True), acts[q.argmax(-1)])
+    assert torch.equal(critic._greedy(s, None, True, mean=True), acts[q.mean(0).argmax(-1)])
+
+
+def test_argmax_rows_is_argmax_with_its_ties():
+    from pirl_cli.jobs.critic import argmax_rows
+
+    g = torch.Generator().manual_seed(5)
+    qt = torch.randint(0, 4, (3, 5, 777), generator=g).float()  # many ties
+    assert torch.equal(argmax_rows(qt), qt.argmax(-2))
+    qt = torch.randn(2, 7, 100, generator=g)
+    assert torch.equal(argmax_rows(qt), qt.argmax(-2))
+
+
 def test_only_streams_with_rows_are_handed_over(run):
     """A streams-capable policy (given only the members with rows left) and the same policy
     without that ability (given every member, padded) give the same numbers."""

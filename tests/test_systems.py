@@ -197,6 +197,21 @@ def test_cartpole_diffusion_only_on_velocities(systems):
     assert torch.equal(sig[0], expected) and s.sigma_diag is None
 
 
+def test_constant_sigma_step_is_the_per_row_matrix_step(systems):
+    """The step's one product ``xi sigma^T`` (``sigma_constant``) is the per-row
+    ``sigma(x, u) xi`` bit for bit on cart-pole (one nonzero per row: each entry rounds once),
+    so no Monte Carlo stream moves."""
+    s = systems["cartpole"]
+    g = torch.Generator().manual_seed(3)
+    x = s.omega_P.from_unit(torch.rand(257, 4, generator=g, dtype=torch.float64))
+    u = s.actions[torch.randint(len(s.actions), (257,), generator=g)]
+    xi = torch.randn(257, 2, generator=g, dtype=torch.float64)
+    per_row = (s.diffusion(x, u) @ xi.unsqueeze(-1)).squeeze(-1)
+    want = s.wrap(x + s.dt * s.drift(x, u) + s.dt ** 0.5 * per_row)
+    assert s.sigma_constant is not None
+    assert torch.equal(s.step_euler(x, u, xi), want)
+
+
 def test_interval_control_noise(systems):
     s = Interval(control_noise=0.5)
     assert s.sigma_diag is None and not s.has_closed_form

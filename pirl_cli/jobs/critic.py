@@ -177,6 +177,20 @@ class Critic:
 FORWARDS = ("fast", "exact")
 
 
+def argmax_rows(qt: torch.Tensor) -> torch.Tensor:
+    """``qt.argmax(-2)`` for ``qt [..., A, L]`` (ties: the lowest index, as argmax) by ``A - 1``
+    elementwise comparisons of rows of length ``L``: torch's argmax over a non-innermost axis
+    took 0.7 ms for ``[8, 5, 1024]``, these 0.05 (and ``argmax(-1)`` of the ``[8, 1024, 5]``
+    copy 0.08 plus the copy)."""
+    best = qt.select(-2, 0).clone()
+    idx = torch.zeros(best.shape, dtype=torch.long)
+    for a in range(1, qt.shape[-2]):
+        row = qt.select(-2, a)
+        idx.masked_fill_(row > best, a)
+        torch.maximum(best, row, out=best)
+    return idx
+
+
 def _fast(forward: str) -> bool:
     if forward not in FORWARDS:
         raise ValueError(f"policy_forward={forward!r} is unknown; allowed: {', '.join(FORWARDS)}")
@@ -231,18 +245,34 @@ class DQNCritic(Critic):
         s = torch.cat((h.to(dtype)[:, None], x.to(dtype)), dim=-1)
         return self.model(s.unsqueeze(0).expand(theta.shape[0], -1, -1), theta, fast)
 
+    def _greedy(self, s: torch.Tensor, theta: torch.Tensor | None, fast: bool,
+                mean: bool = False) -> torch.Tensor:
+        """The greedy actions of the networks ``theta`` at ``s [J, L, 1 + n]``: ``[J, L, m]``
+        (``mean``: of their mean Q, ``[L, m]``). Ties: the lowest index. The fast forward's
+        Q comes actions first (``[J, A, L]``, :meth:`EnsembleMLP.forward_fast_t`), the same
+        numbers, so the same argmax."""
+        if fast:
+            qt = self.model.forward_fast_t(s, theta)
+            idx = argmax_rows(qt.mean(0) if mean else qt)
+        else:
+            q = self.model(s, theta)
+            idx = q.mean(0).argmax(-1) if mean else q.argmax(-1)
+        return self.system.actions.to(self.model.theta.dtype)[idx]
+
+    def _s_h(self, h: torch.Tensor, x: torch.Tensor, k: int) -> torch.Tensor:
+        dtype = self.model.theta.dtype
+        s = torch.cat((h.to(dtype)[:, None], x.to(dtype)), dim=-1)
+        return s.unsqueeze(0).expand(k, -1, -1)
+
     def _actions_h(self, h, x, member, fast=False):
-        q = self._q_h(h, x, self.model.theta[member:member + 1], fast)[0]
-        return self.system.actions.to(q.dtype)[q.argmax(-1)]  # ties: the lowest index
+        return self._greedy(self._s_h(h, x, 1), self.model.theta[member:member + 1], fast)[0]
 
     def _ensemble_actions_h(self, h, x, fast=False):
-        q = self._q_h(h, x, self.model.theta, fast).mean(0)
-        return self.system.actions.to(q.dtype)[q.argmax(-1)]
+        return self._greedy(self._s_h(h, x, self.K), self.model.theta, fast, mean=True)
 
     def _members_actions_s(self, s, fast=False, streams=None):
         theta = None if streams is None else self.model.theta[streams]
-        q = self.model(s, theta, fast)  # [J, L, A]
-        return self.system.actions.to(q.dtype)[q.argmax(-1)]
+        return self._greedy(s, theta, fast)  # [J, L, m]
 
 
 class TD3Critic(Critic):

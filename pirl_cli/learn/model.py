@@ -384,7 +384,15 @@ class EnsembleMLP(nn.Module):
                 a = phi(a)
         return a if a.shape[1] == B else a[:, :B]
 
-    def _forward_fast(self, layers: list[tuple[Tensor, Tensor]], s: Tensor) -> Tensor:
+    def forward_fast_t(self, s: Tensor, theta: Tensor | None = None) -> Tensor:
+        """The fast forward's ``Q(s, .)`` as it comes out of the output layer, actions first:
+        ``[K, out_dim, B]`` (``[K, B, out_dim]`` transposed, the same numbers). A greedy policy
+        compares its rows elementwise there (:func:`pirl_cli.jobs.critic.argmax_rows`) instead
+        of copying back and taking ``argmax(-1)``."""
+        return self._forward_fast(self.effective_layers(theta), s, transposed=True)
+
+    def _forward_fast(self, layers: list[tuple[Tensor, Tensor]], s: Tensor,
+                      transposed: bool = False) -> Tensor:
         """The inference form of :meth:`forward_layers` (no gradient; the same function up to
         rounding, ``tests/test_fast_forward.py``), for the policies a Monte Carlo simulates.
 
@@ -395,9 +403,9 @@ class EnsembleMLP(nn.Module):
           ns per float32 element on the CPU measured, ``torch.sigmoid`` 0.2-0.7); other
           activations use their :attr:`Activation.fast` form or ``phi``;
         - the output layer (as many columns as actions) is taken as its transpose,
-          ``Q^T = W^T a^T + b^T``, and copied back: MKL's batched product with a narrow output
-          runs at a tenth of its speed (32 -> 5 with the argmax: 0.15 ms instead of 0.29 for
-          8 x 1024 rows).
+          ``Q^T = W^T a^T + b^T``, and copied back (``transposed``: not copied, ``[K, out_dim,
+          B]``): MKL's batched product with a narrow output runs at a tenth of its speed
+          (32 -> 5 with the argmax: 0.15 ms instead of 0.29 for 8 x 1024 rows).
         """
         B = s.shape[1]
         a = self.encode(pad_rows(s))
@@ -411,8 +419,11 @@ class EnsembleMLP(nn.Module):
                 if i < last:  # feeds a tanh: u = sigmoid(2 z)
                     w, b = 2.0 * w, 2.0 * b
             if i == last:
-                a = torch.baddbmm(b.transpose(1, 2), w.transpose(1, 2).contiguous(),
-                                  a.transpose(1, 2)).transpose(1, 2).contiguous()
+                qt = torch.baddbmm(b.transpose(1, 2), w.transpose(1, 2).contiguous(),
+                                   a.transpose(1, 2))
+                if transposed:
+                    return qt if qt.shape[2] == B else qt[:, :, :B]
+                a = qt.transpose(1, 2).contiguous()
                 break
             a = torch.baddbmm(b, a, w)
             a = torch.sigmoid(a, out=a) if sig else phi(a)

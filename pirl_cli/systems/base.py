@@ -226,6 +226,15 @@ class System:
         ``None`` (the default) for any other diffusion."""
         return None
 
+    @property
+    def sigma_constant(self) -> torch.Tensor | None:
+        """``[n, w]`` if ``sigma`` is the same matrix at every state and control but not
+        diagonal (cart-pole's two noise directions, a YAML's ``sigma: [[...], ...]``): the
+        Euler--Maruyama step then takes the noise of all rows as one product ``xi sigma^T``
+        instead of a ``[n, w]`` matrix per row (issue 22 item 3). ``None`` (the default)
+        otherwise."""
+        return None
+
     def signed_distance(self, x: torch.Tensor) -> torch.Tensor:
         """``dist(x, C^c)`` for ``x`` in ``C`` and ``-dist(x, C)`` outside: ``> 0`` iff safe."""
         raise NotImplementedError
@@ -338,6 +347,8 @@ class System:
         sd = self.sigma_diag
         if sd is not None:  # constant diagonal sigma: no matmul
             noise = sd.to(x) * xi
+        elif (S := self.sigma_constant) is not None:  # constant sigma: one [N, w] x [w, n]
+            noise = xi @ S.to(x).T
         else:
             noise = (self.diffusion(x, u) @ xi.unsqueeze(-1)).squeeze(-1)
         return self.wrap(x + self.dt * self.drift(x, u) + (self.dt ** 0.5) * noise)

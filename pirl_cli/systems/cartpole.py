@@ -133,9 +133,16 @@ class CartPole(System):
         return torch.stack((x[..., 1], x_acc, x[..., 3], th_acc), dim=-1)
 
     def diffusion(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        s = torch.zeros(4, 2, dtype=x.dtype, device=x.device)
+        return self.sigma_constant.to(x).expand(*x.shape[:-1], 4, 2)
+
+    @property
+    def sigma_constant(self) -> torch.Tensor:
+        """Noise on the two accelerations: ``sigma[1, 0] = sigma_xdot``, ``sigma[3, 1] =
+        sigma_thetadot``, zeros elsewhere (one nonzero per row, so the step's product ``xi
+        sigma^T`` rounds each entry once, as the per-row matrix did)."""
+        s = torch.zeros(4, 2, dtype=torch.float64)
         s[1, 0], s[3, 1] = self.sigma[0], self.sigma[1]
-        return s.expand(*x.shape[:-1], 4, 2)
+        return s
 
     def signed_distance(self, x: torch.Tensor) -> torch.Tensor:
         return torch.minimum(self.x_max - x[..., 0].abs(), self.theta_max - x[..., 2].abs())

@@ -46,11 +46,15 @@ def _matrix_class(cls: type) -> type:
                 return torch.diagonal(S).clone()
             return None
 
+        def sigma_constant(self) -> torch.Tensor:
+            return self.noise_matrix
+
         def describe(self) -> dict:
             return {**cls.describe(self), "sigma": self.noise_matrix.tolist()}
 
         _CLASSES[cls] = type(cls.__name__, (cls,), {
             "diffusion": diffusion, "sigma_diag": property(sigma_diag),
+            "sigma_constant": property(sigma_constant),
             "describe": describe, "step_euler": System.step_euler,
             "closed_form": System.closed_form, "__module__": cls.__module__,
             "__doc__": f"{cls.__doc__ or cls.__name__} (constant noise matrix sigma)"})
