@@ -10,6 +10,8 @@ member: null        # policy=checkpoint: null = every member, an index, or ensem
                     # the members' mean Q)
 policy_forward: fast  # policy=checkpoint: the network's inference forward (tanh as
                     # 2 sigmoid(2z) - 1, 5-10x faster) | exact (the training forward bit for bit)
+mc_noise: float32   # the dtype the noise is drawn in: float32 (5.7x cheaper draws; the rounding
+                    # is far below any standard error) | float64 (the streams before it)
 u: 0.0              # policy=constant: the control value
 control_levels: null  # policy=optimal: the DP over a grid of this many values per control input
                     # over system.control_box (as pirl solve control_levels=L); null: the

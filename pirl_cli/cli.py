@@ -153,6 +153,7 @@ def evaluate(
       critic_set=null policy_set=null   other evaluation sets of the system
       control_levels=null  the DP over a control grid (TD3 checkpoints: 11)
       policy_forward=fast  fast | exact: the simulated policies' network forward
+      mc_noise=float32     float32 | float64: the dtype the noise is drawn in
       progress=null        null: a bar on a terminal; true: always; false: never
     """
     from pirl_cli.jobs.evaluate import evaluate_checkpoint, parse_settings, print_evaluation
@@ -186,6 +187,7 @@ def montecarlo(
       checkpoint=PATH      policy=checkpoint: a checkpoint.h5
       member=null          policy=checkpoint: null (all), an index, or ensemble
       policy_forward=fast  policy=checkpoint: fast | exact network forward
+      mc_noise=float32     float32 | float64: the dtype the noise is drawn in
       u=0.0                policy=constant: the control
       control_levels=null  policy=optimal: the DP over a control grid
       grid=null            an evaluation set (null: the policy set), or custom

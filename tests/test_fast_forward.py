@@ -150,6 +150,29 @@ def test_policy_forward_recorded_and_validated(run):
     assert "Traceback" not in res.stderr + res.stdout
 
 
+def test_mc_noise_recorded_and_validated(run, tmp_path):
+    """``mc_noise`` (the dtype the Monte Carlo's noise is drawn in): recorded in evaluation.h5,
+    another stream than the default's, and a bad value is one line on evaluate and
+    montecarlo."""
+    from pirl_cli.jobs.evaluate import evaluate_checkpoint
+
+    kw = dict(paths=20, paths_policy=5, exact=False)
+    a = evaluate_checkpoint(run, **kw)
+    with h5py.File(run.with_name("evaluation.h5")) as f:
+        assert f.attrs["mc_noise"] == "float32"
+    b = evaluate_checkpoint(run, mc_noise="float64", **kw)
+    with h5py.File(run.with_name("evaluation.h5")) as f:
+        assert f.attrs["mc_noise"] == "float64"
+    assert a["members"][0]["policy_mc_mean"] != b["members"][0]["policy_mc_mean"]
+    for args in (("evaluate", str(run), "mc_noise=float16"),
+                 ("montecarlo", "mc_noise=float16", f"hydra.run.dir={tmp_path / 'mc'}")):
+        res = invoke_cli(*args)
+        out = res.stderr + res.stdout
+        assert res.returncode != 0 and "mc_noise='float16' is invalid" in out, out
+        assert "Traceback" not in out
+    assert not (tmp_path / "mc").exists()  # refused at validation: no run directory
+
+
 def test_threads_change_nothing(run):
     """The blocks of a step on 1 or 3 Python threads (one torch thread each): same numbers."""
     critic = Critic.load(run)

@@ -120,19 +120,50 @@ def test_batches_and_bookkeeping():
     np.testing.assert_array_equal(p, [1.0, 0.0, 1.0, 0.0])  # 0.3 + 0.75 = 1.05
 
 
-def test_brownian_motion_matches_exact_dp():
-    # driftless: x2' = x2 + sqrt(dt) s xi; DP of the same chain is exact up to ~1e-5
+@pytest.mark.parametrize("noise", ["float32", "float64"])
+def test_brownian_motion_matches_exact_dp(noise):
+    # driftless: x2' = x2 + sqrt(dt) s xi; DP of the same chain is exact up to ~1e-5; with the
+    # noise drawn in either dtype
     sys = Drift2D(s1=0.5, s2=1.0)
     n_steps, paths = 10, 20000
     sol = dp.solve(sys, n_steps, resolution=[3, 801], box=[[-1, 1], [-1, 1]])
     starts = torch.tensor([[0.0, 0.0], [0.0, 0.5], [0.3, -0.9], [0.0, 0.97]])
     p, se = mc.safety_probability(sys, mc.constant_policy(sys, 0.0), starts, n_steps, paths,
-                                  generator=gen(3))
+                                  generator=gen(3), noise=noise)
     v = sol.value(n_steps, starts.double()).numpy()
     se_v = np.sqrt(v * (1 - v) / paths)
     assert np.all(v > 0.01) and np.all(v < 0.9)  # non-trivial probabilities
     assert np.all(np.abs(p - v) <= 4 * se_v), (p, v, se_v)
     np.testing.assert_allclose(se, np.sqrt(p * (1 - p) / paths))
+
+
+@pytest.mark.parametrize("noise", ["float32", "float64"])
+def test_noise_is_drawn_in_its_dtype(noise):
+    """The chain by hand: per step, ``randn(alive, w)`` in the ``noise`` dtype from the one
+    generator, used in float64 by the step, unsafe paths dropped in order; float32 is the
+    default and another stream than float64."""
+    sys = Drift2D(c=0.3, s1=0.2, s2=0.6)
+    starts = torch.tensor([[0.0, 0.0], [0.1, 0.6], [0.0, -0.8]], dtype=torch.float64)
+    n_steps, paths = 6, 50
+    p, _ = mc.safety_probability(sys, mc.constant_policy(sys, 0.0), starts, n_steps, paths,
+                                 generator=gen(9), noise=noise)
+    g = gen(9)
+    sidx = torch.arange(3 * paths) // paths
+    x = starts[sidx]
+    u = torch.zeros(1, 1, dtype=torch.float64)
+    for _ in range(n_steps):
+        xi = torch.randn(x.shape[0], 2, generator=g, dtype=mc.NOISE_DTYPES[noise]).double()
+        x = sys.step_euler(x, u.expand(x.shape[0], 1), xi)
+        ok = sys.is_safe(x)
+        x, sidx = x[ok], sidx[ok]
+    want = torch.bincount(sidx, minlength=3).double().numpy() / paths
+    np.testing.assert_array_equal(p, want)
+    default, _ = mc.safety_probability(sys, mc.constant_policy(sys, 0.0), starts, n_steps,
+                                       paths, generator=gen(9))
+    assert np.array_equal(default, p) == (noise == mc.NOISE == "float32")
+    with pytest.raises(ValueError, match="noise='float16' is unknown"):
+        mc.safety_probability(sys, mc.constant_policy(sys, 0.0), starts, 1, 1,
+                              generator=gen(), noise="float16")
 
 
 def test_beard_nominal_statistics_and_seed_repeat():

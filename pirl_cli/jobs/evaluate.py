@@ -51,14 +51,19 @@ from pirl_cli.jobs.rundir import file_sha256
 from pirl_cli.learn.rng import derived_generator
 from pirl_cli.storage import atomic_h5, stamp
 from pirl_cli.systems.evalsets import EvalSet, mean_se
-from pirl_cli.truth.montecarlo import safety_probabilities, safety_probability
+from pirl_cli.truth.montecarlo import (
+    NOISE,
+    NOISE_DTYPES,
+    safety_probabilities,
+    safety_probability,
+)
 from pirl_cli.truth.regret import regret_decomposition
 
 EVAL_FORMAT = "pirl-evaluation"
 SETTINGS = {"tau": None, "paths": 1000, "paths_policy": 100, "seed": 0,
             "integrator": "euler", "mc": True, "exact": True, "cache_dir": None,
             "regret_paths": 0, "critic_set": None, "policy_set": None, "control_levels": None,
-            "policy_forward": "fast", "progress": None}
+            "policy_forward": "fast", "mc_noise": NOISE, "progress": None}
 # the exact reference of a TD3 checkpoint (control_levels=null): the DP over this many values per
 # control input over the control box, its continuous-control optimum up to that grid
 TD3_CONTROL_LEVELS = 11
@@ -107,7 +112,7 @@ def parse_settings(args: list[str]) -> dict:
     casts = {"tau": float, "paths": int, "paths_policy": int, "seed": int,
              "integrator": str, "mc": bool, "exact": bool, "cache_dir": str,
              "regret_paths": int, "critic_set": str, "policy_set": str, "control_levels": int,
-             "policy_forward": str, "progress": str}
+             "policy_forward": str, "mc_noise": str, "progress": str}
     for key, cast in casts.items():
         if out[key] is None:
             continue
@@ -132,6 +137,10 @@ def parse_settings(args: list[str]) -> dict:
         raise ConfigError(f"policy_forward={out['policy_forward']!r} is invalid: use "
                           f"{' or '.join(FORWARDS)} (the network forward of the simulated "
                           f"policies)")
+    if out["mc_noise"] not in NOISE_DTYPES:
+        raise ConfigError(f"mc_noise={out['mc_noise']!r} is invalid: use "
+                          f"{' or '.join(NOISE_DTYPES)} (the dtype the Monte Carlo's noise is "
+                          f"drawn in)")
     if out["regret_paths"] < 0:
         raise ConfigError(f"regret_paths={out['regret_paths']} is invalid: need 0 (off) or "
                           f"the number of paths per start of the regret decomposition")
@@ -157,9 +166,10 @@ class _Context:
 
     def __init__(self, system, n_steps: int, cs: EvalSet, ps: EvalSet, sol, paths: int,
                  paths_policy: int, integrator: str, mc: bool, regret_paths: int, bar=None,
-                 forward: str = "fast", exact: dict | None = None):
+                 forward: str = "fast", exact: dict | None = None, noise: str = NOISE):
         self.system, self.n_steps, self.cs, self.ps, self.sol = system, n_steps, cs, ps, sol
         self.forward = forward  # the simulated policies' network forward (FORWARDS)
+        self.noise = noise  # the dtype the Monte Carlo's noise is drawn in (NOISE_DTYPES)
         self.bar, self.done = bar, 0  # the Monte Carlo's progress: paths simulated so far
         self.paths, self.paths_policy, self.integrator = paths, paths_policy, integrator
         self.mc, self.regret_paths = mc, regret_paths
@@ -184,11 +194,11 @@ def _mc(ctx: _Context, policy, es: EvalSet, paths: int, generators: list, what: 
     if members:
         out = safety_probabilities(ctx.system, policy, es.starts, ctx.n_steps, paths,
                                    integrator=ctx.integrator, generators=generators,
-                                   progress=tick)
+                                   progress=tick, noise=ctx.noise)
     else:
         out = [safety_probability(ctx.system, policy, es.starts, ctx.n_steps, paths,
                                   integrator=ctx.integrator, generator=generators[0],
-                                  progress=tick)]
+                                  progress=tick, noise=ctx.noise)]
     ctx.done = base + len(generators) * int(es.starts.shape[0]) * paths
     return out
 
@@ -293,7 +303,7 @@ def evaluate_checkpoint(checkpoint: str | Path, tau: float | None = None, paths:
                         regret_paths: int = 0, critic_set: str | None = None,
                         policy_set: str | None = None, paths_paper100: int | None = None,
                         control_levels: int | None = None, policy_forward: str = "fast",
-                        progress=None) -> dict:
+                        mc_noise: str = NOISE, progress=None) -> dict:
     """Evaluate every member of ``checkpoint`` and, for ``K > 1``, the ensemble; write
     ``evaluation.h5`` (and ``calibration.png``) beside it; return the results.
 
@@ -314,6 +324,9 @@ def evaluate_checkpoint(checkpoint: str | Path, tau: float | None = None, paths:
     policies the Monte Carlo simulates, ``fast`` (tanh as ``2 sigmoid(2 z) - 1``, 5-10x faster
     on the CPU measured, within 1.8e-7 of it) or ``exact`` (the training forward bit for bit);
     the critic's reported values and greedy maps always use the exact one.
+    ``mc_noise`` (:data:`pirl_cli.truth.montecarlo.NOISE_DTYPES`): the dtype the Monte Carlo
+    draws its noise in, float32 (the default: 5.7x cheaper draws, far below any standard error,
+    :data:`pirl_cli.truth.montecarlo.NOISE`) or float64 (the streams of pirl before it).
 
     The members' Monte Carlo runs as one lockstep simulation of the K members per set (one
     batched network forward per block of a step, issue 22 item 3), each member on its own
@@ -365,7 +378,7 @@ def evaluate_checkpoint(checkpoint: str | Path, tau: float | None = None, paths:
              + (ps.starts.shape[0] * paths_policy if system.has_nominal else 0)) if mc else 0
     with Progress("evaluate", total, setting=progress, unit="paths") as bar:
         ctx = _Context(system, n_steps, cs, ps, sol, paths, paths_policy, integrator, mc,
-                       regret_paths, bar, policy_forward, exact_v)
+                       regret_paths, bar, policy_forward, exact_v, mc_noise)
         with torch.no_grad():
             value = critic.value(tau, cs.starts).double().numpy()  # [K, S]
             actions = critic.actions(tau, cs.starts).double().numpy()  # [K, S, m]
@@ -393,6 +406,7 @@ def evaluate_checkpoint(checkpoint: str | Path, tau: float | None = None, paths:
         "control_levels": control_levels,
         "seed": seed,
         "policy_forward": policy_forward,
+        "mc_noise": mc_noise,
         "checkpoint_sha256": file_sha256(checkpoint),
         "critic_mse_states": SCORED_STATES,
         "critic_set_states": int(cs.starts.shape[0]),
@@ -482,8 +496,8 @@ def _write_evaluation(out: Path, critic, result: dict, members: list[dict],
     with atomic_h5(out) as f:
         stamp(f, EVAL_FORMAT, OmegaConf.to_yaml(critic.cfg))
         for key in ("checkpoint", "tau", "integrator", "paths", "paths_policy", "exact",
-                    "seed", "policy_forward", "problem", "checkpoint_sha256", "critic_mse_states",
-                    "critic_set_states", "critic_set_scored_states"):
+                    "seed", "policy_forward", "mc_noise", "problem", "checkpoint_sha256",
+                    "critic_mse_states", "critic_set_states", "critic_set_scored_states"):
             f.attrs[key] = result[key]
         f.attrs["control_levels"] = -1 if result["control_levels"] is None else \
             int(result["control_levels"])  # -1: the system's actions

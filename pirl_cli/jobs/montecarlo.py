@@ -267,6 +267,11 @@ def run_montecarlo(cfg: DictConfig, run_dir: str | Path, overrides: list[str]) -
         raise ConfigError(f"tau={cfg.tau!r} is invalid: the outlook horizon must be > 0")
     if int(cfg.paths) < 1:
         raise ConfigError(f"paths={cfg.paths!r} is invalid: need at least 1 path per start")
+    noise = str(cfg.get("mc_noise", montecarlo.NOISE))
+    if noise not in montecarlo.NOISE_DTYPES:
+        raise ConfigError(f"mc_noise={noise!r} is invalid: use "
+                          f"{' or '.join(montecarlo.NOISE_DTYPES)} (the dtype the noise is "
+                          f"drawn in)")
     if cfg.integrator not in montecarlo.INTEGRATORS:
         raise ConfigError(f"integrator={cfg.integrator!r} is invalid: use one of "
                           f"{', '.join(montecarlo.INTEGRATORS)}")
@@ -284,7 +289,7 @@ def run_montecarlo(cfg: DictConfig, run_dir: str | Path, overrides: list[str]) -
             base = i * int(es.starts.shape[0]) * int(cfg.paths)
             p, se = montecarlo.safety_probability(
                 system, pol, es.starts, n_steps, int(cfg.paths), integrator=str(cfg.integrator),
-                substeps=int(cfg.substeps), generator=g, batch_size=BATCH_PATHS,
+                substeps=int(cfg.substeps), generator=g, batch_size=BATCH_PATHS, noise=noise,
                 progress=lambda done, _t, base=base, lab=lab: bar.update(base + done, lab))
             members.append({"policy": lab, "p": p, "se": se, "mean": float(p.mean()),
                             "se_mean": mean_se(se)})
@@ -293,7 +298,8 @@ def run_montecarlo(cfg: DictConfig, run_dir: str | Path, overrides: list[str]) -
                 "member": cfg.get("member"), "tau": float(cfg.tau),
                 "n_steps": n_steps, "paths": int(cfg.paths), "seed": int(cfg.seed),
                 "integrator": str(cfg.integrator), "substeps": int(cfg.substeps),
-                "system": system.describe(), "problem": system.problem, "set": es.describe()}
+                "mc_noise": noise, "system": system.describe(), "problem": system.problem,
+                "set": es.describe()}
     with atomic_h5(run_dir / "montecarlo.h5") as f:
         stamp(f, MC_FORMAT, OmegaConf.to_yaml(cfg))
         f.attrs["settings"] = OmegaConf.to_yaml(OmegaConf.create(settings))

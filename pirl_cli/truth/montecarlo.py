@@ -40,6 +40,15 @@ INTEGRATORS = ("euler", "rk4")
 # evaluation: README "Evaluation speed"
 CHUNK = 8192
 MIN_CHUNK = 512
+# the dtype the noise xi is drawn in (``noise`` of :func:`safety_probability`): float32 by
+# default (issue 22 item 3: "float32 where the standard error allows it"). torch draws float32
+# normals vectorised, 2.3 ns per number on the CPU measured, float64 ones at 13 ns (a tenth of a
+# cart-pole evaluation). The step uses xi in the states' dtype; what float32 changes is below
+# any standard error: xi's relative rounding 6e-8, and Box--Muller on float32 uniforms (steps of
+# 2^-24) reaches radius sqrt(2 ln 2^24) = 5.77 at most, so a pair of draws is cut off with
+# probability exp(-5.77^2 / 2) = 6e-8. ``float64`` draws the streams of pirl before it.
+NOISE_DTYPES = {"float32": torch.float32, "float64": torch.float64}
+NOISE = "float32"
 
 
 
@@ -140,6 +149,7 @@ def safety_probability(
     chunk: int | None = CHUNK,
     progress: Callable[[int, int], None] | None = None,
     threads: int | None = None,
+    noise: str = NOISE,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Monte Carlo estimate of ``Psi^u(N dt, x)`` for every start ``x``: the probability of the
     system's problem under the policy.
@@ -175,11 +185,11 @@ def safety_probability(
             and the same arguments repeat the result exactly).
         batch_size: the number of paths simulated at once (bounds memory; start-path pairs are
             flattened, so one start's paths may span batches).
-        dtype: the floating dtype of the simulation (states, noise and the policy's input):
-            float64 by default, the precision of the DP it is compared with; every
-            evaluation (``pirl evaluate``, ``pirl montecarlo``, ``pirl solve``'s checks,
-            ``pirl reproduce``) runs at the default. float32 draws other noise (another
-            stream) and is 1.0-1.5x faster (docs/systems/SYSTEMS.md).
+        dtype: the floating dtype of the simulation (states, the policy's input, the noise
+            as the step uses it): float64 by default, the precision of the DP it is compared
+            with; every evaluation (``pirl evaluate``, ``pirl montecarlo``, ``pirl solve``'s
+            checks, ``pirl reproduce``) runs at the default. The dtype the noise is *drawn*
+            in is ``noise``.
         chunk: the rows of one step's state handled at once (:data:`CHUNK` by default;
             None: the whole batch at once, as before issue 22): the policy and the step run on
             blocks of this many paths, which stay in the CPU's cache (README "Evaluation
@@ -188,6 +198,8 @@ def safety_probability(
         progress: called as ``progress(done_paths, total_paths)`` after every batch.
         threads: the blocks of a step run on this many Python threads, each with one torch
             thread (None: ``torch.get_num_threads()``); the numbers do not depend on it.
+        noise: the dtype the noise is drawn in, a key of :data:`NOISE_DTYPES` (float32 by
+            default, :data:`NOISE`; another stream than float64's).
 
     Returns:
         ``(p, se)``: float64 arrays ``[S]``, the safe fraction and ``sqrt(p (1 - p) / paths)``.
@@ -207,7 +219,8 @@ def safety_probability(
     (p, se), = safety_probabilities(
         system, one, starts, n_steps, paths,
         integrator=integrator, substeps=substeps, generators=[generator],
-        batch_size=batch_size, dtype=dtype, chunk=chunk, progress=progress, threads=threads)
+        batch_size=batch_size, dtype=dtype, chunk=chunk, progress=progress, threads=threads,
+        noise=noise)
     return p, se
 
 
@@ -226,6 +239,7 @@ def safety_probabilities(
     chunk: int | None = CHUNK,
     progress: Callable[[int, int], None] | None = None,
     threads: int | None = None,
+    noise: str = NOISE,
 ) -> list[tuple[np.ndarray, np.ndarray]]:
     """:func:`safety_probability` of ``J = len(generators)`` policies at once, in lockstep: one
     call of ``policy`` per block of a step serves all of them (an ensemble's members through
@@ -245,9 +259,12 @@ def safety_probabilities(
     ``chunk`` (None: whole batches) bounds the rows of a block over all streams: each stream
     hands over ``max(MIN_CHUNK, chunk // J)`` rows at once (rounded up to 16); a policy with
     an attribute ``block_rows`` lowers ``chunk`` to it.
-    ``threads``: as for :func:`safety_probability`.
+    ``threads``, ``noise``: as for :func:`safety_probability`.
     Returns one ``(p, se)`` per stream.
     """
+    if noise not in NOISE_DTYPES:
+        raise ValueError(f"noise={noise!r} is unknown; allowed: {', '.join(NOISE_DTYPES)}")
+    noise_dtype = NOISE_DTYPES[noise]
     if int(paths) != paths or paths < 1:
         raise ValueError(f"paths must be an integer >= 1, got {paths!r}")
     if int(n_steps) != n_steps or n_steps < 0:
@@ -297,7 +314,7 @@ def safety_probabilities(
         ``xi [J', L, w]``."""
         Jb, L = x.shape[0], x.shape[1]
         u = control(n_rem, x, streams).reshape(Jb * L, m)
-        xf, xif = x.reshape(Jb * L, n), xi.reshape(Jb * L, w)
+        xf, xif = x.reshape(Jb * L, n), xi.reshape(Jb * L, w).to(x.dtype)
         if integrator == "euler":
             return system.step_euler(xf, u, xif)
         noise = _noise_increment(system, xf, u, xif)
@@ -344,7 +361,8 @@ def safety_probabilities(
                     # each stream's noise for its own surviving paths (as a standalone run
                     # draws it)
                     xis = each(lambda j, sizes=sizes: torch.randn(  # noqa: E731
-                        sizes[j], w, generator=generators[j], dtype=dtype) if sizes[j] else None)
+                        sizes[j], w, generator=generators[j], dtype=noise_dtype)
+                        if sizes[j] else None)
                     new = [torch.empty_like(a) for a in xs]
 
                     def block(c0: int, k: int = k, sizes: list = sizes, xs: list = xs,
