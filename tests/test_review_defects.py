@@ -226,17 +226,22 @@ def test_montecarlo_of_a_checkpoint_equals_evaluate_on_the_same_set(tmp_path, in
 
 # --- 4. evaluation Monte Carlo in float64 -------------------------------------------------------
 def test_evaluate_runs_its_monte_carlo_in_float64(interval_ckpt):
-    """It ran in float32 (safety_probability's former default) while the docs said float64."""
+    """It ran in float32 (safety_probability's former default) while the docs said float64.
+    The states are float64 (the default dtype); the noise is drawn in float32 (``mc_noise``,
+    issue 22), and drawn in float64 it is another stream."""
+    import inspect
+
     from pirl_cli.jobs.critic import Critic
     from pirl_cli.learn.rng import derived_generator
 
+    assert inspect.signature(safety_probability).parameters["dtype"].default == torch.float64
     ev = evaluate_checkpoint(interval_ckpt, paths=30, paths_policy=5, exact=False)
     critic = Critic.load(interval_ckpt)
     cs = critic.system.eval_set("grid19")
     n = ev["n_steps"]
     m = ev["members"][1]
-    for dtype, same in ((torch.float64, True), (torch.float32, False)):
+    for noise, same in (("float32", True), ("float64", False)):
         p, _ = safety_probability(critic.system, critic.policy(1), cs.starts, n, 30,
-                                  dtype=dtype, generator=derived_generator(
+                                  dtype=torch.float64, noise=noise, generator=derived_generator(
                                       "mc", 0, "member", critic.seeds[1], "grid19"))
-        assert np.array_equal(np.asarray(m["policy_mc_grid"]["values"]), p) == same, dtype
+        assert np.array_equal(np.asarray(m["policy_mc_grid"]["values"]), p) == same, noise

@@ -100,6 +100,17 @@ def test_merge_keeps_the_other_systems_rows_and_pictures(tmp_path):
     assert "interval" not in (tmp_path / "REPORT.md").read_text()
 
 
+def test_report_links_the_ablations_where_they_are(tmp_path):
+    from pirl_cli.reports.systems import write_report
+
+    s = Settings(out=tmp_path, systems=("interval",))
+    write_report(s, [_fake_row("interval", 0.1)], [], 6.0, 3.0, 3.0)
+    assert "ABLATION.md" not in (tmp_path / "REPORT.md").read_text()
+    (tmp_path / "ABLATION.md").write_text("# ablations\n")
+    write_report(s, [_fake_row("interval", 0.1)], [], 6.0, 3.0, 3.0)
+    assert "[ABLATION.md](ABLATION.md)" in (tmp_path / "REPORT.md").read_text()
+
+
 def test_row_names_carry_the_algorithm_whenever_algorithms_are_given(tmp_path):
     """A rerun of one algorithm (algorithms=td3_pirl, merge=true) must name its rows as the
     two-algorithm report did, or the merge keeps the stale rows next to the new ones."""

@@ -360,6 +360,9 @@ def write_report(s: Settings, rows: list[dict], figs: list[str], wall, t_train, 
                                                 len(order)))
             lines[-n_new:] = table
             pics += kept_pics
+    if (s.out / "ABLATION.md").exists():  # the hand-kept ablations of the learning levers
+        lines += ["", "The learning levers (issue 20), each against the default on tuning seeds "
+                  "(0-15), are in [ABLATION.md](ABLATION.md)."]
     lines += ["", "## Pictures", ""] + pics
     tmp = s.out / ".REPORT.md.tmp"
     tmp.write_text("\n".join(lines) + "\n")

@@ -46,7 +46,8 @@ MIN_CHUNK = 512
 # cart-pole evaluation). The step uses xi in the states' dtype; what float32 changes is below
 # any standard error: xi's relative rounding 6e-8, and Box--Muller on float32 uniforms (steps of
 # 2^-24) reaches radius sqrt(2 ln 2^24) = 5.77 at most, so a pair of draws is cut off with
-# probability exp(-5.77^2 / 2) = 6e-8. ``float64`` draws the streams of pirl before it.
+# probability exp(-5.77^2 / 2) = 6e-8. ``float64`` draws the streams of pirl before it. (The
+# regret decomposition, truth/regret.py, draws its own noise, in float64: not a hot path.)
 NOISE_DTYPES = {"float32": torch.float32, "float64": torch.float64}
 NOISE = "float32"
 
