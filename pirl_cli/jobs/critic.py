@@ -241,9 +241,7 @@ class DQNCritic(Critic):
 
     def _q_h(self, h: torch.Tensor, x: torch.Tensor, theta: torch.Tensor,
              fast: bool = False) -> torch.Tensor:
-        dtype = self.model.theta.dtype
-        s = torch.cat((h.to(dtype)[:, None], x.to(dtype)), dim=-1)
-        return self.model(s.unsqueeze(0).expand(theta.shape[0], -1, -1), theta, fast)
+        return self.model(self._s_h(h, x, theta.shape[0]), theta, fast)
 
     def _greedy(self, s: torch.Tensor, theta: torch.Tensor | None, fast: bool,
                 mean: bool = False) -> torch.Tensor:
