@@ -258,9 +258,7 @@ class DQNCritic(Critic):
         return self.system.actions.to(self.model.theta.dtype)[idx]
 
     def _s_h(self, h: torch.Tensor, x: torch.Tensor, k: int) -> torch.Tensor:
-        dtype = self.model.theta.dtype
-        s = torch.cat((h.to(dtype)[:, None], x.to(dtype)), dim=-1)
-        return s.unsqueeze(0).expand(k, -1, -1)
+        return _inputs(h, x, self.model.theta.dtype).unsqueeze(0).expand(k, -1, -1)
 
     def _actions_h(self, h, x, member, fast=False):
         return self._greedy(self._s_h(h, x, 1), self.model.theta[member:member + 1], fast)[0]
@@ -339,8 +337,7 @@ class TD3Critic(Critic):
         return self._candidates(_inputs(h, x, self.actor.theta.dtype))[1].max(0).values
 
     def _s(self, h, x):
-        dtype = self.actor.theta.dtype
-        return torch.cat((h.to(dtype)[:, None], x.to(dtype)), dim=-1)
+        return _inputs(h, x, self.actor.theta.dtype)
 
     def _actions_h(self, h, x, member, fast=False):
         s = self._s(h, x)

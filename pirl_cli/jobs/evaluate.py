@@ -46,17 +46,12 @@ from pirl_cli.jobs.critic import FORWARDS, Critic
 
 # the printed table and the calibration figure live beside (re-exported: cli imports them here)
 from pirl_cli.jobs.evaluation_report import plot_calibration, print_evaluation  # noqa: F401
-from pirl_cli.jobs.montecarlo import exact_solution, exact_values
+from pirl_cli.jobs.montecarlo import exact_solution, exact_values, noise_setting
 from pirl_cli.jobs.rundir import file_sha256
 from pirl_cli.learn.rng import derived_generator
 from pirl_cli.storage import atomic_h5, stamp
 from pirl_cli.systems.evalsets import EvalSet, mean_se
-from pirl_cli.truth.montecarlo import (
-    NOISE,
-    NOISE_DTYPES,
-    safety_probabilities,
-    safety_probability,
-)
+from pirl_cli.truth.montecarlo import NOISE, safety_probabilities, safety_probability
 from pirl_cli.truth.regret import regret_decomposition
 
 EVAL_FORMAT = "pirl-evaluation"
@@ -137,10 +132,7 @@ def parse_settings(args: list[str]) -> dict:
         raise ConfigError(f"policy_forward={out['policy_forward']!r} is invalid: use "
                           f"{' or '.join(FORWARDS)} (the network forward of the simulated "
                           f"policies)")
-    if out["mc_noise"] not in NOISE_DTYPES:
-        raise ConfigError(f"mc_noise={out['mc_noise']!r} is invalid: use "
-                          f"{' or '.join(NOISE_DTYPES)} (the dtype the Monte Carlo's noise is "
-                          f"drawn in)")
+    out["mc_noise"] = noise_setting(out["mc_noise"])
     if out["regret_paths"] < 0:
         raise ConfigError(f"regret_paths={out['regret_paths']} is invalid: need 0 (off) or "
                           f"the number of paths per start of the regret decomposition")

@@ -259,6 +259,17 @@ def result_table(doc: dict) -> str:
     return "\n".join(lines)
 
 
+def noise_setting(value) -> str:
+    """The ``mc_noise`` setting of evaluate and montecarlo (None: the default,
+    :data:`pirl_cli.truth.montecarlo.NOISE`), or a one-line ConfigError naming the choices."""
+    noise = montecarlo.NOISE if value is None else str(value)
+    if noise not in montecarlo.NOISE_DTYPES:
+        raise ConfigError(f"mc_noise={noise!r} is invalid: use "
+                          f"{' or '.join(montecarlo.NOISE_DTYPES)} (the dtype the Monte Carlo's "
+                          f"noise is drawn in)")
+    return noise
+
+
 def run_montecarlo(cfg: DictConfig, run_dir: str | Path, overrides: list[str]) -> dict:
     """The ``pirl montecarlo`` job."""
     t0 = time.perf_counter()
@@ -267,11 +278,7 @@ def run_montecarlo(cfg: DictConfig, run_dir: str | Path, overrides: list[str]) -
         raise ConfigError(f"tau={cfg.tau!r} is invalid: the outlook horizon must be > 0")
     if int(cfg.paths) < 1:
         raise ConfigError(f"paths={cfg.paths!r} is invalid: need at least 1 path per start")
-    noise = str(cfg.get("mc_noise", montecarlo.NOISE))
-    if noise not in montecarlo.NOISE_DTYPES:
-        raise ConfigError(f"mc_noise={noise!r} is invalid: use "
-                          f"{' or '.join(montecarlo.NOISE_DTYPES)} (the dtype the noise is "
-                          f"drawn in)")
+    noise = noise_setting(cfg.get("mc_noise"))
     if cfg.integrator not in montecarlo.INTEGRATORS:
         raise ConfigError(f"integrator={cfg.integrator!r} is invalid: use one of "
                           f"{', '.join(montecarlo.INTEGRATORS)}")

@@ -443,8 +443,8 @@ def _validate_horizon(cfg: DictConfig, system) -> None:
 
 def _validate_montecarlo(cfg: DictConfig, overrides: list[str]) -> None:
     from pirl_cli.config import ConfigError, build_system
-    from pirl_cli.jobs.montecarlo import POLICIES, set_from_cfg
-    from pirl_cli.truth.montecarlo import INTEGRATORS, NOISE, NOISE_DTYPES
+    from pirl_cli.jobs.montecarlo import POLICIES, noise_setting, set_from_cfg
+    from pirl_cli.truth.montecarlo import INTEGRATORS
 
     if cfg.policy not in POLICIES:
         raise ConfigError(f"policy={cfg.policy!r} is invalid: use one of {', '.join(POLICIES)}")
@@ -453,10 +453,7 @@ def _validate_montecarlo(cfg: DictConfig, overrides: list[str]) -> None:
     if cfg.integrator not in INTEGRATORS:
         raise ConfigError(f"integrator={cfg.integrator!r} is invalid: use one of "
                           f"{', '.join(INTEGRATORS)}")
-    noise = str(cfg.get("mc_noise", NOISE))
-    if noise not in NOISE_DTYPES:
-        raise ConfigError(f"mc_noise={noise!r} is invalid: use {' or '.join(NOISE_DTYPES)} "
-                          f"(the dtype the noise is drawn in)")
+    noise_setting(cfg.get("mc_noise"))
     system = build_system(cfg.system)
     if cfg.policy == "checkpoint":
         from pirl_cli.jobs.critic import Critic
