@@ -12,6 +12,9 @@ policy_forward: fast  # policy=checkpoint: the network's inference forward (tanh
                     # 2 sigmoid(2z) - 1, 5-10x faster) | exact (the training forward bit for bit)
 mc_noise: float32   # the dtype the noise is drawn in: float32 (5.7x cheaper draws; the rounding
                     # is far below any standard error) | float64 (the streams before it)
+ensemble_rank: q1   # policy=checkpoint member=ensemble of a TD3 checkpoint: its control is the
+                    # member control with the best mean Q_1 (q1) | mean value (value: the rule
+                    # before it, twice the critic forwards); DQN ensembles are greedy on mean Q
 u: 0.0              # policy=constant: the control value
 control_levels: null  # policy=optimal: the DP over a grid of this many values per control input
                     # over system.control_box (as pirl solve control_levels=L); null: the

@@ -249,3 +249,60 @@ def test_presquash_penalty_is_zero_inside_z_max_and_pulls_saturated_actors_back(
     with torch.no_grad():  # a small step down the gradient reduces |z|
         z_after = tr.actor(s, big - 1e-3 * g / g.abs().max())[..., :1]
     assert float(z_after.abs().mean()) < float(z.abs().mean())
+
+
+def test_ensemble_ranks_members_controls_by_mean_q1_or_by_mean_value(tmp_path):
+    """The TD3 ensemble's control is the member control with the best mean first twin
+    ``Q_1`` over the members (``ensemble_rank=q1``, the default), or the best mean value
+    (``value``: the twins' mean, ``algorithm.value``), each checked against a per-member loop;
+    its critic is the members' mean value at that control; the setting is recorded in
+    evaluation.h5 and a bad value is one line on evaluate and montecarlo."""
+    from conftest import invoke_cli
+
+    from pirl_cli.jobs.evaluate import evaluate_checkpoint
+
+    train(make_cfg(*BASE, "num_seeds=3", "episodes=12"), tmp_path / "r")
+    ckpt = tmp_path / "r" / "checkpoint.h5"
+    critic = Critic.load(ckpt)
+    K = critic.K
+    assert K == 3 and critic.ensemble_rank == "q1"
+    with torch.no_grad():  # second twins unlike the first, so that the two rules disagree
+        g = torch.Generator().manual_seed(1)
+        critic.critic.theta[K:] = torch.randn(critic.critic.theta[K:].shape, generator=g)
+    x = torch.rand(400, 2, dtype=DT, generator=torch.Generator().manual_seed(5)) * 4 - 2
+    s = torch.cat((torch.full((400, 1), 0.7, dtype=DT), x), -1).float()
+    pis = critic.actions(0.7, x)  # [K (candidate), B, 1]
+
+    def twin(t, k, a):  # twin t of member k at controls a [B, 1]
+        i = t * K + k  # the networks are stored twin-major (TD3Critic.__init__)
+        return critic.critic(torch.cat((s, a), -1)[None], critic.critic.theta[i:i + 1])[0, :, 0]
+
+    q1 = torch.stack([sum(twin(0, k, pis[c]) for k in range(K)) / K for c in range(K)])
+    val = torch.stack([sum((twin(0, k, pis[c]) + twin(1, k, pis[c])) / 2 for k in range(K)) / K
+                       for c in range(K)])
+    for rank, score in (("q1", q1), ("value", val)):
+        critic.ensemble_rank = rank
+        best = score.argmax(0)
+        u = critic.ensemble_actions(0.7, x)
+        torch.testing.assert_close(u, pis[best, torch.arange(400)])
+        fast = critic.policy("ensemble", "exact")(torch.full((400,), 7), x)
+        assert torch.equal(fast, u.to(fast.dtype))
+        q_ens = critic.ensemble_q_value(0.7, x)
+        at_u = torch.stack([val[best[b], b] for b in range(400)])
+        torch.testing.assert_close(q_ens, at_u, rtol=0, atol=1e-6)
+    assert not torch.equal(q1.argmax(0), val.argmax(0))  # the two rules are different rules
+    kw = dict(paths=5, paths_policy=1, exact=False)
+    import h5py
+
+    for rank in ("q1", "value"):
+        evaluate_checkpoint(ckpt, ensemble_rank=rank, **kw)
+        with h5py.File(ckpt.with_name("evaluation.h5")) as f:
+            assert f.attrs["ensemble_rank"] == rank
+    for args in (("evaluate", str(ckpt), "ensemble_rank=twins"),
+                 ("montecarlo", "policy=checkpoint", f"checkpoint={ckpt}", "member=ensemble",
+                  "ensemble_rank=twins", f"hydra.run.dir={tmp_path / 'mc'}")):
+        res = invoke_cli(*args)
+        out = res.stderr + res.stdout
+        assert res.returncode != 0 and "ensemble_rank='twins' is invalid" in out, out
+        assert "Traceback" not in out
+    assert not (tmp_path / "mc").exists()

@@ -6,8 +6,9 @@ and the ensemble of the K members, for either algorithm family.
 - TD3-PIRL (:class:`TD3Critic`): twin critics ``Q_i([h, x, a])`` and an actor ``pi``; the value
   is ``Q([h, x], pi([h, x]))`` (the minimum of the twins, or their mean:
   ``algorithm.value``), the policy the actor; the ensemble's policy takes, among the members'
-  controls ``pi_k(s)``, the one with the highest mean value over the members (greedy on the
-  mean Q over those candidates).
+  controls ``pi_k(s)``, the one with the highest mean ``Q_1`` over the members (the twin each
+  actor ascends; :data:`ENSEMBLE_RANK`), or with ``ensemble_rank = "value"`` the highest mean
+  value (the rule before issue 22: twice the forwards).
 
 The common interface: ``value(h, x) [K, B]``, ``actions(h, x) [K, B, m]``, the ensemble's
 ``ensemble_actions(h, x) [B, m]`` and ``ensemble_q_value(h, x) [B]`` (the members' mean Q at
@@ -177,6 +178,25 @@ class Critic:
 FORWARDS = ("fast", "exact")
 
 
+# how a TD3 ensemble ranks its members' controls (evaluate's ``ensemble_rank``): ``q1``, the
+# members' mean first twin Q_1 (what each actor maximises; K^2 critic forwards per state), or
+# ``value``, the members' mean value as ``TD3Critic.value`` reports it (the twins' mean or min,
+# ``algorithm.value``: 2 K^2 forwards, 95% of a K = 8 evaluation: README "Evaluation speed")
+ENSEMBLE_RANKS = ("q1", "value")
+ENSEMBLE_RANK = "q1"
+
+
+def rank_setting(value) -> str:
+    """The ``ensemble_rank`` setting of evaluate and montecarlo (None: :data:`ENSEMBLE_RANK`),
+    or a one-line ConfigError naming the choices."""
+    rank = ENSEMBLE_RANK if value is None else str(value)
+    if rank not in ENSEMBLE_RANKS:
+        raise ConfigError(f"ensemble_rank={rank!r} is invalid: use {' or '.join(ENSEMBLE_RANKS)} "
+                          f"(how a TD3 ensemble ranks its members' controls: their mean Q_1, or "
+                          f"their mean value)")
+    return rank
+
+
 def argmax_rows(qt: torch.Tensor) -> torch.Tensor:
     """``qt.argmax(-2)`` for ``qt [..., A, L]`` (ties: the lowest index, as argmax) by ``A - 1``
     elementwise comparisons of rows of length ``L``: torch's argmax over a non-innermost axis
@@ -300,6 +320,7 @@ class TD3Critic(Critic):
         box = system.control_box.to(self.actor.theta.dtype)
         self.centre, self.half = (box[:, 1] + box[:, 0]) / 2, (box[:, 1] - box[:, 0]) / 2
         self.value_of = str(cfg.algorithm.value)
+        self.ensemble_rank = ENSEMBLE_RANK
 
     def _pi(self, s: torch.Tensor, fast: bool = False) -> torch.Tensor:
         """``[K, B, m]`` for ``s [B, 1 + n]``."""
@@ -319,22 +340,42 @@ class TD3Critic(Critic):
     def actions(self, h, x):
         return self._pi(_inputs(h, x, self.actor.theta.dtype))
 
-    def _candidates(self, s: torch.Tensor, fast: bool = False
-                    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """The members' controls at ``s`` and the members' mean value of each: ``[K, B, m]``,
-        ``[K, B]`` (candidate ``c``, state ``b``)."""
-        pis = self._pi(s, fast)  # [K(candidate), B, m]
-        vals = torch.stack([self._q(s, pis[c].expand(self.K, -1, -1), fast).mean(0)
+    def _q1(self, s: torch.Tensor, a: torch.Tensor, fast: bool = False) -> torch.Tensor:
+        """Every member's first twin ``Q_1`` (the one its actor ascends) at one control per
+        state, ``a [B, m]`` at ``s [B, 1 + n]``: ``[K, B]``."""
+        inp = torch.cat((s, a), -1).unsqueeze(0).expand(self.K, -1, -1)
+        return self.critic(inp, self.critic.theta[:self.K], fast)[..., 0]
+
+    def _scores(self, s: torch.Tensor, pis: torch.Tensor, fast: bool = False) -> torch.Tensor:
+        """The ensemble's score of each candidate control ``pis [K(candidate), B, m]`` at
+        ``s [B, 1 + n]``: ``[K, B]``, the members' mean ``Q_1`` (``ensemble_rank = "q1"``,
+        K^2 forwards) or their mean value (``"value"``: the twins' mean or min, as
+        :meth:`value`; 2 K^2 forwards)."""
+        if self.ensemble_rank == "q1":
+            return torch.stack([self._q1(s, pis[c], fast).mean(0) for c in range(self.K)])
+        return torch.stack([self._q(s, pis[c].expand(self.K, -1, -1), fast).mean(0)
                             for c in range(self.K)])
-        return pis, vals
+
+    def _choose(self, s: torch.Tensor, fast: bool = False
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The ensemble's control at ``s`` (the best-scored member control, ties: the lowest
+        member) and the scores: ``[B, m]``, ``[K, B]``."""
+        pis = self._pi(s, fast)  # [K(candidate), B, m]
+        scores = self._scores(s, pis, fast)
+        u = pis.gather(0, scores.argmax(0)[None, :, None].expand(1, -1, pis.shape[-1]))[0]
+        return u, scores
 
     def ensemble_actions(self, h, x):
-        s = _inputs(h, x, self.actor.theta.dtype)
-        pis, vals = self._candidates(s)
-        return pis.gather(0, vals.argmax(0)[None, :, None].expand(1, -1, pis.shape[-1]))[0]
+        return self._choose(_inputs(h, x, self.actor.theta.dtype))[0]
 
     def ensemble_q_value(self, h, x):
-        return self._candidates(_inputs(h, x, self.actor.theta.dtype))[1].max(0).values
+        """The members' mean value (:meth:`value`'s twins' mean or min) at the ensemble's
+        control: the ensemble's estimate of its own policy (for ``"value"`` the best score)."""
+        s = _inputs(h, x, self.actor.theta.dtype)
+        u, scores = self._choose(s)
+        if self.ensemble_rank == "value":
+            return scores.max(0).values
+        return self._q(s, u.unsqueeze(0).expand(self.K, -1, -1)).mean(0)
 
     def _s(self, h, x):
         return _inputs(h, x, self.actor.theta.dtype)
@@ -351,6 +392,4 @@ class TD3Critic(Critic):
         return self.centre + self.half * torch.tanh(z)
 
     def _ensemble_actions_h(self, h, x, fast=False):
-        s = self._s(h, x)
-        pis, vals = self._candidates(s, fast)
-        return pis.gather(0, vals.argmax(0)[None, :, None].expand(1, -1, pis.shape[-1]))[0]
+        return self._choose(self._s(h, x), fast)[0]

@@ -42,7 +42,7 @@ import yaml
 from omegaconf import OmegaConf
 
 from pirl_cli.config import ConfigError, whole_steps
-from pirl_cli.jobs.critic import FORWARDS, Critic
+from pirl_cli.jobs.critic import ENSEMBLE_RANK, FORWARDS, Critic, rank_setting
 
 # the printed table and the calibration figure live beside (re-exported: cli imports them here)
 from pirl_cli.jobs.evaluation_report import plot_calibration, print_evaluation  # noqa: F401
@@ -58,7 +58,8 @@ EVAL_FORMAT = "pirl-evaluation"
 SETTINGS = {"tau": None, "paths": 1000, "paths_policy": 100, "seed": 0,
             "integrator": "euler", "mc": True, "exact": True, "cache_dir": None,
             "regret_paths": 0, "critic_set": None, "policy_set": None, "control_levels": None,
-            "policy_forward": "fast", "mc_noise": NOISE, "progress": None}
+            "policy_forward": "fast", "mc_noise": NOISE, "ensemble_rank": ENSEMBLE_RANK,
+            "progress": None}
 # the exact reference of a TD3 checkpoint (control_levels=null): the DP over this many values per
 # control input over the control box, its continuous-control optimum up to that grid
 TD3_CONTROL_LEVELS = 11
@@ -107,7 +108,7 @@ def parse_settings(args: list[str]) -> dict:
     casts = {"tau": float, "paths": int, "paths_policy": int, "seed": int,
              "integrator": str, "mc": bool, "exact": bool, "cache_dir": str,
              "regret_paths": int, "critic_set": str, "policy_set": str, "control_levels": int,
-             "policy_forward": str, "mc_noise": str, "progress": str}
+             "policy_forward": str, "mc_noise": str, "ensemble_rank": str, "progress": str}
     for key, cast in casts.items():
         if out[key] is None:
             continue
@@ -133,6 +134,7 @@ def parse_settings(args: list[str]) -> dict:
                           f"{' or '.join(FORWARDS)} (the network forward of the simulated "
                           f"policies)")
     out["mc_noise"] = noise_setting(out["mc_noise"])
+    out["ensemble_rank"] = rank_setting(out["ensemble_rank"])
     if out["regret_paths"] < 0:
         raise ConfigError(f"regret_paths={out['regret_paths']} is invalid: need 0 (off) or "
                           f"the number of paths per start of the regret decomposition")
@@ -295,7 +297,8 @@ def evaluate_checkpoint(checkpoint: str | Path, tau: float | None = None, paths:
                         regret_paths: int = 0, critic_set: str | None = None,
                         policy_set: str | None = None, paths_paper100: int | None = None,
                         control_levels: int | None = None, policy_forward: str = "fast",
-                        mc_noise: str = NOISE, progress=None) -> dict:
+                        mc_noise: str = NOISE, ensemble_rank: str = ENSEMBLE_RANK,
+                        progress=None) -> dict:
     """Evaluate every member of ``checkpoint`` and, for ``K > 1``, the ensemble; write
     ``evaluation.h5`` (and ``calibration.png``) beside it; return the results.
 
@@ -319,6 +322,9 @@ def evaluate_checkpoint(checkpoint: str | Path, tau: float | None = None, paths:
     ``mc_noise`` (:data:`pirl_cli.truth.montecarlo.NOISE_DTYPES`): the dtype the Monte Carlo
     draws its noise in, float32 (the default: 5.7x cheaper draws, far below any standard error,
     :data:`pirl_cli.truth.montecarlo.NOISE`) or float64 (the streams of pirl before it).
+    ``ensemble_rank`` (:data:`pirl_cli.jobs.critic.ENSEMBLE_RANKS`, TD3 ensembles only): the
+    ensemble takes the member control with the best mean ``Q_1`` (``q1``, the default) or the
+    best mean value (``value``, the rule before it, twice the critic forwards).
 
     The members' Monte Carlo runs as one lockstep simulation of the K members per set (one
     batched network forward per block of a step, issue 22 item 3), each member on its own
@@ -330,6 +336,8 @@ def evaluate_checkpoint(checkpoint: str | Path, tau: float | None = None, paths:
         paths_policy = paths_paper100
     critic = Critic.load(checkpoint)
     system = critic.system
+    if critic.family == "td3":
+        critic.ensemble_rank = rank_setting(ensemble_rank)
     tau = float(critic.cfg.tau) if tau is None else float(tau)
     if not tau > 0:
         raise ConfigError(f"tau={tau!r} is invalid: the outlook horizon must be > 0")
@@ -399,6 +407,7 @@ def evaluate_checkpoint(checkpoint: str | Path, tau: float | None = None, paths:
         "seed": seed,
         "policy_forward": policy_forward,
         "mc_noise": mc_noise,
+        "ensemble_rank": critic.ensemble_rank if critic.family == "td3" else "",
         "checkpoint_sha256": file_sha256(checkpoint),
         "critic_mse_states": SCORED_STATES,
         "critic_set_states": int(cs.starts.shape[0]),
@@ -488,7 +497,8 @@ def _write_evaluation(out: Path, critic, result: dict, members: list[dict],
     with atomic_h5(out) as f:
         stamp(f, EVAL_FORMAT, OmegaConf.to_yaml(critic.cfg))
         for key in ("checkpoint", "tau", "integrator", "paths", "paths_policy", "exact",
-                    "seed", "policy_forward", "mc_noise", "problem", "checkpoint_sha256",
+                    "seed", "policy_forward", "mc_noise", "ensemble_rank", "problem",
+                    "checkpoint_sha256",
                     "critic_mse_states", "critic_set_states", "critic_set_scored_states"):
             f.attrs[key] = result[key]
         f.attrs["control_levels"] = -1 if result["control_levels"] is None else \

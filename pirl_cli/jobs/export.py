@@ -9,10 +9,11 @@ the state ``x`` (the network's own input ``[h, x]``, docs/design.md §3), and re
   ``max_a Q_k([h, x], a)``; TD3: ``Q_k([h, x], pi_k([h, x]))``, the twins' min or mean as the run
   chose) -- what ``pirl evaluate`` reports as the ensemble's ``critic_grid``;
 - ``control``: the ensemble's policy -- DQN: the action greedy on the members' mean ``Q``; TD3:
-  among the members' actor controls the one with the highest mean value over the members
-  (:mod:`pirl_cli.jobs.critic`), through the training forward (``torch.tanh``): the policy that
-  ``pirl evaluate policy_forward=exact`` simulates (its default ``fast`` forward rounds tanh
-  differently, within 1.8e-7, README "Evaluation speed").
+  among the members' actor controls the one with the highest mean ``Q_1`` over the members
+  (:mod:`pirl_cli.jobs.critic`, the default ``ensemble_rank`` of ``pirl evaluate``), through
+  the training forward (``torch.tanh``): the policy that ``pirl evaluate policy_forward=exact``
+  simulates (its default ``fast`` forward rounds tanh differently, within 1.8e-7, README
+  "Evaluation speed").
 
 How: the module is a trace (``torch.jit.trace``) of exactly those :class:`~pirl_cli.jobs.critic.
 Critic` methods, so it runs the model's own forward (its input map, its periodic encoding,
@@ -83,12 +84,11 @@ class EnsemblePolicy(torch.nn.Module):
                     c.K, -1, -1)), s)  # [K, B, A]
                 safety = q.max(-1).values.to(torch.float64).mean(0)
                 control = c.system.actions.to(q.dtype)[q.mean(0).argmax(-1)]
-            else:  # as TD3Critic.value / ensemble_actions (its _candidates)
+            else:  # as TD3Critic.value / ensemble_actions (its _choose)
                 st = sp.to(c.actor.theta.dtype)
                 pis = c._pi(st)  # [K, Bp, m]
                 safety = _trim_rows(c._q(st, pis), s).to(torch.float64).mean(0)
-                vals = torch.stack([_trim_rows(c._q(st, pis[k].expand(c.K, -1, -1)), s).mean(0)
-                                    for k in range(c.K)])  # [K (candidate), B]
+                vals = _trim_rows(c._scores(st, pis), s)  # [K (candidate), B]
                 pis = _trim_rows(pis, s)
                 control = pis.gather(0, vals.argmax(0)[None, :, None].expand(
                     1, -1, pis.shape[-1]))[0]
@@ -155,7 +155,9 @@ def export(checkpoint: str | Path, out: str | Path | None = None,
             tmp.unlink()
     n, m = critic.system.state_dim, critic.system.control_dim
     return {"checkpoint": str(checkpoint), "file": str(out), "format": format,
-            "family": critic.family, "members": critic.K, "system": critic.system.name,
+            "family": critic.family, "members": critic.K,
+            **({"ensemble_rank": critic.ensemble_rank} if critic.family == "td3" else {}),
+            "system": critic.system.name,
             "input": f"[B, {1 + n}] float64: h, then {', '.join(critic.system.state_names)}",
             "output": f"(safety [B], control [B, {m}]) float64",
             "checked_batch_sizes": list(CHECK_ROWS)}

@@ -131,11 +131,13 @@ def policies_from_cfg(cfg: DictConfig, overrides: list[str], generator: torch.Ge
         raise ConfigError(f"control_levels={levels!r} applies to policy=optimal only (the DP "
                           f"over a control grid); drop it for policy={cfg.policy}")
     if cfg.policy == "checkpoint":
-        from pirl_cli.jobs.critic import FORWARDS, Critic
+        from pirl_cli.jobs.critic import FORWARDS, Critic, rank_setting
 
         if not cfg.checkpoint:
             raise ConfigError("policy=checkpoint needs checkpoint=PATH (a checkpoint.h5)")
         critic = Critic.load(cfg.checkpoint)
+        if critic.family == "td3":
+            critic.ensemble_rank = rank_setting(cfg.get("ensemble_rank"))
         requested = build_system(cfg.system)
         if _explicit_system(overrides) and requested.describe() != critic.system.describe():
             raise ConfigError(
@@ -279,6 +281,9 @@ def run_montecarlo(cfg: DictConfig, run_dir: str | Path, overrides: list[str]) -
     if int(cfg.paths) < 1:
         raise ConfigError(f"paths={cfg.paths!r} is invalid: need at least 1 path per start")
     noise = noise_setting(cfg.get("mc_noise"))
+    from pirl_cli.jobs.critic import rank_setting
+
+    rank = rank_setting(cfg.get("ensemble_rank"))
     if cfg.integrator not in montecarlo.INTEGRATORS:
         raise ConfigError(f"integrator={cfg.integrator!r} is invalid: use one of "
                           f"{', '.join(montecarlo.INTEGRATORS)}")
@@ -305,7 +310,8 @@ def run_montecarlo(cfg: DictConfig, run_dir: str | Path, overrides: list[str]) -
                 "member": cfg.get("member"), "tau": float(cfg.tau),
                 "n_steps": n_steps, "paths": int(cfg.paths), "seed": int(cfg.seed),
                 "integrator": str(cfg.integrator), "substeps": int(cfg.substeps),
-                "mc_noise": noise, "system": system.describe(), "problem": system.problem,
+                "mc_noise": noise, "ensemble_rank": rank,
+                "system": system.describe(), "problem": system.problem,
                 "set": es.describe()}
     with atomic_h5(run_dir / "montecarlo.h5") as f:
         stamp(f, MC_FORMAT, OmegaConf.to_yaml(cfg))

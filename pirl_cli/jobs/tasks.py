@@ -454,6 +454,9 @@ def _validate_montecarlo(cfg: DictConfig, overrides: list[str]) -> None:
         raise ConfigError(f"integrator={cfg.integrator!r} is invalid: use one of "
                           f"{', '.join(INTEGRATORS)}")
     noise_setting(cfg.get("mc_noise"))
+    from pirl_cli.jobs.critic import rank_setting
+
+    rank_setting(cfg.get("ensemble_rank"))
     system = build_system(cfg.system)
     if cfg.policy == "checkpoint":
         from pirl_cli.jobs.critic import Critic
