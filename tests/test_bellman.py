@@ -101,6 +101,34 @@ def _operator_errors(name: str, n: int, qs, face: bool, **overrides):
     return out
 
 
+@pytest.mark.parametrize("q", [1, 3, 5])
+def test_truncated_normal_rule_and_its_table(q):
+    """The reference rule for ``zeta ~ N(0, 1) | zeta > a`` integrates the conditional law's
+    closed-form moments (mean ``phi(a) / Q(a)``, second moment ``1 + a phi(a) / Q(a)``, ``Q = 1 -
+    Phi``) up to degree ``2q - 1``, and the table training reads (linear interpolation in ``a``)
+    is within 1e-7 of it everywhere in and beyond the tabulated range (clamped alike)."""
+    a = torch.cat((torch.linspace(-12.0, 9.0, 4001, dtype=DT),
+                   torch.rand(3000, generator=torch.Generator().manual_seed(q), dtype=DT) * 16
+                   - 9.0))
+    nodes, weights = bl.truncated_normal_rule(a, q)
+    torch.testing.assert_close(weights.sum(-1), torch.ones_like(a), rtol=0, atol=1e-12)
+    inside = (a > -9.0) & (a < 5.0)  # moments well conditioned (Q(a) > 2e-7), unclamped
+    ac = a[inside]
+    phi = torch.exp(-0.5 * ac * ac) / math.sqrt(2 * math.pi)
+    ratio = phi / torch.special.ndtr(-ac)
+    m1 = (weights * nodes).sum(-1)[inside]
+    torch.testing.assert_close(m1, ratio, rtol=0, atol=1e-8)
+    if q > 1:
+        m2 = (weights * nodes ** 2).sum(-1)[inside]
+        torch.testing.assert_close(m2, 1.0 + ac * ratio, rtol=0, atol=1e-7)
+    tn, tw = bl.tabulated_truncated_normal_rule(a, q)
+    assert tn.shape == nodes.shape and tw.dtype == DT
+    assert float((tn - nodes).abs().max()) < 1e-7 and float((tw - weights).abs().max()) < 1e-7
+    torch.testing.assert_close(tw.sum(-1), torch.ones_like(a), rtol=0, atol=1e-12)
+    fn, _ = bl.tabulated_truncated_normal_rule(a.float(), q)
+    assert fn.dtype == torch.float32
+
+
 @pytest.mark.parametrize("name", ["interval", "reach1d"])
 def test_terminal_step_is_exact_with_the_face_rule(name):
     """One step to go: the target is the probability of landing in C (safety) or in T

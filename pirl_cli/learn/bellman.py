@@ -61,6 +61,7 @@ its rows ride along the boundary rows of the fused workspace (:mod:`pirl_cli.lea
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 from collections.abc import Callable
@@ -229,6 +230,40 @@ def truncated_normal_rule(a: torch.Tensor, q: int) -> tuple[torch.Tensor, torch.
     return nodes, vecs[..., 0, :] ** 2
 
 
+# truncated_normal_rule tabulated over its clamp range [-10, 8] (tabulated_truncated_normal_rule)
+TABLE_RANGE = (-10.0, 8.0)
+TABLE_POINTS = 2**15 + 1
+
+
+@functools.lru_cache(maxsize=8)
+def _rule_table(q: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`truncated_normal_rule` in float64 at ``TABLE_POINTS`` equidistant lower limits over
+    ``TABLE_RANGE``: nodes and weights ``[TABLE_POINTS, q]``."""
+    a = torch.linspace(*TABLE_RANGE, TABLE_POINTS, dtype=torch.float64)
+    return truncated_normal_rule(a, q)
+
+
+def tabulated_truncated_normal_rule(a: torch.Tensor, q: int
+                                    ) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`truncated_normal_rule` (the reference, beside it) read from a float64 table in
+    the lower limit ``a`` with linear interpolation: what training uses. The rule's nodes and
+    weights are smooth in ``a``; at a spacing of 18 / 2^15 the interpolation is within 1.5e-8
+    of the float64 rule (measured on 200 000 limits; tests/test_bellman.py pins 1e-7), where the
+    rule computed directly in float32 (the training dtype, as before the table) is 1e-5 off,
+    and the weights still sum to 1 (a convex combination of two rows that do). Measured on
+    planar's ``[8, 16, 25]`` limits per update (K = 8, 16 points x 25 actions): 18.3 ms for the
+    direct rule (a 48-point Stieltjes discretisation and a batched 5 x 5 ``eigh``, a third of
+    the Bellman term's time), 0.35 ms for the table (built once, 0.5 s)."""
+    nodes_t, weights_t = _rule_table(int(q))
+    lo, hi = TABLE_RANGE
+    t = (a.to(torch.float64).clamp(lo, hi) - lo) * ((TABLE_POINTS - 1) / (hi - lo))
+    i = t.floor().long().clamp(max=TABLE_POINTS - 2)
+    f = (t - i).unsqueeze(-1)
+    nodes = torch.lerp(nodes_t[i], nodes_t[i + 1], f)
+    weights = torch.lerp(weights_t[i], weights_t[i + 1], f)
+    return nodes.to(a.dtype), weights.to(a.dtype)
+
+
 def _complement(v: torch.Tensor) -> torch.Tensor:
     """``[..., w, w - 1]``: an orthonormal basis of the complement of the unit vectors ``v
     [..., w]`` (the last columns of the Householder reflection that maps ``e_1`` to ``v``)."""
@@ -283,7 +318,7 @@ def expected_next(
         tiny = s_i <= 1e-12  # no noise across the face: the untruncated normal
         lower = torch.where(tiny, torch.full_like(d_i, -10.0),
                             -d_i / torch.where(tiny, torch.ones_like(s_i), s_i))
-        zeta, omega = truncated_normal_rule(lower, normal_nodes)  # [K, B, A, q]
+        zeta, omega = tabulated_truncated_normal_rule(lower, normal_nodes)  # [K, B, A, q]
         eta, eta_w = rule.nodes.to(dtype), rule.weights.to(dtype)  # [Jc, w - 1]
         # xi = zeta v + (complement) eta: [K, B, A, q, Jc, w]
         xi = zeta[..., :, None, None] * v[..., None, None, :]

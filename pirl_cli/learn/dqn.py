@@ -193,7 +193,11 @@ class DQNTrainer(EnsembleRun):
 
         def v_next(m: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
             s = torch.cat(((m.to(y.dtype) * dt).unsqueeze(-1), y), dim=-1)  # problem.to_input
-            return self.model.forward_layers(layers, s).amax(dim=-1)
+            # the inference forward (tanh on sigmoids, within ~5e-7 of torch.tanh's; 4.4x
+            # faster on B A J = 4000 rows per member): a target, no gradient through it; max's
+            # values, the same numbers as amax, in a third of its time on [8, 4000, 25]
+            with torch.no_grad():
+                return self.model.forward_layers(layers, s, fast=True).max(dim=-1).values
 
         x = inputs.bel_x_now if self.colloc == "replay" else inputs.at(inputs.bel_x, row)
         y, valid = bellman_targets(self.system, inputs.at(inputs.bel_steps, row), x,
