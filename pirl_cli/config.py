@@ -67,6 +67,9 @@ class AlgorithmConfig:
     # (all: exact for the discrete chain); TD3 always imposes them on sampled actions
     boundary_actions: str = "greedy"
     double_q: bool = False  # DQN: the double-DQN target r + Qhat(s', argmax_a Q(s', a))
+    # DQN: the bootstrapped value max_a' Qhat(s', a') of the TD and Bellman targets clipped to
+    # [0, 1], the range of a probability (Q* is a fixed point of the clipped operator too)
+    clip_targets: bool = False
     # DQN: the physics term (docs/design.md §9.4, pirl_cli.learn.bellman): pde (the paper's
     # PDE residual, weight lam) | bellman (the chain's model-based Bellman residual, weight
     # bellman_weight) | both
@@ -350,6 +353,8 @@ def validate_train(cfg: DictConfig, system=None) -> dict:
         _need(a.reward == "sparse", "algorithm.reward", a.reward, "td3 uses the sparse reward")
         _need(not a.double_q, "algorithm.double_q", a.double_q,
               "td3 has its own clipped double-Q target; drop double_q")
+        _need(not a.clip_targets, "algorithm.clip_targets", a.clip_targets,
+              "DQN-PIRL only (td3 keeps its targets); drop clip_targets")
         _need(a.actor_lr > 0, "algorithm.actor_lr", a.actor_lr, "the learning rate must be > 0")
         _need(a.policy_delay >= 1, "algorithm.policy_delay", a.policy_delay,
               "need a positive integer")
@@ -445,7 +450,8 @@ def train_settings(cfg: DictConfig, system=None
             presquash_max=float(a.presquash_max),
         )
     return DQNSettings(**common, boundary_all_actions=a.boundary_actions == "all",
-                       double_q=bool(a.double_q), physics=str(a.physics),
+                       double_q=bool(a.double_q), clip_targets=bool(a.clip_targets),
+                       physics=str(a.physics),
                        bellman_weight=float(a.bellman_weight),
                        batch_bellman=int(a.batch_bellman), bellman_rule=str(a.bellman_rule),
                        bellman_nodes=int(a.bellman_nodes),

@@ -338,3 +338,38 @@ def test_a_checkpoint_without_the_physics_keys_resumes_as_pde(tmp_path):
             h5py.File(tmp_path / "c" / "checkpoint.h5") as c:
         np.testing.assert_array_equal(b["target/theta"][()], c["target/theta"][()])
         assert "physics: pde" in str(c.attrs["config"])
+
+
+def test_clipped_targets():
+    """``algorithm.clip_targets``: the bootstrapped value of the TD target is clipped to [0, 1]
+    (terminal transitions keep their reward); a run with it is another run (its Bellman and TD
+    targets see the clipped values), a member still equals its standalone run, and TD3-PIRL
+    refuses the key in one line."""
+    from pirl_cli.learn.losses import td_target
+
+    q_next = torch.tensor([[[1.4, 0.2], [-0.3, -0.1], [0.5, 0.7], [2.0, 3.0]]])
+    reward = torch.tensor([[0.0, 0.0, 0.0, 1.0]])
+    done = torch.tensor([[False, False, False, True]])
+    assert td_target(q_next, reward, done).tolist() == [[pytest.approx(1.4), pytest.approx(-0.1),
+                                                         pytest.approx(0.7), 1.0]]
+    assert td_target(q_next, reward, done, clip=True).tolist() == [[1.0, 0.0,
+                                                                    pytest.approx(0.7), 1.0]]
+    from test_ensemble import _trainer
+
+    def run(*overrides):  # networks that start above 1 everywhere, where the clip bites
+        tr = _trainer(*BELLMAN, "algorithm.physics=bellman", *overrides)
+        with torch.no_grad():
+            for theta in (tr.theta, tr.theta_hat):
+                tr.model.layers(theta)[-1][1].add_(1.5)  # the output layer's bias
+        while int(tr.episodes_done.min()) < EPISODES:
+            tr.step(EPISODES)
+        return tr
+
+    plain = run("num_seeds=1", "seed=5")
+    ens = run("algorithm.clip_targets=true", "num_seeds=2", "seed=4")
+    solo = run("algorithm.clip_targets=true", "num_seeds=1", "seed=5")
+    assert torch.equal(ens.theta[1], solo.theta[0]) and _same_records(ens.records[1],
+                                                                      solo.records[0])
+    assert not torch.equal(plain.theta, solo.theta)
+    with pytest.raises(ConfigError, match="algorithm.clip_targets"):
+        train_settings(make_cfg("algorithm=td3_pirl", "algorithm.clip_targets=true"))

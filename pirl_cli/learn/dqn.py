@@ -158,7 +158,7 @@ class DQNTrainer(EnsembleRun):
         q_online = (self.model.forward_layers(inputs.online_layers(self), s2_D) if self.double_q
                     else None)
         y_D = td_target(self.model.forward_layers(inputs.target_layers(self), s2_D), r_D, done_D,
-                        q_online)
+                        q_online, self.settings.clip_targets)
         lam, bel_weight = self._weights()
         block = self._bellman_block(inputs, row, bel_weight) if self.with_bellman else None
         terms, grad = fused_terms_and_grad(
@@ -189,7 +189,7 @@ class DQNTrainer(EnsembleRun):
         the target network (``algorithm.bellman_network=target``) or the online one."""
         layers = (inputs.online_layers(self) if self.settings.bellman_network == "online"
                   else inputs.target_layers(self))
-        dt = self.system.dt
+        dt, clip = self.system.dt, self.settings.clip_targets
 
         def v_next(m: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
             s = torch.cat(((m.to(y.dtype) * dt).unsqueeze(-1), y), dim=-1)  # problem.to_input
@@ -197,7 +197,8 @@ class DQNTrainer(EnsembleRun):
             # faster on B A J = 4000 rows per member): a target, no gradient through it; max's
             # values, the same numbers as amax, in a third of its time on [8, 4000, 25]
             with torch.no_grad():
-                return self.model.forward_layers(layers, s, fast=True).max(dim=-1).values
+                v = self.model.forward_layers(layers, s, fast=True).max(dim=-1).values
+            return v.clamp_(0.0, 1.0) if clip else v  # algorithm.clip_targets (td_target)
 
         x = inputs.bel_x_now if self.colloc == "replay" else inputs.at(inputs.bel_x, row)
         y, valid = bellman_targets(self.system, inputs.at(inputs.bel_steps, row), x,

@@ -72,18 +72,23 @@ def reference_pde_residual(
 
 def td_target(
     q_next: torch.Tensor, reward: torch.Tensor, done: torch.Tensor,
-    q_next_online: torch.Tensor | None = None,
+    q_next_online: torch.Tensor | None = None, clip: bool = False,
 ) -> torch.Tensor:
     """``y = r + (1 - done) * max_a Qhat(s', a)``; ``q_next [K, B, A]`` from the target net.
 
     With ``q_next_online`` (the online network at ``s'``) the double-DQN target
     ``r + Qhat(s', argmax_a Q(s', a))`` (van Hasselt et al. 2016): the online network picks the
     action, the target network values it, which removes the max's upward bias.
+    ``clip`` (``algorithm.clip_targets``): the bootstrapped value clipped to ``[0, 1]``, the
+    range of the probability it estimates; ``Q*`` is a fixed point of the clipped operator
+    (``clip(Q*) = Q*``), and the max's upward bias cannot carry the estimate above 1.
     """
     if q_next_online is None:
         v_next = q_next.amax(dim=-1)
     else:
         v_next = q_next.gather(-1, q_next_online.argmax(dim=-1, keepdim=True)).squeeze(-1)
+    if clip:
+        v_next = v_next.clamp(0.0, 1.0)
     return torch.where(done, reward, reward + v_next)
 
 

@@ -72,6 +72,7 @@ class DQNSettings(RunSettings):
 
     boundary_all_actions: bool  # algorithm.boundary_actions == "all" (else greedy: Q(s, a*))
     double_q: bool
+    clip_targets: bool  # max_a' Qhat of the TD and Bellman targets clipped to [0, 1]
     # the physics term (docs/design.md §9.4): pde (the paper's) | bellman | both
     physics: str
     bellman_weight: float  # the Bellman term's weight (lam stays the PDE's)
