@@ -204,3 +204,43 @@ def test_threads_change_nothing_on_reach_avoid():
     for (pa, _), (pb, _) in zip(*runs, strict=True):
         np.testing.assert_array_equal(pa, pb)
     assert len({tuple(p) for p, _ in runs[0]}) == 3  # three different policies
+
+
+@pytest.mark.parametrize("activation", ["tanh", "softplus"])
+def test_fast_forward_scratch_buffers_change_no_number(activation):
+    """The fast forward's hidden layers write into per-thread scratch buffers that grow and are
+    reused (:class:`pirl_cli.learn.model.Scratch`): its outputs equal those of a forward with a
+    fresh scratch, bit for bit, whatever the calls before (smaller, larger, other widths), an
+    output handed out is never overwritten by a later call, and worker threads get their own."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from pirl_cli.learn import model as model_mod
+
+    gens = [torch.Generator().manual_seed(k) for k in range(3)]
+    nets = [EnsembleMLP(4, [24, 40], 5, activation, gens),
+            EnsembleMLP(4, [8], 2, activation, gens)]
+    g = torch.Generator().manual_seed(5)
+    batches = [torch.randn(3, b, 4, generator=g) for b in (64, 700, 17, 700, 64)]
+
+    def fresh(net, s):
+        saved = model_mod.SCRATCH
+        model_mod.SCRATCH = model_mod.Scratch()
+        try:
+            return net(s, None, True).clone()
+        finally:
+            model_mod.SCRATCH = saved
+
+    with torch.no_grad():
+        want = [[fresh(net, s) for s in batches] for net in nets]
+        outs = [(i, j, net(s, None, True)) for j, s in enumerate(batches)
+                for i, net in enumerate(nets)]  # interleaved: the buffers grow and shrink
+        for i, j, out in outs:  # every output still holds its own numbers
+            assert torch.equal(out, want[i][j])
+
+        def on_thread(j):
+            return nets[0](batches[j], None, True)
+
+        with ThreadPoolExecutor(2) as pool:
+            got = list(pool.map(on_thread, [1, 0, 1, 0, 3, 2]))
+        for j, out in zip([1, 0, 1, 0, 3, 2], got, strict=True):
+            assert torch.equal(out, want[0][j])

@@ -54,6 +54,7 @@ w.r.t. theta only, so nothing flows back through ``phi``.
 from __future__ import annotations
 
 import math
+import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -226,6 +227,38 @@ def run_input_map(cfg, system, tau: float, control: bool = False) -> InputMap | 
                          bool(net.get("periodic_inputs", False)))
 
 
+class Scratch(threading.local):
+    """Per-thread flat buffers that the fast forward's hidden layers write into
+    (:meth:`EnsembleMLP._forward_fast`), reused from call to call.
+
+    Why: a Monte Carlo of an ensemble policy runs the fast forward on blocks of ~2048 rows
+    tens of thousands of times; a fresh ``[K, rows, width]`` output per layer is a fresh
+    allocation of a few MiB, and glibc returns such blocks to the kernel and maps them again, so
+    every layer paid its page faults on first touch (profiled: ``aten::copy_``, the bias
+    broadcast into the fresh output, 25% of a TD3 ensemble's Monte Carlo). A buffer here grows to
+    the largest size asked for and is viewed at the size needed (a contiguous prefix, so a view
+    starts where the buffer does: 64-byte aligned). The values computed are the same kernels'
+    on the same inputs (MKL's strict mode makes them independent of the output's address,
+    pirl_cli/blas.py): nothing changes but the time. Thread-local, so the Monte Carlo's worker
+    threads never share one; the forward returns a fresh tensor, never a view of these.
+    """
+
+    def __init__(self) -> None:
+        self.buffers: dict[tuple[int, torch.dtype], Tensor] = {}
+
+    def take(self, slot: int, shape: Sequence[int], dtype: torch.dtype) -> Tensor:
+        """A contiguous ``shape`` view of buffer ``slot`` (contents undefined)."""
+        n = math.prod(int(d) for d in shape)
+        buf = self.buffers.get((slot, dtype))
+        if buf is None or buf.numel() < n:
+            buf = torch.empty(n, dtype=dtype)
+            self.buffers[(slot, dtype)] = buf
+        return buf[:n].view(*shape)
+
+
+SCRATCH = Scratch()
+
+
 class EnsembleMLP(nn.Module):
     """K stacked MLPs ``in_dim -> hidden... -> out_dim`` with one flat parameter tensor.
 
@@ -391,6 +424,7 @@ class EnsembleMLP(nn.Module):
         of copying back and taking ``argmax(-1)``."""
         return self._forward_fast(self.effective_layers(theta), s, transposed=True)
 
+    @torch.no_grad()  # inference only (and the scratch buffers are written with out=)
     def _forward_fast(self, layers: list[tuple[Tensor, Tensor]], s: Tensor,
                       transposed: bool = False) -> Tensor:
         """The inference form of :meth:`forward_layers` (no gradient; the same function up to
@@ -425,7 +459,9 @@ class EnsembleMLP(nn.Module):
                     return qt if qt.shape[2] == B else qt[:, :, :B]
                 a = qt.transpose(1, 2).contiguous()
                 break
-            a = torch.baddbmm(b, a, w)
+            # hidden layers alternate between two scratch buffers (:class:`Scratch`)
+            z = SCRATCH.take(i % 2, (a.shape[0], a.shape[1], w.shape[2]), a.dtype)
+            a = torch.baddbmm(b, a, w, out=z)
             a = torch.sigmoid(a, out=a) if sig else phi(a)
         return a if a.shape[1] == B else a[:, :B]
 
