@@ -103,6 +103,10 @@ class AlgorithmConfig:
     target_noise_clip: float = 0.5  # td3: its clip (fraction of half-width)
     value: str = "min"  # td3: the value Q(s, pi(s)) of the twins' min or mean (evaluation)
     target_q: str = "min"  # td3: the TD target's Qhat(s', a') of the twins: min (TD3) or mean
+    # td3: the TD target's a': the smoothed target actor's (actor, TD3) or the best of it and a
+    # grid of target_levels per control input (grid: max over the box, QT-Opt-style, issue 23)
+    target_max: str = "actor"
+    target_levels: int = 11  # td3, target_max=grid: grid levels per control input
     presquash_penalty: float = 0.0  # td3: beta of the actor's penalty beta relu(|z| - z_max)^2
     presquash_max: float = 3.0  # td3: z_max (the pre-squash output's free range)
 
@@ -364,6 +368,12 @@ def validate_train(cfg: DictConfig, system=None) -> dict:
         _need(a.value in ("min", "mean"), "algorithm.value", a.value, "use min or mean")
         _need(a.target_q in ("min", "mean"), "algorithm.target_q", a.target_q,
               "use min (clipped double Q) or mean")
+        _need(a.target_max in ("actor", "grid"), "algorithm.target_max", a.target_max,
+              "use actor (the target actor's a') or grid (its best with a grid of the box)")
+        if a.target_max == "grid":
+            _need(2 <= a.target_levels and a.target_levels ** system.control_dim <= 4096,
+                  "algorithm.target_levels", a.target_levels,
+                  "need >= 2 levels per control input and at most 4096 grid actions in all")
         _need(a.presquash_penalty >= 0, "algorithm.presquash_penalty", a.presquash_penalty,
               "need >= 0 (0 = no penalty)")
         _need(a.presquash_max > 0, "algorithm.presquash_max", a.presquash_max, "need > 0")
@@ -446,6 +456,7 @@ def train_settings(cfg: DictConfig, system=None
             target_noise=float(a.target_noise),
             target_noise_clip=float(a.target_noise_clip),
             target_min=a.target_q == "min",
+            target_levels=int(a.target_levels) if a.target_max == "grid" else 0,
             presquash_penalty=float(a.presquash_penalty),
             presquash_max=float(a.presquash_max),
         )

@@ -306,3 +306,41 @@ def test_ensemble_ranks_members_controls_by_mean_q1_or_by_mean_value(tmp_path):
         assert res.returncode != 0 and "ensemble_rank='twins' is invalid" in out, out
         assert "Traceback" not in out
     assert not (tmp_path / "mc").exists()
+
+
+def test_target_max_grid_takes_the_best_of_the_actor_and_a_grid_of_the_box():
+    """``algorithm.target_max=grid`` (issue 23): the TD target's bootstrapped value is
+    ``max_{a'} min_i Qhat_i(s', a')`` over the smoothed target action and the product grid of
+    ``target_levels`` values per input, checked against one ``q_pair`` call per candidate; it
+    is at least the actor-only target; the grid holds the box's corners; bad settings are one
+    line."""
+    from pirl_cli.config import ConfigError
+    from pirl_cli.learn.td3 import control_grid
+
+    grid = control_grid(torch.tensor([-1.0, 0.0]), torch.tensor([1.0, 2.0]), 3)
+    assert grid.shape == (9, 2)
+    assert {tuple(r) for r in grid.tolist()} == {(a, b) for a in (-1.0, 0.0, 1.0)
+                                                for b in (0.0, 1.0, 2.0)}
+    for target_q in ("min", "mean"):
+        tr = _run("num_seeds=2", "seed=4", "algorithm.target_max=grid",
+                  "algorithm.target_levels=4", f"algorithm.target_q={target_q}", episodes=6)
+        assert tr.target_grid.shape == (4, 1)
+        g = torch.Generator().manual_seed(0)
+        s2 = torch.rand(2, 7, 3, generator=g, dtype=tr.dtype)
+        a2 = torch.rand(2, 7, 1, generator=g, dtype=tr.dtype) * 2 - 1
+        with torch.no_grad():
+            got = tr.target_value(s2, a2)
+            cands = [a2] + [tr.target_grid[j].expand(2, 7, 1) for j in range(4)]
+            per = []
+            for a in cands:
+                q = tr.q_pair(tr.theta_hat, s2, a)
+                per.append(q.min(0).values if target_q == "min" else q.mean(0))
+            want = torch.stack(per).max(0).values
+            tr.target_grid = None  # the actor's a' only (TD3)
+            actor_only = tr.target_value(s2, a2)
+        assert torch.allclose(got, want, atol=1e-6, rtol=0)
+        assert torch.allclose(actor_only, per[0], atol=1e-6, rtol=0)
+        assert bool((got >= actor_only - 1e-6).all()) and bool((got > actor_only + 1e-4).any())
+    for bad in ("algorithm.target_max=box", "algorithm.target_levels=1"):
+        with pytest.raises(ConfigError, match=bad.split("=")[0]):
+            validate_train(make_cfg(*BASE, "algorithm.target_max=grid", bad))

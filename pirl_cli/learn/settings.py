@@ -101,5 +101,6 @@ class TD3Settings(RunSettings):
     target_noise: float
     target_noise_clip: float
     target_min: bool  # algorithm.target_q == "min" (else the twins' mean)
+    target_levels: int  # algorithm.target_max == "grid": levels per input (0: the actor's a')
     presquash_penalty: float
     presquash_max: float

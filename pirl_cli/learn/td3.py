@@ -16,7 +16,10 @@ still training (finished members are frozen, :mod:`pirl_cli.learn.ensemble`):
    ``a' = clip(pi_hat(s') + clip(eps, -c r, c r), box)``, ``eps ~ N(0, (target_noise r)^2)``,
    ``y = r + (1 - done) min_i Qhat_i(s', a')`` (undiscounted; ``algorithm.target_q=mean``
    takes the twins' mean instead: undiscounted, the min's downward bias adds up over the
-   ``N`` steps of an episode instead of fading with a discount);
+   ``N`` steps of an episode instead of fading with a discount); ``algorithm.target_max=grid``
+   (issue 23) takes ``max_{a'} min_i Qhat_i(s', a')`` over ``a'`` and a product grid of
+   ``target_levels`` values per control input (QT-Opt-style: the target follows the box's
+   best action, not the lagging actor's);
 7. one Adam step of both critics on ``L = L_D + lam L_P + mu L_B``: ``L_P`` the PDE residual of
    each critic at ``S_P`` with ``a* = pi(s)`` held constant (tangents zero on the action input:
    the operator of the DQN variant, the 1/2 on the trace, the action value in the drift and
@@ -60,6 +63,14 @@ from pirl_cli.learn.workspace import JetWorkspace
 VALUES = ("min", "mean")
 
 
+def control_grid(lo: torch.Tensor, hi: torch.Tensor, levels: int) -> torch.Tensor:
+    """The product grid of ``levels`` evenly spaced values per input of the box ``[lo, hi]``
+    (ends included): ``[levels^m, m]``, the first input varying slowest."""
+    axes = [torch.linspace(float(a), float(b), int(levels), dtype=lo.dtype)
+            for a, b in zip(lo.tolist(), hi.tolist(), strict=True)]
+    return torch.cartesian_prod(*axes).reshape(-1, len(axes))
+
+
 def squash(z: torch.Tensor, centre: torch.Tensor, half: torch.Tensor) -> torch.Tensor:
     """The actor's output into the control box: ``u = c + r tanh(z)``."""
     return centre + half * torch.tanh(z)
@@ -98,6 +109,10 @@ class TD3Trainer(EnsembleRun):
         self.centre, self.half = (self.hi + self.lo) / 2, (self.hi - self.lo) / 2
         self.explore_noise = settings.explore_noise
         self.target_noise, self.target_clip = settings.target_noise, settings.target_noise_clip
+        # target_max = grid: the candidate a' of the TD target beside the target actor's, a
+        # product grid of the box [G, m] (None: the actor's a' only, TD3)
+        self.target_grid = (control_grid(self.lo, self.hi, settings.target_levels)
+                            if settings.target_levels else None)
         self.replay = EnsembleReplay(K, settings.replay_capacity, self.s_dim, dtype,
                                      action_dim=m)
         self._lay_out_row({"reset": n, "explore": 1, "random_action": m, "explore_noise": 2 * m,
@@ -128,6 +143,24 @@ class TD3Trainer(EnsembleRun):
         """``[Q_1, Q_2]([s, a])``: ``[2, K, B]`` for ``s [K, B, 1 + n]``, ``a [K, B, m]``."""
         inp = torch.cat((s, a), dim=-1)
         return self.critic(torch.cat((inp, inp)), theta)[..., 0].view(2, self.K, -1)
+
+    def target_value(self, s2: torch.Tensor, a2: torch.Tensor) -> torch.Tensor:
+        """The TD target's bootstrapped value ``[K, B]`` at ``s2 [K, B, 1 + n]``: the target
+        twins' min (or mean, ``target_q``) at the smoothed target action ``a2 [K, B, m]``
+        (TD3), or with ``target_max = grid`` the largest of that value over ``a2`` and the
+        grid of the box, ``max_{a'} min_i Qhat_i(s', a')`` (QT-Opt-style: the target then
+        follows the box's best action rather than the actor's, which lags the critic)."""
+        if self.target_grid is None:
+            q = self.q_pair(self.theta_hat, s2, a2)
+            return q.min(0).values if self.target_min else q.mean(0)
+        K, B, d = s2.shape
+        G, m = self.target_grid.shape
+        cand = torch.cat((a2[:, :, None], self.target_grid.expand(K, B, G, m)), 2)
+        s_rep = s2[:, :, None].expand(K, B, G + 1, d).reshape(K, B * (G + 1), d)
+        q = self.q_pair(self.theta_hat, s_rep, cand.reshape(K, B * (G + 1), m))
+        q = q.view(2, K, B, G + 1)
+        q = q.min(0).values if self.target_min else q.mean(0)
+        return q.max(-1).values
 
     def actor_loss(self, phi: torch.Tensor, theta_q1: torch.Tensor, s: torch.Tensor
                    ) -> torch.Tensor:
@@ -178,9 +211,7 @@ class TD3Trainer(EnsembleRun):
                               min=-self.target_clip * self.half,
                               max=self.target_clip * self.half)
             a2 = torch.clamp(self.act(self.phi_hat, s2_D) + eps, min=self.lo, max=self.hi)
-            q2_pair = self.q_pair(self.theta_hat, s2_D, a2)
-            q2 = q2_pair.min(0).values if self.target_min else q2_pair.mean(0)
-            y = torch.where(done_D, r_D, r_D + q2)
+            y = torch.where(done_D, r_D, r_D + self.target_value(s2_D, a2))
         # 7. both critics: the fused PIRL update of the 2K-member ensemble
         work = inputs.workspace
         two = lambda t: torch.cat((t, t))  # noqa: E731  (each member's batch for both twins)
