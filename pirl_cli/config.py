@@ -106,7 +106,10 @@ class AlgorithmConfig:
     # td3: the TD target's a': the smoothed target actor's (actor, TD3) or the best of it and a
     # grid of target_levels per control input (grid: max over the box, QT-Opt-style, issue 23)
     target_max: str = "actor"
-    target_levels: int = 11  # td3, target_max=grid: grid levels per control input
+    target_levels: int = 11  # td3, target_max/pde_action=grid: grid levels per control input
+    # td3: the control a* of the PDE residual: the actor's pi(s) (actor) or the best of it and
+    # the grid for the member's online Q_1 (grid: the HJB sup over the box, issue 23)
+    pde_action: str = "actor"
     presquash_penalty: float = 0.0  # td3: beta of the actor's penalty beta relu(|z| - z_max)^2
     presquash_max: float = 3.0  # td3: z_max (the pre-squash output's free range)
 
@@ -370,7 +373,9 @@ def validate_train(cfg: DictConfig, system=None) -> dict:
               "use min (clipped double Q) or mean")
         _need(a.target_max in ("actor", "grid"), "algorithm.target_max", a.target_max,
               "use actor (the target actor's a') or grid (its best with a grid of the box)")
-        if a.target_max == "grid":
+        _need(a.pde_action in ("actor", "grid"), "algorithm.pde_action", a.pde_action,
+              "use actor (the PDE at pi(s)) or grid (at the best of pi(s) and a grid)")
+        if "grid" in (a.target_max, a.pde_action):
             _need(2 <= a.target_levels and a.target_levels ** system.control_dim <= 4096,
                   "algorithm.target_levels", a.target_levels,
                   "need >= 2 levels per control input and at most 4096 grid actions in all")
@@ -456,7 +461,10 @@ def train_settings(cfg: DictConfig, system=None
             target_noise=float(a.target_noise),
             target_noise_clip=float(a.target_noise_clip),
             target_min=a.target_q == "min",
-            target_levels=int(a.target_levels) if a.target_max == "grid" else 0,
+            target_levels=int(a.target_levels) if "grid" in (a.target_max, a.pde_action)
+            else 0,
+            target_max_grid=a.target_max == "grid",
+            pde_grid=a.pde_action == "grid",
             presquash_penalty=float(a.presquash_penalty),
             presquash_max=float(a.presquash_max),
         )

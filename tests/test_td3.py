@@ -336,7 +336,7 @@ def test_target_max_grid_takes_the_best_of_the_actor_and_a_grid_of_the_box():
                 q = tr.q_pair(tr.theta_hat, s2, a)
                 per.append(q.min(0).values if target_q == "min" else q.mean(0))
             want = torch.stack(per).max(0).values
-            tr.target_grid = None  # the actor's a' only (TD3)
+            tr.target_max_grid = False  # the actor's a' only (TD3)
             actor_only = tr.target_value(s2, a2)
         assert torch.allclose(got, want, atol=1e-6, rtol=0)
         assert torch.allclose(actor_only, per[0], atol=1e-6, rtol=0)
@@ -344,3 +344,31 @@ def test_target_max_grid_takes_the_best_of_the_actor_and_a_grid_of_the_box():
     for bad in ("algorithm.target_max=box", "algorithm.target_levels=1"):
         with pytest.raises(ConfigError, match=bad.split("=")[0]):
             validate_train(make_cfg(*BASE, "algorithm.target_max=grid", bad))
+
+
+def test_pde_action_grid_imposes_the_pde_at_the_best_candidate_for_q1():
+    """``algorithm.pde_action=grid`` (issue 23): the PDE's ``a*`` at each collocation point is,
+    among the actor's control and the grid of the box, the one with the highest online ``Q_1``
+    of the member (checked against a loop over the candidates); a member of such an ensemble is
+    still its standalone run bit for bit, and the option changes the training."""
+    grid_opts = ("algorithm.pde_action=grid", "algorithm.target_levels=5")
+    tr = _run("num_seeds=2", "seed=4", *grid_opts, episodes=6)
+    assert tr.pde_grid and not tr.target_max_grid and tr.target_grid.shape == (5, 1)
+    g = torch.Generator().manual_seed(1)
+    s = torch.rand(2, 9, 3, generator=g, dtype=tr.dtype)
+    pi = torch.rand(2, 9, 1, generator=g, dtype=tr.dtype) * 2 - 1
+    with torch.no_grad():
+        got = tr.pde_controls(s, pi)
+        cands = [pi] + [tr.target_grid[j].expand(2, 9, 1) for j in range(5)]
+        q1 = torch.stack([tr.critic(torch.cat((s, a), -1), tr.theta[:2])[..., 0]
+                          for a in cands])  # [6, K, B]
+        q_got = tr.critic(torch.cat((s, got), -1), tr.theta[:2])[..., 0]
+    assert torch.allclose(q_got, q1.max(0).values, atol=1e-5, rtol=0)
+    assert bool((q_got >= q1[0] - 1e-5).all())
+    assert any(torch.equal(got[k, b], c[k, b]) for c in cands for k in range(2) for b in range(9))
+    ens = _run("num_seeds=2", "seed=4", *grid_opts, *ODD_BATCHES)
+    solo = _run("num_seeds=1", "seed=5", *grid_opts, *ODD_BATCHES)
+    assert _same(ens.records[1], solo.records[0])
+    assert torch.equal(ens.state()["target"]["theta"][1], solo.state()["target"]["theta"][0])
+    plain = _run("num_seeds=1", "seed=5", *ODD_BATCHES)
+    assert not torch.equal(plain.theta, solo.theta)

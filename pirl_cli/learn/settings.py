@@ -101,6 +101,8 @@ class TD3Settings(RunSettings):
     target_noise: float
     target_noise_clip: float
     target_min: bool  # algorithm.target_q == "min" (else the twins' mean)
-    target_levels: int  # algorithm.target_max == "grid": levels per input (0: the actor's a')
+    target_levels: int  # levels per input of the grid of target_max / pde_action (0: none)
+    target_max_grid: bool  # algorithm.target_max == "grid" (else the target actor's a')
+    pde_grid: bool  # algorithm.pde_action == "grid" (else the PDE at pi(s))
     presquash_penalty: float
     presquash_max: float

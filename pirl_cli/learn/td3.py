@@ -24,7 +24,10 @@ still training (finished members are frozen, :mod:`pirl_cli.learn.ensemble`):
    each critic at ``S_P`` with ``a* = pi(s)`` held constant (tangents zero on the action input:
    the operator of the DQN variant, the 1/2 on the trace, the action value in the drift and
    diffusion), ``L_B`` the boundary conditions at ``S_B`` on actions drawn uniformly from the box
-   (they hold for every action); computed by the same fused forward-mode workspace as the DQN
+   (they hold for every action; ``algorithm.pde_action=grid``, issue 23: ``a*`` the best of
+   ``pi(s)`` and the target grid for the member's online ``Q_1``, the HJB operator's sup over
+   the box rather than the lagging actor's control); computed by the same fused forward-mode
+   workspace as the DQN
    (:class:`pirl_cli.learn.workspace.JetWorkspace` with one output and inputs ``[h, x, a]``);
 8. every ``policy_delay``-th update of a member: one Adam step of its actor on
    ``-mean Q_1(s, pi(s)) + beta mean relu(|z| - z_max)^2`` over ``S_D`` (autograd through
@@ -113,6 +116,8 @@ class TD3Trainer(EnsembleRun):
         # product grid of the box [G, m] (None: the actor's a' only, TD3)
         self.target_grid = (control_grid(self.lo, self.hi, settings.target_levels)
                             if settings.target_levels else None)
+        self.target_max_grid = settings.target_max_grid
+        self.pde_grid = settings.pde_grid  # pde_action = grid: a* the best of pi(s) and it
         self.replay = EnsembleReplay(K, settings.replay_capacity, self.s_dim, dtype,
                                      action_dim=m)
         self._lay_out_row({"reset": n, "explore": 1, "random_action": m, "explore_noise": 2 * m,
@@ -150,17 +155,38 @@ class TD3Trainer(EnsembleRun):
         (TD3), or with ``target_max = grid`` the largest of that value over ``a2`` and the
         grid of the box, ``max_{a'} min_i Qhat_i(s', a')`` (QT-Opt-style: the target then
         follows the box's best action rather than the actor's, which lags the critic)."""
-        if self.target_grid is None:
+        if not self.target_max_grid:
             q = self.q_pair(self.theta_hat, s2, a2)
             return q.min(0).values if self.target_min else q.mean(0)
-        K, B, d = s2.shape
-        G, m = self.target_grid.shape
-        cand = torch.cat((a2[:, :, None], self.target_grid.expand(K, B, G, m)), 2)
-        s_rep = s2[:, :, None].expand(K, B, G + 1, d).reshape(K, B * (G + 1), d)
-        q = self.q_pair(self.theta_hat, s_rep, cand.reshape(K, B * (G + 1), m))
-        q = q.view(2, K, B, G + 1)
+        q = self._on_grid(s2, a2, lambda s, a: self.q_pair(self.theta_hat, s, a))
         q = q.min(0).values if self.target_min else q.mean(0)
         return q.max(-1).values
+
+    def _on_grid(self, s: torch.Tensor, a: torch.Tensor, q_fn) -> torch.Tensor:
+        """``q_fn`` at ``s [K, B, 1 + n]`` for every candidate action, ``a [K, B, m]`` first,
+        then the grid's ``G``: ``[..., K, B, G + 1]`` (one call on ``B (G + 1)`` rows)."""
+        K, B, d = s.shape
+        G, m = self.target_grid.shape
+        cand = torch.cat((a[:, :, None], self.target_grid.expand(K, B, G, m)), 2)
+        s_rep = s[:, :, None].expand(K, B, G + 1, d).reshape(K, B * (G + 1), d)
+        q = q_fn(s_rep, cand.reshape(K, B * (G + 1), m))
+        return q.reshape(*q.shape[:-1], B, G + 1)
+
+    def pde_controls(self, s_P: torch.Tensor, pi_P: torch.Tensor) -> torch.Tensor:
+        """The controls ``a* [K, nP, m]`` at which the PDE residual is imposed: the actor's
+        ``pi(s)`` (TD3-PIRL), or with ``pde_action = grid`` (issue 23) the best of it and the
+        grid for each member's online ``Q_1`` (the critic its actor ascends): the HJB operator's
+        sup over the box, not the value of an actor that lags the critic."""
+        if not self.pde_grid:
+            return pi_P
+        K, m = self.K, self.control_dim
+        q1 = self._on_grid(s_P, pi_P, lambda s, a: self.critic(
+            torch.cat((s, a), -1), self.theta[:K].detach(), True)[..., 0])  # [K, nP, G + 1]
+        best = q1.argmax(-1)  # ties: the actor's (index 0), then the lowest grid index
+        cand = torch.cat((pi_P[:, :, None], self.target_grid.expand(K, *pi_P.shape[1:2],
+                                                                     *self.target_grid.shape)),
+                         2)
+        return cand.gather(2, best[:, :, None, None].expand(-1, -1, 1, m))[:, :, 0]
 
     def actor_loss(self, phi: torch.Tensor, theta_q1: torch.Tensor, s: torch.Tensor
                    ) -> torch.Tensor:
@@ -190,7 +216,8 @@ class TD3Trainer(EnsembleRun):
         pi_env = a_rows[:, 0]
         # the PDE loss holds a* = pi(s) of this step's collocation points constant
         inputs.pde_points = s_P
-        inputs.pde_controls = a_rows[:, 1:] if s_P is not None else None
+        inputs.pde_controls = (self.pde_controls(s_P, a_rows[:, 1:]) if s_P is not None
+                               else None)
         # 4. exploration: epsilon-uniform, else Gaussian noise on the actor's control
         noisy = torch.clamp(pi_env + self.explore_noise * self.half
                             * inputs.at(inputs.explore_xi, row), min=self.lo, max=self.hi)
