@@ -70,7 +70,7 @@ class AlgorithmConfig:
     # DQN: the bootstrapped value max_a' Qhat(s', a') of the TD and Bellman targets clipped to
     # [0, 1], the range of a probability (Q* is a fixed point of the clipped operator too)
     clip_targets: bool = False
-    # DQN: the physics term (docs/design.md §9.4, pirl_cli.learn.bellman): pde (the paper's
+    # the physics term (docs/design.md §9.4, pirl_cli.learn.bellman): pde (the paper's
     # PDE residual, weight lam) | bellman (the chain's model-based Bellman residual, weight
     # bellman_weight) | both
     physics: str = "pde"
@@ -316,8 +316,6 @@ def validate_train(cfg: DictConfig, system=None) -> dict:
     _need(a.physics in ("pde", "bellman", "both"), "algorithm.physics", a.physics,
           "use pde (the PDE residual), bellman (the chain's Bellman residual) or both")
     if a.physics != "pde":
-        _need(a.family == "dqn", "algorithm.physics", a.physics,
-              "the Bellman term is implemented for DQN only (td3: use pde)")
         _need(a.bellman_weight >= 0 and math.isfinite(a.bellman_weight),
               "algorithm.bellman_weight", a.bellman_weight, "the weight must be >= 0")
         _need(a.batch_bellman >= 1, "algorithm.batch_bellman", a.batch_bellman,
@@ -467,6 +465,11 @@ def train_settings(cfg: DictConfig, system=None
             pde_grid=a.pde_action == "grid",
             presquash_penalty=float(a.presquash_penalty),
             presquash_max=float(a.presquash_max),
+            physics=str(a.physics),
+            bellman_weight=float(a.bellman_weight),
+            batch_bellman=int(a.batch_bellman), bellman_rule=str(a.bellman_rule),
+            bellman_nodes=int(a.bellman_nodes),
+            bellman_network=str(a.bellman_network),
         )
     return DQNSettings(**common, boundary_all_actions=a.boundary_actions == "all",
                        double_q=bool(a.double_q), clip_targets=bool(a.clip_targets),

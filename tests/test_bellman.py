@@ -298,6 +298,28 @@ def test_resume_of_a_bellman_run_equals_the_straight_run(tmp_path):
             np.testing.assert_array_equal(a["episodes"][c][()], b["episodes"][c][()], err_msg=c)
 
 
+def test_controls_per_point_are_the_finite_actions_operator():
+    """``controls [K, B, A, m]`` (an actor-critic's controls from its box) give the operator
+    of the system's finite actions bit for bit when they are those actions, and one control
+    per point picks its column."""
+    system = _system("interval", control_noise=0.5)
+    g = torch.Generator().manual_seed(2)
+    x = torch.rand(2, 6, 1, generator=g, dtype=DT) * 1.8 - 0.9
+    steps = torch.tensor([[0, 1, 2, 3, 4, 5]] * 2)
+    rule = bl.make_rule("gauss_hermite", 5, 0)
+
+    def v(m, z):
+        return 0.3 + 0.5 * torch.cos(z[..., 0]) + 0.01 * m.to(DT)
+
+    acts = system.actions.to(DT)
+    want, valid = bl.bellman_targets(system, steps, x, rule, v)
+    ctl = acts[None, None].expand(2, 6, *acts.shape)
+    got, valid2 = bl.bellman_targets(system, steps, x, rule, v, controls=ctl)
+    assert torch.equal(got, want) and torch.equal(valid, valid2)
+    one, _ = bl.bellman_targets(system, steps, x, rule, v, controls=ctl[:, :, 3:4])
+    assert torch.equal(one[..., 0], want[..., 3])
+
+
 def test_config_defaults_and_bad_values():
     s = train_settings(make_cfg())
     assert s.physics == "pde"
@@ -306,8 +328,12 @@ def test_config_defaults_and_bad_values():
                 "algorithm.bellman_weight=-1", "algorithm.bellman_network=slow"):
         with pytest.raises(ConfigError, match=bad.split("=")[0].replace(".", r"\.")):
             train_settings(make_cfg("algorithm.physics=bellman", bad))
-    with pytest.raises(ConfigError, match="algorithm.physics"):
-        train_settings(make_cfg("algorithm=td3", "algorithm.physics=bellman"))
+    # TD3-PIRL takes the Bellman term too (issue 23), on uniform collocation points only
+    assert train_settings(make_cfg("algorithm=td3_pirl", "algorithm.physics=bellman")
+                          ).physics == "bellman"
+    with pytest.raises(ConfigError, match="algorithm.collocation"):
+        train_settings(make_cfg("algorithm=td3_pirl", "algorithm.physics=bellman",
+                                "algorithm.collocation=replay"))
 
 
 def test_a_checkpoint_without_the_physics_keys_resumes_as_pde(tmp_path):

@@ -20,6 +20,7 @@ from pirl_cli.learn.losses import fused_terms_and_grad
 from pirl_cli.learn.model import EnsembleMLP
 from pirl_cli.learn.td3 import squash
 from pirl_cli.learn.workspace import JetWorkspace
+from pirl_cli.storage import METRIC_COLUMNS
 
 pytestmark = pytest.mark.filterwarnings("ignore:.*torch.jit.script.*:DeprecationWarning")
 DT = torch.float64
@@ -372,3 +373,102 @@ def test_pde_action_grid_imposes_the_pde_at_the_best_candidate_for_q1():
     assert torch.equal(ens.state()["target"]["theta"][1], solo.state()["target"]["theta"][0])
     plain = _run("num_seeds=1", "seed=5", *ODD_BATCHES)
     assert not torch.equal(plain.theta, solo.theta)
+
+
+def test_bellman_rows_on_column_0_of_a_padded_critic_match_autograd():
+    """The Bellman term of TD3-PIRL (issue 23) rides the workspace's boundary rows of a critic
+    with a spare output column (``padded_outputs(1)``): its residual and gradient are those of
+    column 0 only (autograd per member; masked points count 0 in the mean), and the spare
+    column gets no gradient from it."""
+    from pirl_cli.learn.losses import BellmanBlock
+
+    K, nD, nP, nB, nBel = 2, 3, 4, 3, 5
+    gens = [torch.Generator().manual_seed(k) for k in range(K)]
+    net = EnsembleMLP(4, [7, 6], 2, "tanh", gens, dtype=DT)
+    with torch.no_grad():
+        net.theta.mul_(2.0)
+    system = TwistedNoise()
+    bt = _batch(K, nD, nP, nB)
+    g = torch.Generator().manual_seed(9)
+    s_bel = torch.rand(K, nBel, 4, generator=g, dtype=DT) * 2 - 1
+    y_bel = torch.rand(K, nBel, 1, generator=g, dtype=DT)
+    valid = torch.tensor([[True, True, False, True, True], [True, False, True, True, False]])
+    lam, mu, wb = 0.7, 1.3, 0.9
+
+    def fused():
+        ws = JetWorkspace(net, nB + nBel, nP, nD, system.noise_dim, True)
+        ws.s_BP.copy_(torch.cat((bt["s_B"], s_bel, torch.cat((bt["s_P"], bt["u_P"]), -1)), 1))
+        theta = net.theta.detach()
+        ws.greedy(theta)
+        block = BellmanBlock(y_bel, valid, wb, columns=1)
+        terms, grad = fused_terms_and_grad(
+            ws, system, theta, ws.zg[-1][:, :nB + nBel], s_D=bt["s_D"],
+            a_D=torch.zeros(K, nD, dtype=torch.long), y_D=bt["y_D"],
+            s_P=ws.acts[0][:, ws.p0:ws.p1], a_P=torch.zeros(K, nP, dtype=torch.long),
+            a_B=torch.zeros(K, nB, dtype=torch.long), target_B=bt["target_B"], lam=lam, mu=mu,
+            u_P=bt["u_P"], bellman=block)
+        return terms.clone(), grad.clone(), block.term.clone()
+
+    terms, grad, bel = fused()
+    # the reference: column 0 of the network; the PDE part as _reference computes it
+    col0 = EnsembleMLP(4, [7, 6], 1, "tanh", gens, dtype=DT)
+    with torch.no_grad():  # the same network without its spare column
+        for (w1, b1), (w2, b2) in zip(col0.layers(), net.layers(), strict=True):
+            w1.copy_(w2[..., :w1.shape[-1]])
+            b1.copy_(b2[..., :b1.shape[-1]])
+    ref_terms, _ = _reference(col0, system, bt, lam, mu)
+    theta = net.theta
+    q_bel = net(s_bel, theta)[..., 0]
+    r = torch.where(valid, q_bel - y_bel[..., 0], torch.zeros_like(q_bel))
+    ref_bel = (r * r).mean(-1)
+    assert torch.allclose(bel, ref_bel.detach(), atol=1e-12, rtol=1e-10)
+    assert float(ref_bel.detach().min()) > 1e-3
+    assert torch.allclose(terms[:, :3], ref_terms.detach(), atol=1e-12, rtol=1e-10)
+    # the gradient of the whole loss: autograd of the same total on the padded network
+    total = 0.0
+    for k in range(K):
+        th = theta[k:k + 1]
+
+        def q(inp, th=th):
+            return net(inp.view(1, 1, -1), th)[0, 0, 0]
+
+        total = total + ((torch.stack([q(s) for s in bt["s_D"][k]]) - bt["y_D"][k]) ** 2).mean()
+        total = total + mu * ((torch.stack([q(s) for s in bt["s_B"][k]])
+                               - bt["target_B"][k]) ** 2).mean()
+        res = []
+        for s, u in zip(bt["s_P"][k], bt["u_P"][k], strict=True):
+            f = lambda sx, u=u, q=q: q(torch.cat((sx, u)))  # noqa: E731
+            J, H = jacfwd(f)(s), hessian(f)(s)
+            x = s[1:][None]
+            v = torch.cat((-torch.ones(1, dtype=DT), system.drift(x, u[None])[0]))
+            sig = torch.cat((torch.zeros(1, system.noise_dim, dtype=DT),
+                             system.diffusion(x, u[None])[0]), 0)
+            res.append(J @ v + 0.5 * torch.einsum("dj,de,ej->", sig, H, sig))
+        total = total + lam * (torch.stack(res) ** 2).mean() + wb * ref_bel[k]
+    (ref_grad,) = torch.autograd.grad(total, theta)
+    assert torch.allclose(grad, ref_grad, atol=1e-10 * ref_grad.abs().max(), rtol=0)
+    # the spare column's output weights and bias get nothing from any term
+    w_out, b_out = net.layers(grad)[-1]
+    assert float(w_out[..., 1].abs().max()) == 0.0 and float(b_out[..., 1].abs().max()) == 0.0
+
+
+def test_td3_with_the_bellman_term_trains_logs_it_and_keeps_members_standalone():
+    """``algorithm=td3_pirl algorithm.physics=bellman`` (issue 23): no PDE term, a positive
+    Bellman term in the metrics, a member equal to its standalone run, and ``both`` keeps the
+    PDE term beside it."""
+    bel = ("algorithm.physics=bellman", "algorithm.batch_bellman=4")
+    ens = _run("num_seeds=2", "seed=4", *bel, *ODD_BATCHES)
+    solo = _run("num_seeds=1", "seed=5", *bel, *ODD_BATCHES)
+    assert _same(ens.records[1], solo.records[0])
+    assert torch.equal(ens.state()["target"]["theta"][1], solo.state()["target"]["theta"][0])
+    assert not ens.with_pde and ens.nBel == 4
+    col = {c: METRIC_COLUMNS.index(c) for c in ("loss_pde", "loss_bellman", "loss_total")}
+    trained = [r for r in ens.records[0] if r[col["loss_total"]] > 0]
+    assert trained and all(r[col["loss_pde"]] == 0 and r[col["loss_bellman"]] > 0
+                           for r in trained)
+    both = _run("num_seeds=1", "seed=5", "algorithm.physics=both", "algorithm.batch_bellman=4",
+                *ODD_BATCHES)
+    assert both.with_pde and both.with_bellman
+    trained = [r for r in both.records[0] if r[col["loss_total"]] > 0]
+    assert trained and all(r[col["loss_pde"]] > 0 and r[col["loss_bellman"]] > 0
+                           for r in trained)

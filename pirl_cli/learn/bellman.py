@@ -281,9 +281,11 @@ def _complement(v: torch.Tensor) -> torch.Tensor:
 
 def expected_next(
     system: System, steps: torch.Tensor, x: torch.Tensor, rule: Rule, v_next: ValueFn,
-    face: bool = True, normal_nodes: int = 5,
+    face: bool = True, normal_nodes: int = 5, controls: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """``E_xi[g(n - 1, step_euler(x, u_a, xi))]`` for every action ``a``: ``[K, B, A]``.
+    """``E_xi[g(n - 1, step_euler(x, u_a, xi))]`` for every action ``a``: ``[K, B, A]``
+    (the system's ``A`` actions, or ``controls [K, B, A, m]``: ``A`` control values per point,
+    an actor-critic's controls from its box).
 
     ``steps [K, B]`` (``n >= 1`` where the result is used), ``x [K, B, n]`` in ``C \\ T``;
     ``v_next`` gives ``max_a' Q'`` (one call, on ``B A J`` rows per member). See the module
@@ -293,9 +295,12 @@ def expected_next(
     """
     K, B, n = x.shape
     dtype = x.dtype
-    acts = system.actions.to(dtype)
-    A, w = acts.shape[0], system.noise_dim
-    ua = acts[None, None].expand(K, B, A, acts.shape[1])
+    if controls is None:
+        acts = system.actions.to(dtype)
+        ua = acts[None, None].expand(K, B, *acts.shape)
+    else:
+        ua = controls.to(dtype)
+    A, w, mc = ua.shape[2], system.noise_dim, ua.shape[3]
     xa = x[:, :, None, :].expand(K, B, A, n)
     terminal = 0.0 if system.reach else 1.0  # V(0, .) on C \ T
     if rule.nodes.shape[1] != (w - 1 if face else w):
@@ -332,7 +337,7 @@ def expected_next(
     J = xi.shape[-2]
     shape = (K, B, A, J)
     y = system.step_euler(xa.unsqueeze(-2).expand(*shape, n),
-                          ua.unsqueeze(-2).expand(*shape, acts.shape[1]), xi)  # the env's step
+                          ua.unsqueeze(-2).expand(*shape, mc), xi)  # the env's step
     m_next = (steps - 1).clamp(min=0)
     rows = y.reshape(K, -1, n)
     v_all = v_next(m_next[:, :, None, None].expand(shape).reshape(K, -1), rows).reshape(shape)
@@ -349,7 +354,7 @@ def expected_next(
 
 def bellman_targets(
     system: System, steps: torch.Tensor, x: torch.Tensor, rule: Rule, v_next: ValueFn,
-    face: bool = True, normal_nodes: int = 5,
+    face: bool = True, normal_nodes: int = 5, controls: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The Bellman term's targets ``y [K, B, A]`` at collocation points ``(steps, x)`` and the
     mask ``valid [K, B]`` of the points where the residual is imposed (``x in C \\ T``; outside
@@ -357,7 +362,7 @@ def bellman_targets(
     a target: those rows get no residual). At ``n = 0`` the target is the terminal value
     (safety 1, reach-avoid 0 on ``C \\ T``)."""
     valid = system.is_safe(x) & ~system.in_target(x)
-    y = expected_next(system, steps, x, rule, v_next, face, normal_nodes)
+    y = expected_next(system, steps, x, rule, v_next, face, normal_nodes, controls)
     terminal = 0.0 if system.reach else 1.0
     y = torch.where((steps == 0).unsqueeze(-1), torch.full_like(y, terminal), y)
     return y, valid

@@ -161,6 +161,9 @@ class BellmanBlock:
     valid: torch.Tensor
     weight: float | torch.Tensor
     term: torch.Tensor | None = None
+    # the leading output columns the term reads (None: every one, DQN's actions); an
+    # actor-critic's Q([h, x, a]) reads column 0 (its spare column gets no residual)
+    columns: int | None = None
 
 
 class _LossBuffers:
@@ -296,7 +299,8 @@ def _bellman_part(bellman: BellmanBlock, q_bel: torch.Tensor, gB: torch.Tensor,
     its weighted value added to ``total``, and the output-gradient of every boundary row
     (``[K, n_B + B, A]``: the boundary rows' own, scattered onto their action where the
     boundary condition is on ``a*`` only, then the Bellman rows')."""
-    r = torch.where(bellman.valid.unsqueeze(-1), q_bel - bellman.y, torch.zeros_like(q_bel))
+    q_read = q_bel if bellman.columns is None else q_bel[..., :bellman.columns]
+    r = torch.where(bellman.valid.unsqueeze(-1), q_read - bellman.y, torch.zeros_like(q_read))
     term = (r * r).mean(dim=(-1, -2))
     bellman.term = term
     weight = bellman.weight  # a float, or one per member [K] (algorithm.weight_schedule)
@@ -309,6 +313,6 @@ def _bellman_part(bellman: BellmanBlock, q_bel: torch.Tensor, gB: torch.Tensor,
         g[:, :nB] = gB
     else:
         g[:, :nB].scatter_(2, a_B_u, gB.reshape(a_B_u.shape))
-    g[:, nB:] = r * (2.0 * weight / r[0].numel())
+    g[:, nB:, :r.shape[2]] = r * (2.0 * weight / r[0].numel())
     return g, None
 

@@ -106,3 +106,11 @@ class TD3Settings(RunSettings):
     pde_grid: bool  # algorithm.pde_action == "grid" (else the PDE at pi(s))
     presquash_penalty: float
     presquash_max: float
+    # the physics term (as DQNSettings'): pde | bellman | both; the Bellman term at points
+    # (n dt, x) with a control drawn uniformly from the box, V' the target value (target_max)
+    physics: str
+    bellman_weight: float
+    batch_bellman: int
+    bellman_rule: str
+    bellman_nodes: int
+    bellman_network: str

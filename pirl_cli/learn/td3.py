@@ -27,7 +27,12 @@ still training (finished members are frozen, :mod:`pirl_cli.learn.ensemble`):
    (they hold for every action; ``algorithm.pde_action=grid``, issue 23: ``a*`` the best of
    ``pi(s)`` and the target grid for the member's online ``Q_1``, the HJB operator's sup over
    the box rather than the lagging actor's control); computed by the same fused forward-mode
-   workspace as the DQN
+   workspace as the DQN; ``algorithm.physics=bellman`` (or ``both``, issue 23) the chain's
+   Bellman residual of :mod:`pirl_cli.learn.bellman` instead of (or beside) ``L_P``: at
+   points ``(n dt, x)`` with a control ``a`` drawn uniformly from the box, ``Q_i(n dt, x, a) -
+   E_xi[g(n - 1, x'(x, a, xi))]`` for both twins, ``V'`` the target value of step 6 at the
+   target actor's control (without smoothing noise; the best of it and the grid with
+   ``target_max=grid``); the same rule and face treatment as DQN-PIRL's
    (:class:`pirl_cli.learn.workspace.JetWorkspace` with one output and inputs ``[h, x, a]``);
 8. every ``policy_delay``-th update of a member: one Adam step of its actor on
    ``-mean Q_1(s, pi(s)) + beta mean relu(|z| - z_max)^2`` over ``S_D`` (autograd through
@@ -54,8 +59,9 @@ import numpy as np
 import torch
 
 from pirl_cli.learn import problem
+from pirl_cli.learn.bellman import bellman_points, bellman_targets, make_rule
 from pirl_cli.learn.ensemble import EnsembleRun, StepInputs, common_chunk_inputs
-from pirl_cli.learn.losses import fused_terms_and_grad
+from pirl_cli.learn.losses import BellmanBlock, fused_terms_and_grad
 from pirl_cli.learn.model import EnsembleMLP, padded_outputs, theta_from_weights
 from pirl_cli.learn.optim import MaskedAdam
 from pirl_cli.learn.replay import EnsembleReplay
@@ -120,10 +126,23 @@ class TD3Trainer(EnsembleRun):
         self.pde_grid = settings.pde_grid  # pde_action = grid: a* the best of pi(s) and it
         self.replay = EnsembleReplay(K, settings.replay_capacity, self.s_dim, dtype,
                                      action_dim=m)
-        self._lay_out_row({"reset": n, "explore": 1, "random_action": m, "explore_noise": 2 * m,
-                           "noise": 2 * w, "replay": self.nD, "pde": self.nP * (1 + n),
-                           "boundary": self.nB * (2 + n), "boundary_action": self.nB * m,
-                           "target_noise": self.nD * 2 * m}, generators)
+        # the physics term: the PDE at a*, the chain's Bellman residual (issue 23: at points
+        # (n dt, x) with a control drawn uniformly from the box, learn/bellman.py), or both
+        self.physics = settings.physics
+        self.with_bellman = self.physics in ("bellman", "both")
+        if self.physics == "bellman":
+            self.with_pde = False
+        self.nBel = settings.batch_bellman if self.with_bellman else 0
+        sizes = {"reset": n, "explore": 1, "random_action": m, "explore_noise": 2 * m,
+                 "noise": 2 * w, "replay": self.nD, "pde": self.nP * (1 + n),
+                 "boundary": self.nB * (2 + n), "boundary_action": self.nB * m,
+                 "target_noise": self.nD * 2 * m}
+        if self.with_bellman:  # appended: the other blocks keep their place in the row
+            sizes["bellman"] = self.nBel * (1 + n)
+            sizes["bellman_action"] = self.nBel * m
+            self.bellman_rule = make_rule(settings.bellman_rule, settings.bellman_nodes, w - 1)
+            self.n_tau = int(round(self.tau / system.dt))  # whole (validate_train)
+        self._lay_out_row(sizes, generators)
         self._set_lr()
 
     def _set_lr(self) -> None:
@@ -149,16 +168,18 @@ class TD3Trainer(EnsembleRun):
         inp = torch.cat((s, a), dim=-1)
         return self.critic(torch.cat((inp, inp)), theta)[..., 0].view(2, self.K, -1)
 
-    def target_value(self, s2: torch.Tensor, a2: torch.Tensor) -> torch.Tensor:
+    def target_value(self, s2: torch.Tensor, a2: torch.Tensor,
+                     theta: torch.Tensor | None = None) -> torch.Tensor:
         """The TD target's bootstrapped value ``[K, B]`` at ``s2 [K, B, 1 + n]``: the target
         twins' min (or mean, ``target_q``) at the smoothed target action ``a2 [K, B, m]``
         (TD3), or with ``target_max = grid`` the largest of that value over ``a2`` and the
         grid of the box, ``max_{a'} min_i Qhat_i(s', a')`` (QT-Opt-style: the target then
         follows the box's best action rather than the actor's, which lags the critic)."""
+        theta = self.theta_hat if theta is None else theta  # the target twins by default
         if not self.target_max_grid:
-            q = self.q_pair(self.theta_hat, s2, a2)
+            q = self.q_pair(theta, s2, a2)
             return q.min(0).values if self.target_min else q.mean(0)
-        q = self._on_grid(s2, a2, lambda s, a: self.q_pair(self.theta_hat, s, a))
+        q = self._on_grid(s2, a2, lambda s, a: self.q_pair(theta, s, a))
         q = q.min(0).values if self.target_min else q.mean(0)
         return q.max(-1).values
 
@@ -242,22 +263,25 @@ class TD3Trainer(EnsembleRun):
         # 7. both critics: the fused PIRL update of the 2K-member ensemble
         work = inputs.workspace
         two = lambda t: torch.cat((t, t))  # noqa: E731  (each member's batch for both twins)
+        nBB = self.nB + self.nBel  # the boundary rows, then the Bellman term's
         work.s_D.copy_(two(torch.cat((s_D, a_D), -1)))
-        work.s_BP[:, :self.nB].copy_(two(inputs.at(inputs.s_B, row)))
+        work.s_BP[:, :nBB].copy_(two(inputs.at(inputs.s_B, row)))
         if s_P is not None:
-            work.s_BP[:, self.nB:].copy_(two(torch.cat((s_P, u_P), -1)))
+            work.s_BP[:, nBB:].copy_(two(torch.cat((s_P, u_P), -1)))
+        block = self._bellman_block(inputs, row, two) if self.with_bellman else None
         work.greedy(inputs.theta)
         terms, grad = fused_terms_and_grad(
-            work, self.system, inputs.theta, work.zg[-1][:, :self.nB], s_D=work.s_D,
+            work, self.system, inputs.theta, work.zg[-1][:, :nBB], s_D=work.s_D,
             a_D=inputs.zero_D, y_D=two(y),
             s_P=work.acts[0][:, work.p0:work.p1] if work.nc else None,
             a_P=inputs.zero_P if work.nc else None, a_B=inputs.zero_B,
             target_B=two(inputs.at(inputs.target_B, row)),
-            lam=self.lam, mu=self.mu, u_P=two(u_P) if work.nc else None)
+            lam=self.lam, mu=self.mu, u_P=two(u_P) if work.nc else None, bellman=block)
         upd2 = two(upd)
         self.opt.step(grad, upd2)
         t = terms.double()
-        self.add_losses(0.5 * (t[:K] + t[K:]), None, upd)  # no Bellman term (pde only)
+        bel = None if block is None else 0.5 * (block.term[:K] + block.term[K:]).double()
+        self.add_losses(0.5 * (t[:K] + t[K:]), bel, upd)  # the twins' mean
         self.ep_updates += upd
         self.updates += upd
         # 8. delayed actor and target updates
@@ -270,6 +294,28 @@ class TD3Trainer(EnsembleRun):
             w = (self.eta * due.to(self.dtype)).unsqueeze(-1)
             self.theta_hat.lerp_(inputs.theta, two(w))
             self.phi_hat.lerp_(phi.detach(), w)
+
+    def _bellman_block(self, inputs: TD3StepInputs, row, two) -> BellmanBlock:
+        """The Bellman term's targets (no gradient) at this step's points ``(n dt, x)`` with
+        their controls ``a`` from the box: ``E_xi[g(n - 1, x'(x, a, xi))]`` with ``V' =`` the
+        target value of :meth:`target_value` at the target actor's control (or the best of it
+        and the grid, ``target_max = grid``), or the online twins' with ``bellman_network =
+        online``; the same target for both twins, on their output column 0."""
+        online = self.settings.bellman_network == "online"
+        theta, phi = ((self.theta.detach(), self.phi.detach()) if online
+                      else (self.theta_hat, self.phi_hat))
+        dt = self.system.dt
+
+        def v_next(m: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+            s = torch.cat(((m.to(y.dtype) * dt).unsqueeze(-1), y), dim=-1)  # problem.to_input
+            with torch.no_grad():
+                return self.target_value(s, self.act(phi, s), theta)
+
+        ys, valid = bellman_targets(self.system, inputs.at(inputs.bel_steps, row),
+                                    inputs.at(inputs.bel_x, row), self.bellman_rule, v_next,
+                                    normal_nodes=self.settings.bellman_nodes,
+                                    controls=inputs.at(inputs.bel_a, row).unsqueeze(2))
+        return BellmanBlock(two(ys), two(valid), self.settings.bellman_weight, columns=1)
 
     # --- state -------------------------------------------------------------------------------
     def _pairs(self, flat: torch.Tensor) -> torch.Tensor:
@@ -333,8 +379,8 @@ class TD3StepInputs(StepInputs):
     def __init__(self, tr: TD3Trainer):
         super().__init__(tr, lambda b: _chunk_inputs(tr, b))
         self.theta = tr.theta.detach()
-        self.workspace = JetWorkspace(tr.critic, tr.nB, tr.nP, tr.nD, tr.system.noise_dim,
-                                             tr.with_pde)
+        self.workspace = JetWorkspace(tr.critic, tr.nB + tr.nBel, tr.nP, tr.nD,
+                                      tr.system.noise_dim, tr.with_pde)
         K2 = 2 * tr.K
         self.zero_D = torch.zeros(K2, tr.nD, dtype=torch.long)
         self.zero_P = torch.zeros(K2, tr.nP, dtype=torch.long)
@@ -358,4 +404,10 @@ def _chunk_inputs(tr: TD3Trainer, b: torch.Tensor) -> dict[str, torch.Tensor]:
         "s_B": torch.cat((out["s_B"], a_B), -1),
         "target_xi": _box_normals(b[:, sl["target_noise"]], C, tr.nD, m),
     })
+    if tr.with_bellman:  # the Bellman term's points (n dt, x) and their controls: extra rows
+        steps, s_bel = bellman_points(tr.system, tr.n_tau,
+                                      b[:, sl["bellman"]].reshape(C, tr.nBel, -1))
+        a_bel = tr.lo + (tr.hi - tr.lo) * b[:, sl["bellman_action"]].reshape(C, tr.nBel, m)
+        out["bel_steps"], out["bel_x"], out["bel_a"] = steps, s_bel[..., 1:], a_bel
+        out["s_B"] = torch.cat((out["s_B"], torch.cat((s_bel, a_bel), -1)), 1)
     return out
