@@ -183,15 +183,22 @@ class TD3Trainer(EnsembleRun):
         q = q.min(0).values if self.target_min else q.mean(0)
         return q.max(-1).values
 
+    def _candidates(self, a: torch.Tensor) -> torch.Tensor:
+        """The candidate actions per state: ``a [K, B, m]`` first, then the grid's ``G``:
+        ``[K, B, G + 1, m]``."""
+        K, B, _ = a.shape
+        return torch.cat((a[:, :, None], self.target_grid.expand(K, B, *self.target_grid.shape)),
+                         2)
+
     def _on_grid(self, s: torch.Tensor, a: torch.Tensor, q_fn) -> torch.Tensor:
-        """``q_fn`` at ``s [K, B, 1 + n]`` for every candidate action, ``a [K, B, m]`` first,
-        then the grid's ``G``: ``[..., K, B, G + 1]`` (one call on ``B (G + 1)`` rows)."""
+        """``q_fn`` at ``s [K, B, 1 + n]`` for every candidate action (:meth:`_candidates`):
+        ``[..., K, B, G + 1]`` (one call on ``B (G + 1)`` rows)."""
         K, B, d = s.shape
-        G, m = self.target_grid.shape
-        cand = torch.cat((a[:, :, None], self.target_grid.expand(K, B, G, m)), 2)
-        s_rep = s[:, :, None].expand(K, B, G + 1, d).reshape(K, B * (G + 1), d)
-        q = q_fn(s_rep, cand.reshape(K, B * (G + 1), m))
-        return q.reshape(*q.shape[:-1], B, G + 1)
+        cand = self._candidates(a)
+        J, m = cand.shape[2], cand.shape[3]
+        s_rep = s[:, :, None].expand(K, B, J, d).reshape(K, B * J, d)
+        q = q_fn(s_rep, cand.reshape(K, B * J, m))
+        return q.reshape(*q.shape[:-1], B, J)
 
     def pde_controls(self, s_P: torch.Tensor, pi_P: torch.Tensor) -> torch.Tensor:
         """The controls ``a* [K, nP, m]`` at which the PDE residual is imposed: the actor's
@@ -204,10 +211,8 @@ class TD3Trainer(EnsembleRun):
         q1 = self._on_grid(s_P, pi_P, lambda s, a: self.critic(
             torch.cat((s, a), -1), self.theta[:K].detach(), True)[..., 0])  # [K, nP, G + 1]
         best = q1.argmax(-1)  # ties: the actor's (index 0), then the lowest grid index
-        cand = torch.cat((pi_P[:, :, None], self.target_grid.expand(K, *pi_P.shape[1:2],
-                                                                     *self.target_grid.shape)),
-                         2)
-        return cand.gather(2, best[:, :, None, None].expand(-1, -1, 1, m))[:, :, 0]
+        return self._candidates(pi_P).gather(
+            2, best[:, :, None, None].expand(-1, -1, 1, m))[:, :, 0]
 
     def actor_loss(self, phi: torch.Tensor, theta_q1: torch.Tensor, s: torch.Tensor
                    ) -> torch.Tensor:
