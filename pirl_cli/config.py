@@ -31,7 +31,7 @@ class NetworkConfig:
     hidden: list[int] = field(default_factory=lambda: [32, 32, 32])  # the paper: 3 x 32
     activation: str = "tanh"  # tanh | sin | softplus (needs a second derivative: the PDE loss)
     # true: map [0, tau] x omega_P (and the control box) onto [-1, 1] per input, folded into
-    # the first layer (pirl_cli.learn.model.InputMap)
+    # the first layer (pirl_cli.learn.inputs.InputMap)
     normalize_inputs: bool = False
     # true: the system's periodic coordinates (dubins' heading) enter as (cos, sin), so that
     # -pi and pi are one input (pirl_cli.learn.model, issue 20 item 2); false: as they are (what

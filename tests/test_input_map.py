@@ -28,8 +28,9 @@ from test_derivatives import (
 
 from pirl_cli.jobs.critic import Critic
 from pirl_cli.jobs.train import train
+from pirl_cli.learn.inputs import InputMap
 from pirl_cli.learn.losses import augmented_directions
-from pirl_cli.learn.model import EnsembleMLP, InputMap
+from pirl_cli.learn.model import EnsembleMLP
 from pirl_cli.learn.workspace import JetWorkspace
 
 pytestmark = pytest.mark.filterwarnings("ignore:.*torch.jit.script.*:DeprecationWarning")

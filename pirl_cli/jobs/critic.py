@@ -28,7 +28,8 @@ from omegaconf import DictConfig
 
 from pirl_cli.config import ConfigError, build_system, with_defaults
 from pirl_cli.errors import one_line
-from pirl_cli.learn.model import EnsembleMLP, padded_outputs, run_input_map, theta_from_weights
+from pirl_cli.learn.inputs import run_input_map
+from pirl_cli.learn.model import EnsembleMLP, padded_outputs, theta_from_weights
 from pirl_cli.storage import (
     CHECKPOINT_FORMAT,
     READABLE_VERSIONS,

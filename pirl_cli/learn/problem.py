@@ -92,7 +92,7 @@ def input_bounds(system: System, tau: float, control: bool = False
                  ) -> tuple[list[float], list[float]]:
     """The box the network's inputs are sampled from: ``[0, tau] x Omega_P`` (``x`` the
     control box for an actor-critic's ``Q([h, x, a])``), as ``(lo, hi)``; what
-    ``network.normalize_inputs`` maps onto ``[-1, 1]`` (:class:`pirl_cli.learn.model.InputMap`)."""
+    ``network.normalize_inputs`` maps onto ``[-1, 1]`` (:class:`pirl_cli.learn.inputs.InputMap`)."""
     lo = [0.0, *system.omega_P.lo.tolist()]
     hi = [float(tau), *system.omega_P.hi.tolist()]
     if control:

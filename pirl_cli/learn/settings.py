@@ -59,8 +59,8 @@ class RunSettings:
 
     def input_map(self, control: bool = False):
         """The networks' input map (``network.normalize_inputs``, ``network.periodic_inputs``),
-        or None (:func:`pirl_cli.learn.model.input_map_for`)."""
-        from pirl_cli.learn.model import input_map_for
+        or None (:func:`pirl_cli.learn.inputs.input_map_for`)."""
+        from pirl_cli.learn.inputs import input_map_for
 
         return input_map_for(self.system, self.tau, control, self.normalize_inputs,
                              self.periodic_inputs)
