@@ -60,10 +60,12 @@ reproduce-quick: install
 systems: install
 	$(BIN)/pirl systems
 
-# TD3-PIRL against DQN-PIRL (issue 13): beard, interval with control-dependent noise, planar,
-# the same budget, every run against the DP over 11 control levels per input
+# TD3-PIRL against DQN-PIRL (issues 13, 23): beard, interval with control-dependent noise
+# (c = 0.5, 1, 2), planar without and with it, the same budget, every run against the DP over
+# 11 control levels per input
 controls: install
-	$(BIN)/pirl systems systems=beard,interval_noisy,planar algorithms=pirl,td3_pirl \
+	$(BIN)/pirl systems algorithms=pirl,td3_pirl \
+		systems=beard,interval_noisy,interval_noisy_c1,interval_noisy_c2,planar,planar_noisy \
 		control_levels=11 out=docs/systems/controls
 
 clean:

@@ -69,7 +69,9 @@ def test_invalid_values_name_their_key(override, key):
 # a system's documented default (pirl systems): experiment -> its system
 SYSTEM_EXPERIMENTS = {"interval": "interval", "reach1d": "reach1d", "pendulum": "pendulum",
                       "dubins": "dubins", "dubins_reach": "dubins_reach", "cartpole": "cartpole",
-                      "planar": "planar", "beard": "beard", "interval_noisy": "interval"}
+                      "planar": "planar", "beard": "beard", "interval_noisy": "interval",
+                      "interval_noisy_c1": "interval", "interval_noisy_c2": "interval",
+                      "planar_noisy": "planar"}
 
 
 def _experiments() -> list[str]:

@@ -32,8 +32,10 @@ from pirl_cli.reports.stats import describe, mean_std
 
 SYSTEMS = ("interval", "reach1d", "pendulum", "dubins", "dubins_reach", "cartpole", "planar")
 # issue 13's comparison of the algorithms (make controls): beard (bang-bang optimum), interval
-# with control-dependent noise (interior optimum), planar (a 2-D control)
-CONTROLS = ("beard", "interval_noisy", "planar")
+# with control-dependent noise c = 0.5, 1, 2 (an interior optimum, ever further inside the box:
+# issue 23), planar (a 2-D control) without and with control noise
+CONTROLS = ("beard", "interval_noisy", "interval_noisy_c1", "interval_noisy_c2", "planar",
+            "planar_noisy")
 EXPERIMENTS = (*SYSTEMS, *(c for c in CONTROLS if c not in SYSTEMS))
 HELDOUT_SEED = 2000
 TARGETS = {"mse_critic_vs_exact": 0.005, "gap": 0.005}
