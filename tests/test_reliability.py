@@ -136,7 +136,8 @@ def test_signal_saves_a_final_checkpoint(tmp_path, sig):
 def test_kill_9_leaves_the_previous_checkpoint_readable(tmp_path):
     ckpt = tmp_path / "run" / "checkpoint.h5"
     for delay in (0.3, 0.9, 1.7, 2.6):
-        proc = _start(tmp_path, "checkpoint_every=1")
+        # overwrite=true: each round starts over in the run directory the last one was killed in
+        proc = _start(tmp_path, "checkpoint_every=1", "overwrite=true")
         try:
             _wait_for(ckpt, proc)
             time.sleep(delay)

@@ -163,10 +163,12 @@ class TD3Trainer(EnsembleRun):
         """``pi(s)`` for ``s [K, B, 1 + n]`` with actor parameters ``phi [K, P_a]``."""
         return squash(self.actor(s, phi)[..., :self.control_dim], self.centre, self.half)
 
-    def q_pair(self, theta: torch.Tensor, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
-        """``[Q_1, Q_2]([s, a])``: ``[2, K, B]`` for ``s [K, B, 1 + n]``, ``a [K, B, m]``."""
+    def q_pair(self, theta: torch.Tensor, s: torch.Tensor, a: torch.Tensor,
+               fast: bool = False) -> torch.Tensor:
+        """``[Q_1, Q_2]([s, a])``: ``[2, K, B]`` for ``s [K, B, 1 + n]``, ``a [K, B, m]``
+        (``fast``: the inference forward, no gradient, :meth:`EnsembleMLP.forward_layers`)."""
         inp = torch.cat((s, a), dim=-1)
-        return self.critic(torch.cat((inp, inp)), theta)[..., 0].view(2, self.K, -1)
+        return self.critic(torch.cat((inp, inp)), theta, fast)[..., 0].view(2, self.K, -1)
 
     def target_value(self, s2: torch.Tensor, a2: torch.Tensor,
                      theta: torch.Tensor | None = None) -> torch.Tensor:
@@ -174,12 +176,17 @@ class TD3Trainer(EnsembleRun):
         twins' min (or mean, ``target_q``) at the smoothed target action ``a2 [K, B, m]``
         (TD3), or with ``target_max = grid`` the largest of that value over ``a2`` and the
         grid of the box, ``max_{a'} min_i Qhat_i(s', a')`` (QT-Opt-style: the target then
-        follows the box's best action rather than the actor's, which lags the critic)."""
+        follows the box's best action rather than the actor's, which lags the critic).
+
+        A target, no gradient through it: the critics run their inference forward (tanh on
+        sigmoids, within ~5e-7 of ``torch.tanh``'s, as DQN-PIRL's Bellman targets), which
+        halved a TD3-PIRL step with the grid target and the Bellman term (``torch.tanh`` was
+        46% of its profile)."""
         theta = self.theta_hat if theta is None else theta  # the target twins by default
         if not self.target_max_grid:
-            q = self.q_pair(theta, s2, a2)
+            q = self.q_pair(theta, s2, a2, fast=True)
             return q.min(0).values if self.target_min else q.mean(0)
-        q = self._on_grid(s2, a2, lambda s, a: self.q_pair(theta, s, a))
+        q = self._on_grid(s2, a2, lambda s, a: self.q_pair(theta, s, a, fast=True))
         q = q.min(0).values if self.target_min else q.mean(0)
         return q.max(-1).values
 
