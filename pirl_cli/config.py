@@ -106,7 +106,9 @@ class AlgorithmConfig:
     # td3: the TD target's a': the smoothed target actor's (actor, TD3) or the best of it and a
     # grid of target_levels per control input (grid: max over the box, QT-Opt-style, issue 23)
     target_max: str = "actor"
-    target_levels: int = 11  # td3, target_max/pde_action=grid: grid levels per control input
+    # td3, target_max/pde_action=grid: grid levels per control input; null: about 11 grid
+    # actions whatever the control dimension m (grid_levels: 11, 3 x 3, then 2^m)
+    target_levels: int | None = None
     # td3: the control a* of the PDE residual: the actor's pi(s) (actor) or the best of it and
     # the grid for the member's online Q_1 (grid: the HJB sup over the box, issue 23)
     pde_action: str = "actor"
@@ -169,6 +171,23 @@ def paper_lambda(tau_D: float) -> float:
 def _need(cond: bool, key: str, value: Any, allowed: str) -> None:
     if not cond:
         raise ConfigError(f"{key}={value!r} is invalid: {allowed}")
+
+
+GRID_ACTIONS = 11  # algorithm.target_levels=null: about this many grid actions
+
+
+def grid_levels(m: int, levels: int | None) -> int:
+    """TD3's grid levels per control input (``algorithm.target_levels``): ``levels`` as given,
+    or for ``None`` the most levels ``L >= 2`` with ``L^m <= 11`` (11 on one input, 3 x 3 on
+    two, ``2^m`` beyond): the grid's cost, ``L^m + 1`` target rows per sample, stays that of
+    the 1-D grid whatever ``m``, which keeps the 2-D planar affordable (121 + 1 rows at 11
+    levels)."""
+    if levels is not None:
+        return int(levels)
+    L = 2
+    while (L + 1) ** m <= GRID_ACTIONS:
+        L += 1
+    return L
 
 
 def whole_steps(value: float, dt: float, key: str) -> int:
@@ -374,7 +393,8 @@ def validate_train(cfg: DictConfig, system=None) -> dict:
         _need(a.pde_action in ("actor", "grid"), "algorithm.pde_action", a.pde_action,
               "use actor (the PDE at pi(s)) or grid (at the best of pi(s) and a grid)")
         if "grid" in (a.target_max, a.pde_action):
-            _need(2 <= a.target_levels and a.target_levels ** system.control_dim <= 4096,
+            levels = grid_levels(system.control_dim, a.target_levels)
+            _need(2 <= levels and levels ** system.control_dim <= 4096,
                   "algorithm.target_levels", a.target_levels,
                   "need >= 2 levels per control input and at most 4096 grid actions in all")
         _need(a.presquash_penalty >= 0, "algorithm.presquash_penalty", a.presquash_penalty,
@@ -459,7 +479,8 @@ def train_settings(cfg: DictConfig, system=None
             target_noise=float(a.target_noise),
             target_noise_clip=float(a.target_noise_clip),
             target_min=a.target_q == "min",
-            target_levels=int(a.target_levels) if "grid" in (a.target_max, a.pde_action)
+            target_levels=grid_levels(derived["system"].control_dim, a.target_levels)
+            if "grid" in (a.target_max, a.pde_action)
             else 0,
             target_max_grid=a.target_max == "grid",
             pde_grid=a.pde_action == "grid",

@@ -347,6 +347,23 @@ def test_target_max_grid_takes_the_best_of_the_actor_and_a_grid_of_the_box():
             validate_train(make_cfg(*BASE, "algorithm.target_max=grid", bad))
 
 
+def test_target_levels_default_keeps_about_11_grid_actions_whatever_the_control_dimension():
+    """``algorithm.target_levels=null`` (the default): the most levels ``L >= 2`` with
+    ``L^m <= 11``, so the grid target costs about as much on planar's two inputs as on one;
+    a value given is taken as it is."""
+    from pirl_cli.config import grid_levels, train_settings
+
+    assert [grid_levels(m, None) for m in (1, 2, 3, 4)] == [11, 3, 2, 2]
+    assert grid_levels(2, 5) == 5
+    for system, levels in (("interval", 11), ("planar", 3)):
+        s = train_settings(make_cfg(f"system={system}", "algorithm=td3_pirl",
+                                    "algorithm.target_max=grid"))
+        assert s.target_levels == levels
+    s = train_settings(make_cfg("system=planar", "algorithm=td3_pirl",
+                                "algorithm.target_max=grid", "algorithm.target_levels=4"))
+    assert s.target_levels == 4
+
+
 def test_pde_action_grid_imposes_the_pde_at_the_best_candidate_for_q1():
     """``algorithm.pde_action=grid`` (issue 23): the PDE's ``a*`` at each collocation point is,
     among the actor's control and the grid of the box, the one with the highest online ``Q_1``
