@@ -67,8 +67,9 @@ class AlgorithmConfig:
     # (all: exact for the discrete chain); TD3 always imposes them on sampled actions
     boundary_actions: str = "greedy"
     double_q: bool = False  # DQN: the double-DQN target r + Qhat(s', argmax_a Q(s', a))
-    # DQN: the bootstrapped value max_a' Qhat(s', a') of the TD and Bellman targets clipped to
-    # [0, 1], the range of a probability (Q* is a fixed point of the clipped operator too)
+    # the bootstrapped value (DQN: max_a' Qhat(s', a'); td3: its target value) of the TD and
+    # Bellman targets clipped to [0, 1], the range of a probability (Q* is a fixed point of
+    # the clipped operator too)
     clip_targets: bool = False
     # the physics term (docs/design.md §9.4, pirl_cli.learn.bellman): pde (the paper's
     # PDE residual, weight lam) | bellman (the chain's model-based Bellman residual, weight
@@ -377,8 +378,6 @@ def validate_train(cfg: DictConfig, system=None) -> dict:
         _need(a.reward == "sparse", "algorithm.reward", a.reward, "td3 uses the sparse reward")
         _need(not a.double_q, "algorithm.double_q", a.double_q,
               "td3 has its own clipped double-Q target; drop double_q")
-        _need(not a.clip_targets, "algorithm.clip_targets", a.clip_targets,
-              "DQN-PIRL only (td3 keeps its targets); drop clip_targets")
         _need(a.actor_lr > 0, "algorithm.actor_lr", a.actor_lr, "the learning rate must be > 0")
         _need(a.policy_delay >= 1, "algorithm.policy_delay", a.policy_delay,
               "need a positive integer")
@@ -483,6 +482,7 @@ def train_settings(cfg: DictConfig, system=None
             if "grid" in (a.target_max, a.pde_action)
             else 0,
             target_max_grid=a.target_max == "grid",
+            clip_targets=bool(a.clip_targets),
             pde_grid=a.pde_action == "grid",
             presquash_penalty=float(a.presquash_penalty),
             presquash_max=float(a.presquash_max),

@@ -369,8 +369,8 @@ def test_a_checkpoint_without_the_physics_keys_resumes_as_pde(tmp_path):
 def test_clipped_targets():
     """``algorithm.clip_targets``: the bootstrapped value of the TD target is clipped to [0, 1]
     (terminal transitions keep their reward); a run with it is another run (its Bellman and TD
-    targets see the clipped values), a member still equals its standalone run, and TD3-PIRL
-    refuses the key in one line."""
+    targets see the clipped values), a member still equals its standalone run (TD3-PIRL's:
+    tests/test_td3.py)."""
     from pirl_cli.learn.losses import td_target
 
     q_next = torch.tensor([[[1.4, 0.2], [-0.3, -0.1], [0.5, 0.7], [2.0, 3.0]]])
@@ -397,5 +397,3 @@ def test_clipped_targets():
     assert torch.equal(ens.theta[1], solo.theta[0]) and _same_records(ens.records[1],
                                                                       solo.records[0])
     assert not torch.equal(plain.theta, solo.theta)
-    with pytest.raises(ConfigError, match="algorithm.clip_targets"):
-        train_settings(make_cfg("algorithm=td3_pirl", "algorithm.clip_targets=true"))

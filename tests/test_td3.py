@@ -364,6 +364,44 @@ def test_target_levels_default_keeps_about_11_grid_actions_whatever_the_control_
     assert s.target_levels == 4
 
 
+def test_clip_targets_keeps_the_td3_target_value_in_0_1():
+    """``algorithm.clip_targets`` for TD3-PIRL (issue 23: with the grid's max and the twins'
+    mean the critic read 1.05-1.1 where the probability is 1): the target value, of the TD and
+    the Bellman targets alike, is clipped to ``[0, 1]``, equal to the unclipped one inside; the
+    option changes the training and a member is still its standalone run bit for bit."""
+    opts = ("algorithm.target_max=grid", "algorithm.target_levels=3")
+    tr = _run("num_seeds=2", "seed=4", *opts, "algorithm.clip_targets=true", episodes=6)
+    assert tr.settings.clip_targets
+    with torch.no_grad():
+        g = torch.Generator().manual_seed(2)
+        s2 = torch.rand(2, 40, 3, generator=g, dtype=tr.dtype)
+        a2 = torch.rand(2, 40, 1, generator=g, dtype=tr.dtype) * 2 - 1
+        # push the target critics up until about half of the values lie above 1
+        tr.critic.layers(tr.theta_hat)[-1][1].add_(1.0 - tr.target_value(s2, a2).median())
+        got = tr.target_value(s2, a2)
+        object.__setattr__(tr.settings, "clip_targets", False)
+        raw = tr.target_value(s2, a2)
+    assert bool((raw > 1).any()) and bool((raw <= 1).any())
+    assert torch.equal(got, raw.clamp(0.0, 1.0))
+
+    def run(*overrides, episodes=30):  # critics that start above 1, where the clip bites
+        tr = build_trainer(make_cfg(*BASE, *opts, *overrides))
+        with torch.no_grad():
+            for theta in (tr.theta, tr.theta_hat):
+                tr.critic.layers(theta)[-1][1].add_(1.5)  # the output layer's bias
+        while int(tr.episodes_done.min()) < episodes:
+            tr.step(episodes)
+        return tr
+
+    ens = run("num_seeds=2", "seed=4", "algorithm.clip_targets=true")
+    solo = run("num_seeds=1", "seed=5", "algorithm.clip_targets=true")
+    plain = run("num_seeds=1", "seed=5")
+    assert int(solo.updates.min()) > 0
+    assert torch.equal(ens.theta.view(2, 2, -1)[:, 1], solo.theta.view(2, 1, -1)[:, 0])
+    assert torch.equal(ens.phi[1], solo.phi[0])
+    assert not torch.equal(plain.theta, solo.theta)
+
+
 def test_pde_action_grid_imposes_the_pde_at_the_best_candidate_for_q1():
     """``algorithm.pde_action=grid`` (issue 23): the PDE's ``a*`` at each collocation point is,
     among the actor's control and the grid of the box, the one with the highest online ``Q_1``

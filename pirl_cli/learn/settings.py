@@ -103,6 +103,7 @@ class TD3Settings(RunSettings):
     target_min: bool  # algorithm.target_q == "min" (else the twins' mean)
     target_levels: int  # levels per input of the grid of target_max / pde_action (0: none)
     target_max_grid: bool  # algorithm.target_max == "grid" (else the target actor's a')
+    clip_targets: bool  # the TD and Bellman targets' bootstrapped value clipped to [0, 1]
     pde_grid: bool  # algorithm.pde_action == "grid" (else the PDE at pi(s))
     presquash_penalty: float
     presquash_max: float

@@ -185,10 +185,12 @@ class TD3Trainer(EnsembleRun):
         theta = self.theta_hat if theta is None else theta  # the target twins by default
         if not self.target_max_grid:
             q = self.q_pair(theta, s2, a2, fast=True)
-            return q.min(0).values if self.target_min else q.mean(0)
-        q = self._on_grid(s2, a2, lambda s, a: self.q_pair(theta, s, a, fast=True))
-        q = q.min(0).values if self.target_min else q.mean(0)
-        return q.max(-1).values
+            v = q.min(0).values if self.target_min else q.mean(0)
+        else:
+            q = self._on_grid(s2, a2, lambda s, a: self.q_pair(theta, s, a, fast=True))
+            v = (q.min(0).values if self.target_min else q.mean(0)).max(-1).values
+        # algorithm.clip_targets: [0, 1], the range of the probability (learn/losses.td_target)
+        return v.clamp_(0.0, 1.0) if self.settings.clip_targets else v
 
     def _candidates(self, a: torch.Tensor) -> torch.Tensor:
         """The candidate actions per state: ``a [K, B, m]`` first, then the grid's ``G``:
