@@ -86,7 +86,12 @@ SYSTEMS = ["beard"]
 # td3_pirl's default sizes (those of the tuned DQN-PIRL default: 64 data / 128 PDE / 64
 # boundary), spelled out so that the numbers stay comparable across default changes
 SIZES = ["algorithm=td3_pirl", "algorithm.batch_data=64", "algorithm.batch_pde=128",
-         "algorithm.batch_boundary=64"]
+         "algorithm.batch_boundary=64",
+         # the TD3-PIRL that the naive baseline writes out (the PDE at a* = pi(s), the boundary
+         # terms, clipped double-Q targets from the target actor): td3_pirl's defaults before
+         # issue 23 (now the Bellman term, the grid's max, the twins' mean, clipped targets)
+         "algorithm.physics=pde", "algorithm.mu=1.0", "algorithm.target_max=actor",
+         "algorithm.target_q=min", "algorithm.clip_targets=false", "algorithm.eta=1e-3"]
 TARGET = 5.0  # the issue's target: ours at K = 8 at least 5x faster per seed
 
 

@@ -126,6 +126,11 @@ def test_train_settings_are_the_typed_reading_of_the_config():
     with pytest.raises(dataclasses.FrozenInstanceError):
         s.lam = 0.0  # type: ignore[misc]
     t = train_settings(make_cfg("algorithm=td3_pirl"))
-    assert isinstance(t, TD3Settings) and t.target_min and t.presquash_penalty == 1.0
+    assert isinstance(t, TD3Settings) and t.presquash_penalty == 1.0
+    # issue 23's defaults (conf/algorithm/td3_pirl.yaml): the Bellman term, no boundary term,
+    # the grid's max of the twins' mean, clipped, eta 5e-3
+    assert (t.physics, t.mu, t.target_max_grid, t.target_min, t.clip_targets, t.eta) == \
+        ("bellman", 0.0, True, False, True, 5e-3)
+    assert t.target_levels == 11 and t.bellman_rule == "cubature3"
     with pytest.raises(ConfigError, match="algorithm.policy_delay"):
         train_settings(make_cfg("algorithm=td3_pirl", "algorithm.policy_delay=0"))

@@ -116,6 +116,11 @@ def test_tangents_on_the_action_input_are_zero():
 BASE = ("algorithm=td3_pirl", "progress=false", "checkpoint_every=1000",
         "algorithm.learning_starts=32", "algorithm.eps_decay=2e-2", "algorithm.eps_min=0.05",
         "algorithm.lr_final=1e-5", "algorithm.lr_decay_episodes=20", "tau_D=1.0")
+# TD3-PIRL before issue 23's defaults: the PDE at a* = pi(s) with the boundary terms, clipped
+# double-Q targets from the target actor, eta 1e-3 (the tests of the PDE's and the targets'
+# mechanics start from it)
+PDE_TD3 = ("algorithm.physics=pde", "algorithm.mu=1.0", "algorithm.target_max=actor",
+           "algorithm.target_q=min", "algorithm.clip_targets=false", "algorithm.eta=1e-3")
 
 
 def _run(*overrides, episodes=30):
@@ -215,8 +220,8 @@ def test_target_q_mean_changes_the_td_target_and_is_validated():
     same seed trains differently; anything but min/mean is a one-line config error."""
     from pirl_cli.config import ConfigError
 
-    a = _run("num_seeds=1", "seed=3", episodes=12)
-    b = _run("num_seeds=1", "seed=3", "algorithm.target_q=mean", episodes=12)
+    a = _run("num_seeds=1", "seed=3", *PDE_TD3, episodes=12)
+    b = _run("num_seeds=1", "seed=3", *PDE_TD3, "algorithm.target_q=mean", episodes=12)
     assert a.target_min and not b.target_min
     assert not torch.equal(a.theta, b.theta)
     with pytest.raises(ConfigError, match="algorithm.target_q"):
@@ -324,7 +329,8 @@ def test_target_max_grid_takes_the_best_of_the_actor_and_a_grid_of_the_box():
                                                 for b in (0.0, 1.0, 2.0)}
     for target_q in ("min", "mean"):
         tr = _run("num_seeds=2", "seed=4", "algorithm.target_max=grid",
-                  "algorithm.target_levels=4", f"algorithm.target_q={target_q}", episodes=6)
+                  "algorithm.clip_targets=false", "algorithm.target_levels=4",
+                  f"algorithm.target_q={target_q}", episodes=6)
         assert tr.target_grid.shape == (4, 1)
         g = torch.Generator().manual_seed(0)
         s2 = torch.rand(2, 7, 3, generator=g, dtype=tr.dtype)
@@ -395,7 +401,7 @@ def test_clip_targets_keeps_the_td3_target_value_in_0_1():
 
     ens = run("num_seeds=2", "seed=4", "algorithm.clip_targets=true")
     solo = run("num_seeds=1", "seed=5", "algorithm.clip_targets=true")
-    plain = run("num_seeds=1", "seed=5")
+    plain = run("num_seeds=1", "seed=5", "algorithm.clip_targets=false")
     assert int(solo.updates.min()) > 0
     assert torch.equal(ens.theta.view(2, 2, -1)[:, 1], solo.theta.view(2, 1, -1)[:, 0])
     assert torch.equal(ens.phi[1], solo.phi[0])
@@ -407,7 +413,7 @@ def test_pde_action_grid_imposes_the_pde_at_the_best_candidate_for_q1():
     among the actor's control and the grid of the box, the one with the highest online ``Q_1``
     of the member (checked against a loop over the candidates); a member of such an ensemble is
     still its standalone run bit for bit, and the option changes the training."""
-    grid_opts = ("algorithm.pde_action=grid", "algorithm.target_levels=5")
+    grid_opts = (*PDE_TD3, "algorithm.pde_action=grid", "algorithm.target_levels=5")
     tr = _run("num_seeds=2", "seed=4", *grid_opts, episodes=6)
     assert tr.pde_grid and not tr.target_max_grid and tr.target_grid.shape == (5, 1)
     g = torch.Generator().manual_seed(1)
@@ -426,7 +432,7 @@ def test_pde_action_grid_imposes_the_pde_at_the_best_candidate_for_q1():
     solo = _run("num_seeds=1", "seed=5", *grid_opts, *ODD_BATCHES)
     assert _same(ens.records[1], solo.records[0])
     assert torch.equal(ens.state()["target"]["theta"][1], solo.state()["target"]["theta"][0])
-    plain = _run("num_seeds=1", "seed=5", *ODD_BATCHES)
+    plain = _run("num_seeds=1", "seed=5", *PDE_TD3, "algorithm.target_levels=5", *ODD_BATCHES)
     assert not torch.equal(plain.theta, solo.theta)
 
 
