@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import re
+from pathlib import Path
 
 import pytest
 from conftest import invoke_cli, run_cli
@@ -52,6 +53,10 @@ def test_systems_compares_algorithms_on_a_tiny_budget(tmp_path):
 
     ckpts = {Critic.load(c).family: str(c) for c in (out / "runs").glob("*/checkpoint.h5")}
     assert sorted(ckpts) == ["dqn", "td3"]
+    # a run directory per row, named after it: a merge=true rerun of some rows replaces only
+    # their runs
+    assert {Path(c).parent.name for c in ckpts.values()} == {"interval_noisy-pirl",
+                                                             "interval_noisy-td3_pirl"}
     s = Settings(out=out, paths=10, paths_policy=2)
     assert evaluation_cost(ckpts["td3"], s) > evaluation_cost(ckpts["dqn"], s) > 0
 

@@ -78,6 +78,10 @@ def train_overrides(s: Settings) -> list[str]:
     args = ["-m", f"+experiment={','.join(s.systems)}", f"num_seeds={s.seeds}",
             f"seed={s.seed}", "hydra/launcher=joblib", f"hydra.launcher.n_jobs={s.n_jobs}",
             "progress=false", f"hydra.sweep.dir={s.out / 'runs'}",
+            # a run directory per row, named after it (not the job's number): a rerun of some
+            # rows (merge=true) replaces exactly their runs, never another row's checkpoint
+            "hydra.sweep.subdir=${hydra:runtime.choices.experiment}-"
+            "${hydra:runtime.choices.algorithm}",
             "overwrite=true", *s.extra]  # a rerun replaces its own runs (issue 22 item 1)
     if s.algorithms:
         args.insert(2, f"algorithm={','.join(s.algorithms)}")
