@@ -19,7 +19,8 @@ still training (finished members are frozen, :mod:`pirl_cli.learn.ensemble`):
    ``N`` steps of an episode instead of fading with a discount); ``algorithm.target_max=grid``
    (issue 23) takes ``max_{a'} min_i Qhat_i(s', a')`` over ``a'`` and a product grid of
    ``target_levels`` values per control input (QT-Opt-style: the target follows the box's
-   best action, not the lagging actor's);
+   best action, not the lagging actor's); ``algorithm.clip_targets`` clips the bootstrapped
+   value to ``[0, 1]``;
 7. one Adam step of both critics on ``L = L_D + lam L_P + mu L_B``: ``L_P`` the PDE residual of
    each critic at ``S_P`` with ``a* = pi(s)`` held constant (tangents zero on the action input:
    the operator of the DQN variant, the 1/2 on the trace, the action value in the drift and
@@ -43,6 +44,10 @@ still training (finished members are frozen, :mod:`pirl_cli.learn.ensemble`):
    that an early critic pushes into a corner of the box stays there: ``tanh'(z)`` vanishes, and
    so does the critic's gradient through it (measured on planar: |z| of 5 to 16 at 95-100% of
    the states, every member's policy a constant corner).
+
+The shipped defaults (``conf/algorithm/td3_pirl.yaml``, issue 23) take the second branch of
+each choice: the Bellman term instead of ``L_P`` and no ``L_B`` (``mu = 0``), the grid's max of
+the twins' mean, clipped, and ``eta = 5e-3``; the steps above read the same either way.
 
 The twin critics of the K members are one ensemble of 2K networks: rows ``0..K-1`` are the
 members' ``Q_1``, rows ``K..2K-1`` their ``Q_2`` (member ``k``'s generator draws its ``Q_1``, then
