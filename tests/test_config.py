@@ -132,5 +132,7 @@ def test_train_settings_are_the_typed_reading_of_the_config():
     assert (t.physics, t.mu, t.target_max_grid, t.target_min, t.clip_targets, t.eta) == \
         ("bellman", 0.0, True, False, True, 5e-3)
     assert t.target_levels == 11 and t.bellman_rule == "cubature3"
+    plain = train_settings(make_cfg("algorithm=td3"))  # TD3 without any physics term
+    assert (plain.physics, plain.lam, plain.mu) == ("pde", 0.0, 0.0)
     with pytest.raises(ConfigError, match="algorithm.policy_delay"):
         train_settings(make_cfg("algorithm=td3_pirl", "algorithm.policy_delay=0"))
