@@ -34,7 +34,7 @@ class NetworkConfig:
     # the first layer (pirl_cli.learn.inputs.InputMap)
     normalize_inputs: bool = False
     # true: the system's periodic coordinates (dubins' heading) enter as (cos, sin), so that
-    # -pi and pi are one input (pirl_cli.learn.model, issue 20 item 2); false: as they are (what
+    # -pi and pi are one input (pirl_cli.learn.inputs, issue 20 item 2); false: as they are (what
     # a saved config without the key meant); conf/experiment/dubins*.yaml set it
     periodic_inputs: bool = False
 
@@ -468,6 +468,7 @@ def train_settings(cfg: DictConfig, system=None
         boundary_lateral=float(a.boundary_lateral),
         shaped_reward=a.reward == "shaped",
         shaping_c=float(a.shaping_c),
+        clip_targets=bool(a.clip_targets),
     )
     if a.family == "td3":
         return TD3Settings(
@@ -482,7 +483,6 @@ def train_settings(cfg: DictConfig, system=None
             if "grid" in (a.target_max, a.pde_action)
             else 0,
             target_max_grid=a.target_max == "grid",
-            clip_targets=bool(a.clip_targets),
             pde_grid=a.pde_action == "grid",
             presquash_penalty=float(a.presquash_penalty),
             presquash_max=float(a.presquash_max),
@@ -493,7 +493,7 @@ def train_settings(cfg: DictConfig, system=None
             bellman_network=str(a.bellman_network),
         )
     return DQNSettings(**common, boundary_all_actions=a.boundary_actions == "all",
-                       double_q=bool(a.double_q), clip_targets=bool(a.clip_targets),
+                       double_q=bool(a.double_q),
                        physics=str(a.physics),
                        bellman_weight=float(a.bellman_weight),
                        batch_bellman=int(a.batch_bellman), bellman_rule=str(a.bellman_rule),

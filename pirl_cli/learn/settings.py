@@ -52,6 +52,9 @@ class RunSettings:
     boundary_lateral: float
     shaped_reward: bool  # algorithm.reward == "shaped" (DQN-PIRL only)
     shaping_c: float
+    # the bootstrapped value of the TD and Bellman targets (DQN: max_a' Qhat(s', a'); TD3: its
+    # target value) clipped to [0, 1]
+    clip_targets: bool
 
     @property
     def num_members(self) -> int:
@@ -72,7 +75,6 @@ class DQNSettings(RunSettings):
 
     boundary_all_actions: bool  # algorithm.boundary_actions == "all" (else greedy: Q(s, a*))
     double_q: bool
-    clip_targets: bool  # max_a' Qhat of the TD and Bellman targets clipped to [0, 1]
     # the physics term (docs/design.md §9.4): pde (the paper's) | bellman | both
     physics: str
     bellman_weight: float  # the Bellman term's weight (lam stays the PDE's)
@@ -103,7 +105,6 @@ class TD3Settings(RunSettings):
     target_min: bool  # algorithm.target_q == "min" (else the twins' mean)
     target_levels: int  # levels per input of the grid of target_max / pde_action (0: none)
     target_max_grid: bool  # algorithm.target_max == "grid" (else the target actor's a')
-    clip_targets: bool  # the TD and Bellman targets' bootstrapped value clipped to [0, 1]
     pde_grid: bool  # algorithm.pde_action == "grid" (else the PDE at pi(s))
     presquash_penalty: float
     presquash_max: float
