@@ -62,11 +62,14 @@ systems: install
 
 # TD3-PIRL against DQN-PIRL (issues 13, 23): beard, interval with control-dependent noise
 # (c = 0.5, 1, 2), planar without and with it, the same budget, every run against the DP over
-# 11 control levels per input
+# 11 control levels per input; then DQN-PIRL on 11 levels per input (the `_fine` experiments, issue 23 item 2)
 controls: install
 	$(BIN)/pirl systems algorithms=pirl,td3_pirl \
 		systems=beard,interval_noisy,interval_noisy_c1,interval_noisy_c2,planar,planar_noisy \
 		control_levels=11 out=docs/systems/controls
+	$(BIN)/pirl systems algorithms=pirl \
+		systems=interval_noisy_fine,interval_noisy_c1_fine,interval_noisy_c2_fine,planar_fine,planar_noisy_fine \
+		control_levels=11 out=docs/systems/controls merge=true
 
 clean:
 	rm -rf $(VENV) build *.egg-info

@@ -71,7 +71,9 @@ SYSTEM_EXPERIMENTS = {"interval": "interval", "reach1d": "reach1d", "pendulum": 
                       "dubins": "dubins", "dubins_reach": "dubins_reach", "cartpole": "cartpole",
                       "planar": "planar", "beard": "beard", "interval_noisy": "interval",
                       "interval_noisy_c1": "interval", "interval_noisy_c2": "interval",
-                      "planar_noisy": "planar"}
+                      "planar_noisy": "planar", "interval_noisy_fine": "interval",
+                      "interval_noisy_c1_fine": "interval", "interval_noisy_c2_fine": "interval",
+                      "planar_fine": "planar", "planar_noisy_fine": "planar"}
 
 
 def _experiments() -> list[str]:

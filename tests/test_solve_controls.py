@@ -115,6 +115,25 @@ def test_control_grid_values_and_wrapper():
     assert p.describe()["control_grid"]["box"] == [[-1.0, 1.0], [0.0, 2.0]]
 
 
+@pytest.mark.parametrize("levels", [5, 11, 21])
+def test_action_levels_grid_is_the_dp_control_grid(levels):
+    """A system's default action grid (``actions: null``, ``action_levels = L``: planar) is the
+    DP's grid over ``L`` levels bit for bit (float64), so a DQN trained on 11 levels acts on
+    exactly the DP reference's controls (issue 23 item 2; a float32 ``linspace`` put 11
+    levels 1e-8 off it); the shipped 5-level grids are the values they always were."""
+    cfg = OmegaConf.load(CONF / "planar.yaml")
+    cfg.action_levels = levels
+    s = build_system(cfg)
+    assert s.actions.dtype == torch.float64 and s.num_actions == levels ** 2
+    assert torch.equal(s.actions, dp.control_grid(s, levels))
+    assert 0.0 in s.actions[:, 0].tolist() or levels % 2 == 0
+    if levels == 5:
+        old = torch.linspace(-1.0, 1.0, 5)  # the float32 grid before: exact for 5 levels
+        assert torch.equal(s.actions, torch.cartesian_prod(old, old).double())
+    else:
+        assert s.actions[1, 1].item() == -1.0 + 2.0 / (levels - 1)  # -0.8: not float32's
+
+
 @pytest.mark.parametrize("levels", [1, -3, 0, "x", 2.5, True])
 def test_bad_levels(levels):
     cfg = OmegaConf.create({"system": OmegaConf.load(CONF / "interval.yaml"),

@@ -105,6 +105,29 @@ def test_merge_keeps_the_other_systems_rows_and_pictures(tmp_path):
     assert "interval" not in (tmp_path / "REPORT.md").read_text()
 
 
+def test_merged_fine_grid_rows_follow_their_experiments(tmp_path):
+    """make controls' second command (the ``_fine`` experiments, merge=true) puts each fine-grid
+    DQN row right after its experiment's rows, not at the end of the table."""
+    from pirl_cli.reports.systems import CONTROLS_FINE, EXPERIMENTS, write_report
+
+    assert set(CONTROLS_FINE) <= set(EXPERIMENTS)
+    assert all(f.removesuffix("_fine") in EXPERIMENTS for f in CONTROLS_FINE)
+    algs = ("pirl", "td3_pirl")
+    s = Settings(out=tmp_path, systems=("planar", "interval_noisy_c2"), algorithms=algs)
+    rows = [dict(_fake_row(e, 0.1), system=f"{e} ({a})")
+            for e in ("planar", "interval_noisy_c2") for a in algs]
+    write_report(s, rows, [], 60.0, 30.0, 30.0)
+    s2 = Settings(out=tmp_path, systems=("interval_noisy_c2_fine", "planar_fine"),
+                  algorithms=("pirl",), merge=True)
+    write_report(s2, [dict(_fake_row(e, 0.2), system=f"{e} (pirl)")
+                      for e in ("interval_noisy_c2_fine", "planar_fine")], [], 6.0, 3.0, 3.0)
+    table = [ln.split("|")[1].strip() for ln in (tmp_path / "REPORT.md").read_text().splitlines()
+             if ln.startswith("| ") and "system" not in ln]
+    assert table == ["planar (pirl)", "planar (td3_pirl)", "planar_fine (pirl)",
+                     "interval_noisy_c2 (pirl)", "interval_noisy_c2 (td3_pirl)",
+                     "interval_noisy_c2_fine (pirl)"]
+
+
 def test_report_links_the_ablations_where_they_are(tmp_path):
     from pirl_cli.reports.systems import write_report
 

@@ -36,7 +36,11 @@ SYSTEMS = ("interval", "reach1d", "pendulum", "dubins", "dubins_reach", "cartpol
 # issue 23), planar (a 2-D control) without and with control noise
 CONTROLS = ("beard", "interval_noisy", "interval_noisy_c1", "interval_noisy_c2", "planar",
             "planar_noisy")
-EXPERIMENTS = (*SYSTEMS, *(c for c in CONTROLS if c not in SYSTEMS))
+# the same with DQN's action set refined to the 11 levels per input of the DP reference (issue
+# 23 item 2: the baseline a user tries first; make controls trains them by algorithm=pirl only)
+CONTROLS_FINE = ("interval_noisy_fine", "interval_noisy_c1_fine", "interval_noisy_c2_fine",
+                 "planar_fine", "planar_noisy_fine")
+EXPERIMENTS = (*SYSTEMS, *(c for c in CONTROLS if c not in SYSTEMS), *CONTROLS_FINE)
 HELDOUT_SEED = 2000
 TARGETS = {"mse_critic_vs_exact": 0.005, "gap": 0.005}
 
@@ -269,6 +273,15 @@ def _cell(r: dict, key: str, fmt: str = "{:.4g}") -> str:
     return base + (f"; ensemble {fmt.format(ens)}" if ens is not None else "")
 
 
+def _row_order(line: str) -> tuple[int, bool]:
+    """A merged table's order: by experiment (:data:`EXPERIMENTS`), each fine-grid row
+    (``NAME_fine``) right after its experiment's rows."""
+    name = line.split("|")[1].strip().split(" (")[0]
+    base = name.removesuffix("_fine")
+    order = {e: i for i, e in enumerate(EXPERIMENTS)}
+    return order.get(base, len(order)), name != base
+
+
 def kept_from(text: str, replaced: set[str]) -> tuple[dict[str, str], list[str]]:
     """The table rows (by system name) and picture lines of a previous REPORT.md whose system is
     not in ``replaced`` (``merge=true``)."""
@@ -361,9 +374,7 @@ def write_report(s: Settings, rows: list[dict], figs: list[str], wall, t_train, 
                 "report in this folder (its own run: see its history in git).", ""]
             n_new = len(rows)
             table = lines[-n_new:] + list(kept_rows.values())
-            order = {e: i for i, e in enumerate(EXPERIMENTS)}
-            table.sort(key=lambda ln: order.get(ln.split("|")[1].strip().split(" (")[0],
-                                                len(order)))
+            table.sort(key=_row_order)
             lines[-n_new:] = table
             pics += kept_pics
     if (s.out / "ABLATION.md").exists():  # the hand-kept ablations of the learning levers

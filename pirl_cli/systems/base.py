@@ -86,6 +86,30 @@ class BoxUnion:
         return lo + u[..., 1:] * (hi - lo)
 
 
+
+def grid_values(lo: float, hi: float, levels: int) -> torch.Tensor:
+    """``linspace(lo, hi, levels)`` in float64, one control input's grid (a single value on a
+    degenerate side ``lo == hi``): the system's default action grid and the DP's control grids
+    (:func:`pirl_cli.truth.dp.controls.control_values`) alike, so a DQN trained on
+    ``action_levels = L`` acts on exactly the controls of the DP over ``L`` levels.
+
+    Computed as ``c + r t_k``, ``t_k = (2 k - (L - 1)) / (L - 1)`` (``c``, ``r`` the side's
+    centre and half-width), ends set to ``lo`` and ``hi``: so a symmetric box gives an exactly
+    symmetric grid with an exact 0 (odd ``L``), and the grid of ``2 L - 1`` levels contains the
+    grid of ``L`` bit for bit (``t`` is the same rounded quotient). (Before, the action grid was
+    a float32 ``linspace``: the same numbers for the shipped 5-level grids, 1e-8 off the DP's
+    grid for 11 levels.)"""
+    lo, hi = float(lo), float(hi)
+    if not hi > lo:
+        return torch.tensor([lo], dtype=torch.float64)
+    n = int(levels)
+    k = torch.arange(n, dtype=torch.float64)
+    t = (2.0 * k - (n - 1)) / (n - 1)
+    v = 0.5 * (lo + hi) + 0.5 * (hi - lo) * t
+    v[0], v[-1] = lo, hi
+    return v.clamp(lo, hi)
+
+
 class System:
     """Base class of a controlled SDE with a safety or reach-avoid problem.
 
@@ -153,8 +177,7 @@ class System:
             if control_box is None:
                 raise ValueError("system.actions is not set: give the finite action set or a "
                                  "control_box to grid")
-            levels = [torch.linspace(float(lo), float(hi), int(action_levels))
-                      for lo, hi in cb.tolist()]
+            levels = [grid_values(lo, hi, int(action_levels)) for lo, hi in cb.tolist()]
             a = torch.cartesian_prod(*levels).reshape(-1, m).to(torch.float64)
         else:
             a = torch.as_tensor([list(v) if isinstance(v, Sequence) else v for v in actions],

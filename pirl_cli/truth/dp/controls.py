@@ -19,31 +19,18 @@ import copy
 
 import torch
 
+from pirl_cli.systems.base import grid_values
+
 MAX_CONTROLS = 4096  # L^m: the DP's work and memory grow linearly with the number of controls
 
 _CLASSES: dict[type, type] = {}
 
 
 def control_values(system, levels: int) -> list[torch.Tensor]:
-    """Per input: ``linspace(lo, hi, levels)`` over ``system.control_box`` (a single value on a
-    degenerate side ``lo == hi``), float64.
-
-    Computed as ``c + r t_k``, ``t_k = (2 k - (L - 1)) / (L - 1)`` (``c``, ``r`` the side's
-    centre and half-width), ends set to ``lo`` and ``hi``: so a symmetric box gives an exactly
-    symmetric grid with an exact 0 (odd ``L``), and the grid of ``2 L - 1`` levels contains the
-    grid of ``L`` bit for bit (``t`` is the same rounded quotient)."""
-    out = []
-    for lo, hi in system.control_box.tolist():
-        if not hi > lo:
-            out.append(torch.tensor([float(lo)], dtype=torch.float64))
-            continue
-        n = int(levels)
-        k = torch.arange(n, dtype=torch.float64)
-        t = (2.0 * k - (n - 1)) / (n - 1)
-        v = 0.5 * (lo + hi) + 0.5 * (hi - lo) * t
-        v[0], v[-1] = float(lo), float(hi)
-        out.append(v.clamp(float(lo), float(hi)))
-    return out
+    """Per input: ``linspace(lo, hi, levels)`` over ``system.control_box``, float64
+    (:func:`pirl_cli.systems.base.grid_values`: exactly symmetric with an exact 0 for odd
+    ``levels``, the grid of ``2 L - 1`` levels nesting that of ``L`` bit for bit)."""
+    return [grid_values(lo, hi, levels) for lo, hi in system.control_box.tolist()]
 
 
 def control_grid(system, levels: int) -> torch.Tensor:
