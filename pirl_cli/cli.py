@@ -154,7 +154,7 @@ def evaluate(
       control_levels=null  the DP over a control grid (TD3 checkpoints: 11)
       policy_forward=fast  fast | exact: the simulated policies' network forward
       mc_noise=float32     float32 | float64: the dtype the noise is drawn in
-      ensemble_rank=q1     q1 | value: a TD3 ensemble's rank of member controls
+      ensemble_rank=q1     q1 | value | medoid | median: a TD3 ensemble's pick
       progress=null        null: a bar on a terminal; true: always; false: never
     """
     from pirl_cli.jobs.evaluate import evaluate_checkpoint, parse_settings, print_evaluation
@@ -189,7 +189,7 @@ def montecarlo(
       member=null          policy=checkpoint: null (all), an index, or ensemble
       policy_forward=fast  policy=checkpoint: fast | exact network forward
       mc_noise=float32     float32 | float64: the dtype the noise is drawn in
-      ensemble_rank=q1     TD3 member=ensemble: q1 | value (see evaluate)
+      ensemble_rank=q1     TD3 member=ensemble: q1|value|medoid|median (evaluate)
       u=0.0                policy=constant: the control
       control_levels=null  policy=optimal: the DP over a control grid
       grid=null            an evaluation set (null: the policy set), or custom

@@ -533,3 +533,71 @@ def test_td3_with_the_bellman_term_trains_logs_it_and_keeps_members_standalone()
     trained = [r for r in both.records[0] if r[col["loss_total"]] > 0]
     assert trained and all(r[col["loss_pde"]] > 0 and r[col["loss_bellman"]] > 0
                            for r in trained)
+
+
+def test_vote_rules_pick_the_medoid_or_the_median_of_the_members_controls():
+    """``ensemble_rank=medoid|median`` (no critic forward): the medoid is one of the members'
+    controls, the least summed distance in box units, its 1-D even-K tie going to the one
+    nearer the mean; the median is per input (the middle two's mean for even K); neither
+    depends on the members' order except through exact ties."""
+    from pirl_cli.jobs.critic import vote
+
+    half = torch.tensor([1.0])
+    pis = torch.tensor([[0.0], [1.0], [0.1]])[:, None, :]  # K = 3, one state
+    assert vote(pis, half, "medoid").item() == pytest.approx(0.1)
+    assert vote(pis, half, "median").item() == pytest.approx(0.1)
+    # K = 4: 0.1 and 0.2 tie in the summed distance (1.3 each); 0.2 is nearer the mean 0.325
+    pis = torch.tensor([[0.0], [0.2], [1.0], [0.1]])[:, None, :]
+    for perm in ([0, 1, 2, 3], [3, 2, 1, 0], [2, 0, 3, 1]):
+        p = pis[perm]
+        assert vote(p, half, "medoid").item() == pytest.approx(0.2)
+        assert vote(p, half, "median").item() == pytest.approx(0.15)
+    # two inputs on a box of half-widths 1 and 10: distances in units of each range
+    half2 = torch.tensor([1.0, 10.0])
+    pis = torch.tensor([[[0.0, 0.0]], [[0.3, 0.0]], [[0.0, 3.0]], [[0.0, 1.0]]])
+    # in box units (0, 0), (0.3, 0), (0, 0.3), (0, 0.1): summed distances 0.7, 1.02, 0.92,
+    # 0.62, so (0, 0.1), the control (0, 1), is the medoid
+    assert vote(pis, half2, "medoid")[0].tolist() == [0.0, 1.0]
+    # the box's units decide: (0, 2) in box units, (0.3, 1) in raw distances
+    pis = torch.tensor([[0.0, 0.0], [0.0, 2.0], [0.0, 4.0], [0.3, 1.0], [-0.3, 1.0]])[:, None]
+    assert vote(pis, half2, "medoid")[0].tolist() == [0.0, 2.0]
+    assert vote(pis, torch.ones(2), "medoid")[0].tolist() == pytest.approx([0.3, 1.0])
+    assert vote(pis, half2, "median")[0].tolist() == [0.0, 1.0]  # per input: 0 and 1
+    # batched: each state its own vote, the same as one state at a time
+    g = torch.Generator().manual_seed(3)
+    pis = torch.rand(8, 50, 2, generator=g) * 2 - 1
+    for rule in ("medoid", "median"):
+        u = vote(pis, half2, rule)
+        for b in (0, 17, 49):
+            assert torch.equal(u[b], vote(pis[:, b:b + 1], half2, rule)[0])
+    u = vote(pis, half2, "medoid")
+    assert bool((u[None] == pis).all(-1).any(0).all())  # always a member's own control
+
+
+def test_vote_rules_in_the_ensemble_policy_read_no_critic(tmp_path, monkeypatch):
+    """A TD3 ensemble under a vote acts on its actors alone (the critic is never called for its
+    controls), and evaluate records the rule."""
+    import h5py
+
+    from pirl_cli.jobs.critic import vote
+    from pirl_cli.jobs.evaluate import evaluate_checkpoint
+
+    train(make_cfg(*BASE, "num_seeds=4", "episodes=12"), tmp_path / "r")
+    ckpt = tmp_path / "r" / "checkpoint.h5"
+    critic = Critic.load(ckpt)
+    x = torch.rand(300, 2, dtype=DT, generator=torch.Generator().manual_seed(5)) * 4 - 2
+    for rule in ("medoid", "median"):
+        critic.ensemble_rank = rule
+        want = vote(critic.actions(0.7, x), critic.half, rule)
+
+        def refuse(*_a, **_k):
+            raise AssertionError("the critic was called")
+
+        monkeypatch.setattr(critic.critic, "forward", refuse)
+        u = critic.policy("ensemble", "exact")(torch.full((300,), 7), x)
+        assert torch.equal(u, want.to(u.dtype))
+        monkeypatch.undo()
+    for rule in ("medoid", "median"):
+        evaluate_checkpoint(ckpt, ensemble_rank=rule, paths=5, paths_policy=1, exact=False)
+        with h5py.File(ckpt.with_name("evaluation.h5")) as f:
+            assert f.attrs["ensemble_rank"] == rule

@@ -182,8 +182,13 @@ FORWARDS = ("fast", "exact")
 # how a TD3 ensemble ranks its members' controls (evaluate's ``ensemble_rank``): ``q1``, the
 # members' mean first twin Q_1 (what each actor maximises; K^2 critic forwards per state), or
 # ``value``, the members' mean value as ``TD3Critic.value`` reports it (the twins' mean or min,
-# ``algorithm.value``: 2 K^2 forwards, 95% of a K = 8 evaluation: README "Evaluation speed")
-ENSEMBLE_RANKS = ("q1", "value")
+# ``algorithm.value``: 2 K^2 forwards, 95% of a K = 8 evaluation: README "Evaluation speed");
+# or a vote of the actors, no critic forward: ``medoid``, the member control with the least
+# summed distance to the others (box-normalised; ties, which a 1-D even K makes between its
+# two middle controls, go to the one nearer the members' mean), or ``median``, the
+# coordinate-wise median of the members' controls (the mean of the middle two for even K)
+ENSEMBLE_RANKS = ("q1", "value", "medoid", "median")
+VOTES = ("medoid", "median")  # the rules that read no critic
 ENSEMBLE_RANK = "q1"
 
 
@@ -192,10 +197,40 @@ def rank_setting(value) -> str:
     or a one-line ConfigError naming the choices."""
     rank = ENSEMBLE_RANK if value is None else str(value)
     if rank not in ENSEMBLE_RANKS:
-        raise ConfigError(f"ensemble_rank={rank!r} is invalid: use {' or '.join(ENSEMBLE_RANKS)} "
-                          f"(how a TD3 ensemble ranks its members' controls: their mean Q_1, or "
-                          f"their mean value)")
+        raise ConfigError(f"ensemble_rank={rank!r} is invalid: use {', '.join(ENSEMBLE_RANKS)} "
+                          f"(how a TD3 ensemble picks among its members' controls: their mean "
+                          f"Q_1, their mean value, the medoid or the median of the controls)")
     return rank
+
+
+def vote(pis: torch.Tensor, half: torch.Tensor, rule: str) -> torch.Tensor:
+    """The actors' vote among the members' controls ``pis [K, B, m]`` (``half [m]``: the
+    box's half-widths, so every input counts in units of its range): ``[B, m]``.
+
+    ``medoid``: the control ``pi_j`` with the least ``sum_k |v_j - v_k|`` (``v = pi / half``,
+    Euclidean), one of the members' own; its ties (a 1-D ensemble of even K has one between
+    its two middle controls, up to rounding) go to the least ``sum_k |v_j - v_k|^2`` (nearer
+    the mean), then the lowest member; sums within a relative 1e-9 of the least count as tied
+    (their float64 rounding is ~1e-15).
+    ``median``: per input, the median over members (the mean of the middle two for even K).
+    Every sum runs over members in a fixed order in float64, so the choice is the same on
+    every CPU."""
+    if rule == "median":
+        srt = pis.sort(0).values
+        K = pis.shape[0]
+        return (srt[(K - 1) // 2] + srt[K // 2]) / 2 if K % 2 == 0 else srt[K // 2]
+    v = (pis.to(torch.float64) / half.to(torch.float64))  # [K, B, m]
+    K = v.shape[0]
+    d1 = torch.zeros(v.shape[:2], dtype=torch.float64)
+    d2 = torch.zeros(v.shape[:2], dtype=torch.float64)
+    for k in range(K):
+        sq = ((v - v[k]) ** 2).sum(-1)  # [K, B]
+        d1 += sq.sqrt()
+        d2 += sq
+    best = d1.min(0).values
+    tied = d1 <= best * (1.0 + 1e-9) + 1e-300
+    j = torch.where(tied, d2, torch.full_like(d2, float("inf"))).argmin(0)  # lowest index
+    return pis.gather(0, j[None, :, None].expand(1, -1, pis.shape[-1]))[0]
 
 
 def argmax_rows(qt: torch.Tensor) -> torch.Tensor:
@@ -295,10 +330,12 @@ class DQNCritic(Critic):
 class TD3Critic(Critic):
     """Twin critics ``Q_i([h, x, a])`` and an actor ``pi([h, x])`` per member."""
 
-    # the ensemble's policy evaluates 2 K critics at each of the K members' controls: blocks of
+    # the ensemble's policy evaluates K critics at each of the K members' controls: blocks of
     # 2048 rows keep that in the cache (K = 8, beard: 166 ms per 16384 rows against 256 in
-    # blocks of 8192)
-    ENSEMBLE_BLOCK_ROWS = 2048
+    # blocks of 8192); a vote (no critic) runs in the simulation's default blocks
+    @property
+    def ENSEMBLE_BLOCK_ROWS(self) -> int | None:  # noqa: N802 (the base class's constant)
+        return None if self.ensemble_rank in VOTES else 2048
 
     def __init__(self, cfg, system, seeds, episodes, path, weights: dict, actor: dict):
         super().__init__(cfg, system, seeds, episodes, path)
@@ -358,10 +395,13 @@ class TD3Critic(Critic):
                             for c in range(self.K)])
 
     def _choose(self, s: torch.Tensor, fast: bool = False
-                ) -> tuple[torch.Tensor, torch.Tensor]:
+                ) -> tuple[torch.Tensor, torch.Tensor | None]:
         """The ensemble's control at ``s`` (the best-scored member control, ties: the lowest
-        member) and the scores: ``[B, m]``, ``[K, B]``."""
+        member; or the actors' :func:`vote`) and the scores: ``[B, m]``, ``[K, B]`` (None for
+        a vote)."""
         pis = self._pi(s, fast)  # [K(candidate), B, m]
+        if self.ensemble_rank in VOTES:
+            return vote(pis, self.half, self.ensemble_rank), None
         scores = self._scores(s, pis, fast)
         u = pis.gather(0, scores.argmax(0)[None, :, None].expand(1, -1, pis.shape[-1]))[0]
         return u, scores
