@@ -154,7 +154,7 @@ def evaluate(
       control_levels=null  the DP over a control grid (TD3 checkpoints: 11)
       policy_forward=fast  fast | exact: the simulated policies' network forward
       mc_noise=float32     float32 | float64: the dtype the noise is drawn in
-      ensemble_rank=q1     q1 | value | medoid | median: a TD3 ensemble's pick
+      ensemble_rank=median median | q1 | value | medoid: a TD3 ensemble's pick
       progress=null        null: a bar on a terminal; true: always; false: never
     """
     from pirl_cli.jobs.evaluate import evaluate_checkpoint, parse_settings, print_evaluation
@@ -189,7 +189,7 @@ def montecarlo(
       member=null          policy=checkpoint: null (all), an index, or ensemble
       policy_forward=fast  policy=checkpoint: fast | exact network forward
       mc_noise=float32     float32 | float64: the dtype the noise is drawn in
-      ensemble_rank=q1     TD3 member=ensemble: q1|value|medoid|median (evaluate)
+      ensemble_rank=median TD3 member=ensemble: median|q1|value|medoid (evaluate)
       u=0.0                policy=constant: the control
       control_levels=null  policy=optimal: the DP over a control grid
       grid=null            an evaluation set (null: the policy set), or custom
@@ -315,6 +315,7 @@ def export(
     Settings (key=value):
       out=PATH             default: policy.pt beside the checkpoint
       format=torchscript   the one format (TorchScript, torch.jit.load)
+      ensemble_rank=median TD3: median | q1 | value | medoid (see evaluate)
     """
     from pirl_cli.jobs.export import export as run_export
     from pirl_cli.jobs.export import parse_settings, print_export

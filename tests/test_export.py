@@ -78,6 +78,23 @@ def test_exported_module_matches_pirl_without_pirl(run, tmp_path):
         np.testing.assert_array_equal(got["control"].numpy(), want)
 
 
+@pytest.mark.parametrize("rank", ["q1", "value"])  # (K = 3 in 1-D: medoid = median)
+def test_exported_td3_module_follows_the_ensemble_rank(run, tmp_path, rank):
+    """``ensemble_rank=`` other than the default (median): the module's control is the
+    ensemble policy under that rule (the critic's own), and the rule is recorded."""
+    critic = Critic.load(run)
+    if critic.family != "td3":
+        pytest.skip("a DQN ensemble has one rule")
+    res = export(run, out=tmp_path / f"{rank}.pt", ensemble_rank=rank)
+    assert res["ensemble_rank"] == rank and critic.ensemble_rank == "median"
+    s = example_inputs(critic, 200, seed=7)
+    got = _load_without_pirl(tmp_path, Path(res["file"]), s)
+    critic.ensemble_rank = rank
+    assert torch.equal(got["control"], reference(critic, s)[1])
+    critic.ensemble_rank = "median"
+    assert not torch.equal(got["control"], reference(critic, s)[1])  # another rule
+
+
 def test_safety_is_the_ensemble_critic_of_evaluate(run, tmp_path):
     """At h = tau on the critic set, the module's safety is evaluate's ensemble critic_grid."""
     from pirl_cli.jobs.evaluate import evaluate_checkpoint
@@ -102,4 +119,7 @@ def test_cli_export_and_bad_settings(run, tmp_path):
     assert len(p.stderr.strip().splitlines()) == 1
     p = run_cli("export", str(run), "colour=red")
     assert p.returncode == 2 and "unknown setting 'colour'" in p.stderr
+    assert len(p.stderr.strip().splitlines()) == 1
+    p = run_cli("export", str(run), "ensemble_rank=twins")
+    assert p.returncode == 2 and "ensemble_rank='twins' is invalid" in p.stderr
     assert len(p.stderr.strip().splitlines()) == 1

@@ -259,7 +259,7 @@ def test_presquash_penalty_is_zero_inside_z_max_and_pulls_saturated_actors_back(
 
 def test_ensemble_ranks_members_controls_by_mean_q1_or_by_mean_value(tmp_path):
     """The TD3 ensemble's control is the member control with the best mean first twin
-    ``Q_1`` over the members (``ensemble_rank=q1``, the default), or the best mean value
+    ``Q_1`` over the members (``ensemble_rank=q1``), or the best mean value
     (``value``: the twins' mean, ``algorithm.value``), each checked against a per-member loop;
     its critic is the members' mean value at that control; the setting is recorded in
     evaluation.h5 and a bad value is one line on evaluate and montecarlo."""
@@ -271,7 +271,7 @@ def test_ensemble_ranks_members_controls_by_mean_q1_or_by_mean_value(tmp_path):
     ckpt = tmp_path / "r" / "checkpoint.h5"
     critic = Critic.load(ckpt)
     K = critic.K
-    assert K == 3 and critic.ensemble_rank == "q1"
+    assert K == 3 and critic.ensemble_rank == "median"
     with torch.no_grad():  # second twins unlike the first, so that the two rules disagree
         g = torch.Generator().manual_seed(1)
         critic.critic.theta[K:] = torch.randn(critic.critic.theta[K:].shape, generator=g)

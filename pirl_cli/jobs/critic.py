@@ -5,10 +5,13 @@ and the ensemble of the K members, for either algorithm family.
   ``max_a Q``, the policy greedy; the ensemble's policy is greedy on the members' mean ``Q``.
 - TD3-PIRL (:class:`TD3Critic`): twin critics ``Q_i([h, x, a])`` and an actor ``pi``; the value
   is ``Q([h, x], pi([h, x]))`` (the minimum of the twins, or their mean:
-  ``algorithm.value``), the policy the actor; the ensemble's policy takes, among the members'
-  controls ``pi_k(s)``, the one with the highest mean ``Q_1`` over the members (the twin each
-  actor ascends; :data:`ENSEMBLE_RANK`), or with ``ensemble_rank = "value"`` the highest mean
-  value (the rule before issue 22: twice the forwards).
+  ``algorithm.value``), the policy the actor; the ensemble's policy is, per control input,
+  the median of the members' controls ``pi_k(s)`` (:data:`ENSEMBLE_RANK`, ``median``: no critic
+  forward), or with ``ensemble_rank = "q1"`` the member control with the highest mean ``Q_1``
+  over the members (the twin each actor ascends; K^2 critic forwards, the default of issue 22
+  until the median matched it, README "Evaluation speed"), ``"value"`` the highest mean value
+  (the rule before issue 22: twice those forwards), ``"medoid"`` the most central member
+  control.
 
 The common interface: ``value(h, x) [K, B]``, ``actions(h, x) [K, B, m]``, the ensemble's
 ``ensemble_actions(h, x) [B, m]`` and ``ensemble_q_value(h, x) [B]`` (the members' mean Q at
@@ -189,7 +192,11 @@ FORWARDS = ("fast", "exact")
 # coordinate-wise median of the members' controls (the mean of the middle two for even K)
 ENSEMBLE_RANKS = ("q1", "value", "medoid", "median")
 VOTES = ("medoid", "median")  # the rules that read no critic
-ENSEMBLE_RANK = "q1"
+# the default: the median, measured against q1 paired on tuning checkpoints (beard and planar
+# K = 4, seeds 0-3; interval c = 2 K = 8, seeds 8-15): -0.0003 +- 0.0002, +0.0001 +- 0.0003,
+# -0.0006 +- 0.0006 in the ensemble policy's mean on the policy set, at a fourth to a tenth of
+# the Monte Carlo's time (README "Evaluation speed"; the medoid lost more: up to -0.0010)
+ENSEMBLE_RANK = "median"
 
 
 def rank_setting(value) -> str:

@@ -323,8 +323,10 @@ def evaluate_checkpoint(checkpoint: str | Path, tau: float | None = None, paths:
     draws its noise in, float32 (the default: 5.7x cheaper draws, far below any standard error,
     :data:`pirl_cli.truth.montecarlo.NOISE`) or float64 (the streams of pirl before it).
     ``ensemble_rank`` (:data:`pirl_cli.jobs.critic.ENSEMBLE_RANKS`, TD3 ensembles only): the
-    ensemble takes the member control with the best mean ``Q_1`` (``q1``, the default) or the
-    best mean value (``value``, the rule before it, twice the critic forwards).
+    ensemble's control is per input the median of its members' controls (``median``, the
+    default: no critic forward), the member control with the best mean ``Q_1`` (``q1``, K^2
+    critic forwards per state and step), the best mean value (``value``, twice those) or the
+    most central member control (``medoid``).
 
     The members' Monte Carlo runs as one lockstep simulation of the K members per set (one
     batched network forward per block of a step, issue 22 item 3), each member on its own

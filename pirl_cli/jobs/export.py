@@ -9,8 +9,9 @@ the state ``x`` (the network's own input ``[h, x]``, docs/design.md §3), and re
   ``max_a Q_k([h, x], a)``; TD3: ``Q_k([h, x], pi_k([h, x]))``, the twins' min or mean as the run
   chose) -- what ``pirl evaluate`` reports as the ensemble's ``critic_grid``;
 - ``control``: the ensemble's policy -- DQN: the action greedy on the members' mean ``Q``; TD3:
-  among the members' actor controls the one with the highest mean ``Q_1`` over the members
-  (:mod:`pirl_cli.jobs.critic`, the default ``ensemble_rank`` of ``pirl evaluate``), through
+  per input the median of the members' actor controls (:mod:`pirl_cli.jobs.critic`, the
+  default ``ensemble_rank`` of ``pirl evaluate``; ``ensemble_rank=q1``: among them the one
+  with the highest mean ``Q_1`` over the members), through
   the training forward (``torch.tanh``): the policy that ``pirl evaluate policy_forward=exact``
   simulates (its default ``fast`` forward rounds tanh differently, within 1.8e-7, README
   "Evaluation speed").
@@ -40,7 +41,7 @@ from pathlib import Path
 import torch
 
 from pirl_cli.errors import ConfigError
-from pirl_cli.jobs.critic import Critic, DQNCritic
+from pirl_cli.jobs.critic import VOTES, Critic, DQNCritic, rank_setting, vote
 from pirl_cli.learn.model import ALIGN
 
 TRACE_ROWS = 4 * ALIGN  # a multiple of ALIGN: the forward's padding branch is not taken
@@ -88,10 +89,13 @@ class EnsemblePolicy(torch.nn.Module):
                 st = sp.to(c.actor.theta.dtype)
                 pis = c._pi(st)  # [K, Bp, m]
                 safety = _trim_rows(c._q(st, pis), s).to(torch.float64).mean(0)
-                vals = _trim_rows(c._scores(st, pis), s)  # [K (candidate), B]
-                pis = _trim_rows(pis, s)
-                control = pis.gather(0, vals.argmax(0)[None, :, None].expand(
-                    1, -1, pis.shape[-1]))[0]
+                if c.ensemble_rank in VOTES:  # the actors' vote (no critic)
+                    control = vote(_trim_rows(pis, s), c.half, c.ensemble_rank)
+                else:
+                    vals = _trim_rows(c._scores(st, pis), s)  # [K (candidate), B]
+                    pis = _trim_rows(pis, s)
+                    control = pis.gather(0, vals.argmax(0)[None, :, None].expand(
+                        1, -1, pis.shape[-1]))[0]
         return safety, control.to(torch.float64)
 
 
@@ -117,14 +121,18 @@ def example_inputs(critic: Critic, rows: int, seed: int = 0) -> torch.Tensor:
 
 
 def export(checkpoint: str | Path, out: str | Path | None = None,
-           format: str = "torchscript") -> dict:
+           format: str = "torchscript", ensemble_rank: str | None = None) -> dict:
     """Write the ensemble of ``checkpoint`` as a TorchScript module at ``out`` (default
     ``policy.pt`` beside the checkpoint), atomically; return what was written. A traced
     module that disagrees with the critic at any checked batch size is not written
-    (RuntimeError)."""
+    (RuntimeError). ``ensemble_rank`` (TD3; None: ``pirl evaluate``'s default): how the
+    ensemble picks its control, as for ``pirl evaluate``."""
     if format not in FORMATS:
         raise ConfigError(f"format={format!r} is invalid: use one of {', '.join(FORMATS)}")
+    rank = rank_setting(ensemble_rank)
     critic = Critic.load(checkpoint)
+    if critic.family == "td3":
+        critic.ensemble_rank = rank
     out = Path(out) if out is not None else Path(checkpoint).with_name("policy.pt")
     if out.is_dir():
         raise ConfigError(f"out={str(out)!r} is a directory: give a file path")
@@ -171,15 +179,15 @@ def print_export(result: dict) -> None:
 
 
 def parse_settings(args: list[str]) -> dict:
-    """``out=PATH format=torchscript`` -> keyword arguments of :func:`export`; anything
+    """``out=PATH format=torchscript ensemble_rank=...`` -> keyword arguments of :func:`export`; anything
     else is a ConfigError naming it."""
     out: dict = {}
     for a in args:
         if "=" not in a:
             raise ConfigError(f"unexpected argument {a!r}; settings are key=value (keys: out, "
-                              f"format)")
+                              f"format, ensemble_rank)")
         key, val = a.split("=", 1)
-        if key not in ("out", "format"):
-            raise ConfigError(f"unknown setting {key!r}; allowed: out, format")
+        if key not in ("out", "format", "ensemble_rank"):
+            raise ConfigError(f"unknown setting {key!r}; allowed: out, format, ensemble_rank")
         out[key] = val
     return out
