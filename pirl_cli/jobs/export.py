@@ -179,8 +179,8 @@ def print_export(result: dict) -> None:
 
 
 def parse_settings(args: list[str]) -> dict:
-    """``out=PATH format=torchscript ensemble_rank=...`` -> keyword arguments of :func:`export`; anything
-    else is a ConfigError naming it."""
+    """``out=PATH format=torchscript ensemble_rank=...`` -> keyword arguments of
+    :func:`export`; anything else is a ConfigError naming it."""
     out: dict = {}
     for a in args:
         if "=" not in a:
