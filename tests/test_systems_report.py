@@ -114,8 +114,8 @@ def test_merged_fine_grid_rows_follow_their_experiments(tmp_path):
     assert all(f.removesuffix("_fine") in EXPERIMENTS for f in CONTROLS_FINE)
     algs = ("pirl", "td3_pirl")
     s = Settings(out=tmp_path, systems=("planar", "interval_noisy_c2"), algorithms=algs)
-    rows = [dict(_fake_row(e, 0.1), system=f"{e} ({a})")
-            for e in ("planar", "interval_noisy_c2") for a in algs]
+    rows = [dict(_fake_row(e, 0.1), system=f"{e} ({a})")  # td3_pirl's row first
+            for e in ("planar", "interval_noisy_c2") for a in reversed(algs)]
     write_report(s, rows, [], 60.0, 30.0, 30.0)
     s2 = Settings(out=tmp_path, systems=("interval_noisy_c2_fine", "planar_fine"),
                   algorithms=("pirl",), merge=True)

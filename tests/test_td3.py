@@ -190,7 +190,8 @@ def test_actor_controls_stay_in_the_box_and_evaluate_simulates_the_actor(tmp_pat
         u = critic.policy(member)(torch.full((300,), 7), x)
         assert u.shape == (300, 1) and float(u.abs().max()) <= 1.0
     # the value is Q(s, pi(s)) of the twins' mean (algorithm.value, the default) or minimum;
-    # the ensemble picks among members' pi
+    # the ensemble's control is the median of the members' pi (K = 2: their mean), or with
+    # ensemble_rank=q1 one of them
     assert critic.value_of == "mean"
     v = critic.value(0.7, x[:5])
     a = critic.actions(0.7, x[:5])
@@ -200,6 +201,9 @@ def test_actor_controls_stay_in_the_box_and_evaluate_simulates_the_actor(tmp_pat
     v_min = critic.value(0.7, x[:5])
     assert bool((v_min <= v).all()) and not torch.equal(v_min, v)
     critic.value_of = "mean"
+    ens = critic.ensemble_actions(0.7, x[:5])
+    assert critic.ensemble_rank == "median" and torch.allclose(ens, a.mean(0))
+    critic.ensemble_rank = "q1"
     ens = critic.ensemble_actions(0.7, x[:5])
     assert all(any(torch.allclose(ens[b], a[k, b]) for k in range(2)) for b in range(5))
     from pirl_cli.jobs.evaluate import evaluate_checkpoint

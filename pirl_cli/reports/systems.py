@@ -273,13 +273,15 @@ def _cell(r: dict, key: str, fmt: str = "{:.4g}") -> str:
     return base + (f"; ensemble {fmt.format(ens)}" if ens is not None else "")
 
 
-def _row_order(line: str) -> tuple[int, bool]:
+def _row_order(line: str) -> tuple[int, bool, str]:
     """A merged table's order: by experiment (:data:`EXPERIMENTS`), each fine-grid row
-    (``NAME_fine``) right after its experiment's rows."""
-    name = line.split("|")[1].strip().split(" (")[0]
+    (``NAME_fine``) right after its experiment's rows, an experiment's algorithms by name
+    (``pirl`` before ``td3_pirl``), whichever run wrote them last."""
+    label = line.split("|")[1].strip()
+    name, _, alg = label.partition(" (")
     base = name.removesuffix("_fine")
     order = {e: i for i, e in enumerate(EXPERIMENTS)}
-    return order.get(base, len(order)), name != base
+    return order.get(base, len(order)), name != base, alg
 
 
 def kept_from(text: str, replaced: set[str]) -> tuple[dict[str, str], list[str]]:
