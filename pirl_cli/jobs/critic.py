@@ -231,7 +231,9 @@ def vote(pis: torch.Tensor, half: torch.Tensor, rule: str) -> torch.Tensor:
     d1 = torch.zeros(v.shape[:2], dtype=torch.float64)
     d2 = torch.zeros(v.shape[:2], dtype=torch.float64)
     for k in range(K):
-        sq = ((v - v[k]) ** 2).sum(-1)  # [K, B]
+        sq = torch.zeros_like(d1)  # [K, B]: summed input by input, not by a reduction kernel
+        for i in range(v.shape[-1]):
+            sq += (v[..., i] - v[k, :, i]) ** 2
         d1 += sq.sqrt()
         d2 += sq
     best = d1.min(0).values
