@@ -41,6 +41,7 @@ CONTROLS = ("beard", "interval_noisy", "interval_noisy_c1", "interval_noisy_c2",
 CONTROLS_FINE = ("interval_noisy_fine", "interval_noisy_c1_fine", "interval_noisy_c2_fine",
                  "planar_fine", "planar_noisy_fine")
 EXPERIMENTS = (*SYSTEMS, *(c for c in CONTROLS if c not in SYSTEMS), *CONTROLS_FINE)
+_ORDER = {e: i for i, e in enumerate(EXPERIMENTS)}  # a merged report's row order
 HELDOUT_SEED = 2000
 TARGETS = {"mse_critic_vs_exact": 0.005, "gap": 0.005}
 
@@ -280,8 +281,7 @@ def _row_order(line: str) -> tuple[int, bool, str]:
     label = line.split("|")[1].strip()
     name, _, alg = label.partition(" (")
     base = name.removesuffix("_fine")
-    order = {e: i for i, e in enumerate(EXPERIMENTS)}
-    return order.get(base, len(order)), name != base, alg
+    return _ORDER.get(base, len(_ORDER)), name != base, alg
 
 
 def kept_from(text: str, replaced: set[str]) -> tuple[dict[str, str], list[str]]:

@@ -86,7 +86,6 @@ class BoxUnion:
         return lo + u[..., 1:] * (hi - lo)
 
 
-
 def grid_values(lo: float, hi: float, levels: int) -> torch.Tensor:
     """``linspace(lo, hi, levels)`` in float64, one control input's grid (a single value on a
     degenerate side ``lo == hi``): the system's default action grid and the DP's control grids
