@@ -20,6 +20,7 @@ from conftest import invoke_cli, make_cfg
 
 from pirl_cli.jobs.critic import Critic
 from pirl_cli.jobs.train import train
+from pirl_cli.learn.inputs import InputMap
 from pirl_cli.learn.model import ACTIVATIONS, EnsembleMLP, tanh_inplace
 from pirl_cli.learn.rng import derived_generator
 from pirl_cli.truth import montecarlo as mc
@@ -244,3 +245,30 @@ def test_fast_forward_scratch_buffers_change_no_number(activation):
             got = list(pool.map(on_thread, [1, 0, 1, 0, 3, 2]))
         for j, out in zip([1, 0, 1, 0, 3, 2], got, strict=True):
             assert torch.equal(out, want[0][j])
+
+
+@pytest.mark.parametrize("activation", ["tanh", "softplus"])
+def test_cached_inference_layers_follow_theta(activation):
+    """The fast forward's inference layers are built once per ``theta`` (:meth:`EnsembleMLP.
+    fast_layers`): a subset of members through them gives bit for bit what the forward of
+    ``theta[members]`` gives, and an in-place change of ``theta`` (an optimiser step, a
+    ``copy_``, an ``add_`` under no_grad) is seen by the next call, never the stale layers."""
+    gens = [torch.Generator().manual_seed(k) for k in range(4)]
+    imap = InputMap.from_bounds([0.0, -1, -3, 0, 2], [2.0, 1, 3, 0.5, 2.5])
+    net = EnsembleMLP(5, [16, 16], 3, activation, gens, input_map=imap)  # folded into layer 0
+    g = torch.Generator().manual_seed(9)
+    s = torch.randn(4, 100, 5, generator=g)
+    sub = torch.tensor([3, 1])
+    with torch.no_grad():
+        for _ in range(3):
+            assert torch.equal(net.forward_fast(s), net.forward_layers(
+                net.effective_layers(), s, True))
+            assert torch.equal(net.forward_fast(s[:2], sub),
+                               net(s[:2], net.theta[sub].clone(), True))
+            assert torch.equal(net.forward_fast_t(s[:2], sub),
+                               net(s[:2], net.theta[sub].clone(), True).transpose(1, 2))
+            before = net.forward_fast(s).clone()
+            net.theta.add_(0.01 * torch.randn(net.theta.shape, generator=g))  # in place
+            after = net.forward_fast(s)
+            assert not torch.equal(after, before)
+            assert torch.equal(after, net.forward_layers(net.effective_layers(), s, True))

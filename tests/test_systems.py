@@ -537,3 +537,22 @@ def test_dubins_baselines_run(systems):
         u = s.nominal(s.omega_P.from_unit(uniforms(100, 3)))
         assert u.shape == (100, 1)
         assert set(u[:, 0].tolist()) <= set(s.actions[:, 0].tolist())
+
+
+@pytest.mark.parametrize("overrides", [{}, {"masspole": 0.2, "length": 0.7, "sigma": (0.3, 0.9),
+                                             "dt": 0.05, "gravity": 9.81}])
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_cartpole_fused_step_is_the_reference_step(overrides, dtype):
+    """``CartPole.step_euler`` (the fused hot path) equals ``System.step_euler`` (``x + dt
+    drift + sqrt(dt) xi sigma^T``) bit for bit, on a flat batch and on ``[K, B, n]`` rows, at
+    states across omega_P and beyond it (large angles and rates)."""
+    s = CartPole(**overrides)
+    g = torch.Generator().manual_seed(11)
+    for shape in ((1031,), (3, 65)):
+        x = s.omega_P.from_unit(torch.rand(*shape, 4, generator=g, dtype=torch.float64))
+        x = (x * (1 + 4 * torch.rand(*shape, 1, generator=g, dtype=torch.float64))).to(dtype)
+        u = s.actions.to(dtype)[torch.randint(len(s.actions), shape, generator=g)]  # [..., 1]
+        xi = torch.randn(*shape, 2, generator=g, dtype=dtype)
+        got, want = s.step_euler(x, u, xi), System.step_euler(s, x, u, xi)
+        assert got.dtype == want.dtype and got.shape == want.shape
+        assert torch.equal(got, want)

@@ -42,7 +42,7 @@ from pirl_cli.storage import (
     read_tree,
 )
 from pirl_cli.systems.base import System
-from pirl_cli.truth.montecarlo import Policy
+from pirl_cli.truth.montecarlo import CHUNK, MIN_CHUNK, Policy
 
 
 def _inputs(h, x: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
@@ -275,6 +275,14 @@ def _model(cfg, system: System, in_dim: int, out_dim: int, members: int,
 class DQNCritic(Critic):
     """``Q([h, x], .)`` over the finite action set, per member."""
 
+    # the ensemble's greedy policy runs all K members on each state: blocks of CHUNK // K
+    # states keep its K x rows activations as small as a member stream's (K = 8, 3 x 32:
+    # 120 ns per member row at 8 x 1024 rows, 147 at 8 x 8192, one thread here; the block
+    # size changes no number, tests/test_evaluate_speed.py)
+    @property
+    def ENSEMBLE_BLOCK_ROWS(self) -> int:  # noqa: N802 (the base class's constant)
+        return max(MIN_CHUNK, CHUNK // self.K)
+
     def __init__(self, cfg, system, seeds, episodes, path, weights: dict):
         super().__init__(cfg, system, seeds, episodes, path)
         self.model = _model(cfg, system, 1 + system.state_dim, system.num_actions, len(seeds))
@@ -308,17 +316,18 @@ class DQNCritic(Critic):
              fast: bool = False) -> torch.Tensor:
         return self.model(self._s_h(h, x, theta.shape[0]), theta, fast)
 
-    def _greedy(self, s: torch.Tensor, theta: torch.Tensor | None, fast: bool,
+    def _greedy(self, s: torch.Tensor, members: torch.Tensor | None, fast: bool,
                 mean: bool = False) -> torch.Tensor:
-        """The greedy actions of the networks ``theta`` at ``s [J, L, 1 + n]``: ``[J, L, m]``
-        (``mean``: of their mean Q, ``[L, m]``). Ties: the lowest index. The fast forward's
-        Q comes actions first (``[J, A, L]``, :meth:`EnsembleMLP.forward_fast_t`), the same
-        numbers, so the same argmax."""
+        """The greedy actions of the members ``members`` (``LongTensor [J]``; None: all) at
+        ``s [J, L, 1 + n]``: ``[J, L, m]`` (``mean``: of their mean Q, ``[L, m]``). Ties: the
+        lowest index. The fast forward's Q comes actions first (``[J, A, L]``,
+        :meth:`EnsembleMLP.forward_fast_t`, through the members' cached inference layers), the
+        same numbers, so the same argmax."""
         if fast:
-            qt = self.model.forward_fast_t(s, theta)
+            qt = self.model.forward_fast_t(s, members)
             idx = argmax_rows(qt.mean(0) if mean else qt)
         else:
-            q = self.model(s, theta)
+            q = self.model(s, None if members is None else self.model.theta[members])
             idx = q.mean(0).argmax(-1) if mean else q.argmax(-1)
         return self.system.actions.to(self.model.theta.dtype)[idx]
 
@@ -326,14 +335,14 @@ class DQNCritic(Critic):
         return _inputs(h, x, self.model.theta.dtype).unsqueeze(0).expand(k, -1, -1)
 
     def _actions_h(self, h, x, member, fast=False):
-        return self._greedy(self._s_h(h, x, 1), self.model.theta[member:member + 1], fast)[0]
+        one = torch.tensor([member], dtype=torch.long)
+        return self._greedy(self._s_h(h, x, 1), one, fast)[0]
 
     def _ensemble_actions_h(self, h, x, fast=False):
-        return self._greedy(self._s_h(h, x, self.K), self.model.theta, fast, mean=True)
+        return self._greedy(self._s_h(h, x, self.K), None, fast, mean=True)
 
     def _members_actions_s(self, s, fast=False, streams=None):
-        theta = None if streams is None else self.model.theta[streams]
-        return self._greedy(s, theta, fast)  # [J, L, m]
+        return self._greedy(s, streams, fast)  # [J, L, m]
 
 
 class TD3Critic(Critic):
@@ -368,6 +377,7 @@ class TD3Critic(Critic):
         self.centre, self.half = (box[:, 1] + box[:, 0]) / 2, (box[:, 1] - box[:, 0]) / 2
         self.value_of = str(cfg.algorithm.value)
         self.ensemble_rank = ENSEMBLE_RANK
+        self._first_twins = torch.arange(K)  # the critic's rows 0..K-1: each member's Q_1
 
     def _pi(self, s: torch.Tensor, fast: bool = False) -> torch.Tensor:
         """``[K, B, m]`` for ``s [B, 1 + n]``."""
@@ -391,7 +401,9 @@ class TD3Critic(Critic):
         """Every member's first twin ``Q_1`` (the one its actor ascends) at one control per
         state, ``a [B, m]`` at ``s [B, 1 + n]``: ``[K, B]``."""
         inp = torch.cat((s, a), -1).unsqueeze(0).expand(self.K, -1, -1)
-        return self.critic(inp, self.critic.theta[:self.K], fast)[..., 0]
+        if fast:  # the first twins' cached inference layers
+            return self.critic.forward_fast(inp, self._first_twins)[..., 0]
+        return self.critic(inp, self.critic.theta[:self.K])[..., 0]
 
     def _scores(self, s: torch.Tensor, pis: torch.Tensor, fast: bool = False) -> torch.Tensor:
         """The ensemble's score of each candidate control ``pis [K(candidate), B, m]`` at
@@ -430,15 +442,22 @@ class TD3Critic(Critic):
     def _s(self, h, x):
         return _inputs(h, x, self.actor.theta.dtype)
 
+    def _actor(self, s: torch.Tensor, members: torch.Tensor | None, fast: bool
+               ) -> torch.Tensor:
+        """The actors ``members`` (None: all) at ``s [J, B, 1 + n]``: ``[J, B, out]`` (fast:
+        through their cached inference layers)."""
+        if fast:
+            return self.actor.forward_fast(s, members)
+        return self.actor(s, None if members is None else self.actor.theta[members])
+
     def _actions_h(self, h, x, member, fast=False):
         s = self._s(h, x)
-        z = self.actor(s.unsqueeze(0), self.actor.theta[member:member + 1],
-                       fast)[0][..., :self.m]
+        one = torch.tensor([member], dtype=torch.long)
+        z = self._actor(s.unsqueeze(0), one, fast)[0][..., :self.m]
         return self.centre + self.half * torch.tanh(z)
 
     def _members_actions_s(self, s, fast=False, streams=None):
-        theta = None if streams is None else self.actor.theta[streams]
-        z = self.actor(s, theta, fast)[..., :self.m]
+        z = self._actor(s, streams, fast)[..., :self.m]
         return self.centre + self.half * torch.tanh(z)
 
     def _ensemble_actions_h(self, h, x, fast=False):

@@ -244,6 +244,7 @@ class EnsembleMLP(nn.Module):
                 theta[k, off_b:off_b + fan_out] = (
                     torch.rand(fan_out, generator=g, dtype=dtype) * 2 - 1) * bound
         self.theta = nn.Parameter(theta)
+        self._fast_cache: tuple | None = None  # (theta's key, layers): :meth:`fast_layers`
 
     @property
     def num_layers(self) -> int:
@@ -292,6 +293,8 @@ class EnsembleMLP(nn.Module):
         ``fast``: see :meth:`forward_layers`).
 
         The batch is padded to ``aligned(B)`` rows and trimmed (see :data:`ALIGN`)."""
+        if fast and theta is None:  # own weights: the cached inference layers
+            return self._forward_fast(self.fast_layers(), s)
         return self.forward_layers(self.effective_layers(theta), s, fast)
 
     def encode(self, s: Tensor) -> Tensor:
@@ -314,7 +317,7 @@ class EnsembleMLP(nn.Module):
         ``fast``: the activation's inference form (:attr:`Activation.fast`, e.g.
         :func:`tanh_inplace`; not differentiable), for the policies a Monte Carlo simulates."""
         if fast:
-            return self._forward_fast(layers, s)
+            return self._forward_fast(self._fast_params(layers), s)
         B = s.shape[1]
         a = self.encode(pad_rows(s))
         last = len(layers) - 1
@@ -325,35 +328,54 @@ class EnsembleMLP(nn.Module):
                 a = phi(a)
         return a if a.shape[1] == B else a[:, :B]
 
-    def forward_fast_t(self, s: Tensor, theta: Tensor | None = None) -> Tensor:
-        """The fast forward's ``Q(s, .)`` as it comes out of the output layer, actions first:
-        ``[K, out_dim, B]`` (``[K, B, out_dim]`` transposed, the same numbers). A greedy policy
-        compares its rows elementwise there (:func:`pirl_cli.jobs.critic.argmax_rows`) instead
-        of copying back and taking ``argmax(-1)``."""
-        return self._forward_fast(self.effective_layers(theta), s, transposed=True)
+    def forward_fast(self, s: Tensor, members: Tensor | None = None) -> Tensor:
+        """The fast forward's ``Q(s, .) [J, B, out_dim]`` of the members ``members`` (a
+        ``LongTensor [J]``; None: all K) through their cached inference layers
+        (:meth:`fast_layers`): :meth:`forward` ``(s, theta[members], fast=True)``, the same
+        numbers without rebuilding the layers per call."""
+        return self._forward_fast(self.fast_layers(members), s)
 
-    @torch.no_grad()  # inference only (and the scratch buffers are written with out=)
-    def _forward_fast(self, layers: list[tuple[Tensor, Tensor]], s: Tensor,
-                      transposed: bool = False) -> Tensor:
-        """The inference form of :meth:`forward_layers` (no gradient; the same function up to
-        rounding, ``tests/test_fast_forward.py``), for the policies a Monte Carlo simulates.
+    def forward_fast_t(self, s: Tensor, members: Tensor | None = None) -> Tensor:
+        """The fast forward's ``Q(s, .)`` of the members ``members`` (a ``LongTensor [J]``;
+        None: all K) as it comes out of the output layer, actions first: ``[J, out_dim, B]``
+        (``[J, B, out_dim]`` transposed, the same numbers). A greedy policy compares its rows
+        elementwise there (:func:`pirl_cli.jobs.critic.argmax_rows`) instead of copying back
+        and taking ``argmax(-1)``. The members' inference layers come from :meth:`fast_layers`."""
+        return self._forward_fast(self.fast_layers(members), s, transposed=True)
+
+    def fast_layers(self, members: Tensor | None = None) -> list[tuple[Tensor, Tensor]]:
+        """The inference layers of this network's own ``theta`` (:meth:`_fast_params` of
+        :meth:`effective_layers`), of the members ``members`` (``LongTensor [J]``; None: all),
+        computed once while ``theta`` is unchanged: a Monte Carlo calls the fast forward tens
+        of thousands of times with the same weights, and rebuilding them (the input map's
+        fold, the sigmoid form's ``2 W`` and ``b - 1^T W``, the output layer's transpose) cost
+        ~7% of a cart-pole evaluation. Keyed by ``theta``'s storage and version counter
+        (every in-place update, an optimiser step or ``copy_``, bumps it), so a changed
+        ``theta`` is never read through stale layers (write ``theta`` itself, under no_grad:
+        a write through ``theta.data`` has a counter of its own). The selected members' rows
+        are the same numbers as those computed from ``theta[members]`` (each member's layers
+        depend on its own row only)."""
+        key = (self.theta.data_ptr(), self.theta._version)
+        cached = self._fast_cache
+        if cached is None or cached[0] != key:
+            with torch.no_grad():
+                cached = (key, self._fast_params(self.effective_layers()))
+            self._fast_cache = cached
+        if members is None:
+            return cached[1]
+        return [(w.index_select(0, members), b.index_select(0, members)) for w, b in cached[1]]
+
+    def _fast_params(self, layers: list[tuple[Tensor, Tensor]]) -> list[tuple[Tensor, Tensor]]:
+        """The layers ``[(W, b), ...]`` in the form :meth:`_forward_fast` multiplies with:
 
         - tanh networks run on sigmoids: with ``a = tanh(z) = 2 u - 1``, ``u = sigmoid(2 z)``,
           a layer that reads ``a`` reads ``u`` through ``(2 W, b - 1^T W)`` (``a W = u (2 W) -
-          1^T W``), and a layer that feeds a tanh is scaled by 2 (``u = sigmoid(2 z)``), so
-          each hidden layer is one product and one in-place sigmoid (``torch.tanh`` took 3-4.5
-          ns per float32 element on the CPU measured, ``torch.sigmoid`` 0.2-0.7); other
-          activations use their :attr:`Activation.fast` form or ``phi``;
-        - the output layer (as many columns as actions) is taken as its transpose,
-          ``Q^T = W^T a^T + b^T``, and copied back (``transposed``: not copied, ``[K, out_dim,
-          B]``): MKL's batched product with a narrow output runs at a tenth of its speed
-          (32 -> 5 with the argmax: 0.15 ms instead of 0.29 for 8 x 1024 rows).
-        """
-        B = s.shape[1]
-        a = self.encode(pad_rows(s))
-        last = len(layers) - 1
+          1^T W``), and a layer that feeds a tanh is scaled by 2 (``u = sigmoid(2 z)``);
+        - the output layer as its transpose ``(W^T [K, out, in], b^T [K, out, 1])``, for
+          ``Q^T = W^T a^T + b^T``."""
         sig = self.act.fast is tanh_inplace
-        phi = self.act.fast or self._phi
+        last = len(layers) - 1
+        out = []
         for i, (w, b) in enumerate(layers):
             if sig:
                 if i > 0:  # the input is u = (a + 1) / 2
@@ -361,8 +383,34 @@ class EnsembleMLP(nn.Module):
                 if i < last:  # feeds a tanh: u = sigmoid(2 z)
                     w, b = 2.0 * w, 2.0 * b
             if i == last:
-                qt = torch.baddbmm(b.transpose(1, 2), w.transpose(1, 2).contiguous(),
-                                   a.transpose(1, 2))
+                w, b = w.transpose(1, 2).contiguous(), b.transpose(1, 2)
+            out.append((w, b))
+        return out
+
+    @torch.no_grad()  # inference only (and the scratch buffers are written with out=)
+    def _forward_fast(self, fast: list[tuple[Tensor, Tensor]], s: Tensor,
+                      transposed: bool = False) -> Tensor:
+        """The inference form of :meth:`forward_layers` (no gradient; the same function up to
+        rounding, ``tests/test_fast_forward.py``), for the policies a Monte Carlo simulates,
+        through the layers ``fast`` of :meth:`_fast_params`:
+
+        - each hidden layer is one product and one in-place sigmoid (tanh networks:
+          ``torch.tanh`` took 3-4.5 ns per float32 element on the CPU measured,
+          ``torch.sigmoid`` 0.2-0.7); other activations use their :attr:`Activation.fast`
+          form or ``phi``;
+        - the output layer (as many columns as actions) is taken as its transpose,
+          ``Q^T = W^T a^T + b^T``, and copied back (``transposed``: not copied, ``[K, out_dim,
+          B]``): MKL's batched product with a narrow output runs at a tenth of its speed
+          (32 -> 5 with the argmax: 0.15 ms instead of 0.29 for 8 x 1024 rows).
+        """
+        B = s.shape[1]
+        a = self.encode(pad_rows(s))
+        last = len(fast) - 1
+        sig = self.act.fast is tanh_inplace
+        phi = self.act.fast or self._phi
+        for i, (w, b) in enumerate(fast):
+            if i == last:
+                qt = torch.baddbmm(b, w, a.transpose(1, 2))
                 if transposed:
                     return qt if qt.shape[2] == B else qt[:, :, :B]
                 a = qt.transpose(1, 2).contiguous()

@@ -135,6 +135,44 @@ class CartPole(System):
     def diffusion(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         return self.sigma_constant.to(x).expand(*x.shape[:-1], 4, 2)
 
+    def step_euler(self, x: torch.Tensor, u: torch.Tensor, xi: torch.Tensor) -> torch.Tensor:
+        """:meth:`System.step_euler` (the reference: ``x + dt f(x, u) + sqrt(dt) (xi sigma^T)``
+        with :meth:`drift` and :attr:`sigma_constant`) bit for bit, in fewer passes over the
+        rows: the Monte Carlo's hot path outside the network (issue 22 item 3; 52 -> 39 ns per
+        row of 8192 here). The same floating-point operations in the same order, in place
+        where a temporary is not read again, and no ``[N, 4]`` drift or noise tensor:
+
+        - ``sin``, ``cos``: of ``theta``; ``temp = ((theta_dot ml) theta_dot sin + F) / (M + m)``
+          (``ml theta_dot = theta_dot ml``: products commute exactly);
+        - ``th_acc = (g sin - cos temp) / (l (4/3 - ((m cos) cos) / (M + m)))``, the
+          denominator's ``4/3 - d`` as ``-d + 4/3`` (negation is exact);
+        - ``x_acc = temp - ((th_acc ml) cos) / (M + m)``;
+        - the new state: ``x + dt x_dot``, ``x_dot + dt x_acc + sqrt(dt) (xi_1 s_v)``, ``theta +
+          dt theta_dot``, ``theta_dot + dt th_acc + sqrt(dt) (xi_2 s_w)``: the product ``xi
+          sigma^T`` has one nonzero per row, so its entries are ``xi_1 s_v``, ``xi_2 s_w`` and
+          zeros exactly, and adding a zero changes nothing.
+
+        Pinned to the reference by ``tests/test_systems.py``."""
+        total = self.masscart + self.masspole
+        ml = self.masspole * self.length
+        dt, c = self.dt, self.dt ** 0.5
+        xd, th, thd = x[..., 1], x[..., 2], x[..., 3]
+        sin, cos = torch.sin(th), torch.cos(th)
+        temp = thd * ml
+        temp.mul_(thd).mul_(sin).add_(u[..., 0].to(x)).div_(total)
+        th_acc = sin.mul_(self.gravity).sub_(cos * temp)  # sin is not read again
+        den = cos * self.masspole
+        den.mul_(cos).div_(total).neg_().add_(4.0 / 3.0).mul_(self.length)
+        th_acc.div_(den)
+        x_acc = temp.sub_((th_acc * ml).mul_(cos).div_(total))
+        out = torch.empty_like(x)
+        torch.add(x[..., 0], xd * dt, out=out[..., 0])
+        torch.add(x[..., 2], thd * dt, out=out[..., 2])
+        xi = xi.to(x)
+        torch.add(xd, x_acc.mul_(dt), out=out[..., 1]).add_((xi[..., 0] * self.sigma[0]).mul_(c))
+        torch.add(thd, th_acc.mul_(dt), out=out[..., 3]).add_((xi[..., 1] * self.sigma[1]).mul_(c))
+        return out
+
     @property
     def sigma_constant(self) -> torch.Tensor:
         """Noise on the two accelerations: ``sigma[1, 0] = sigma_xdot``, ``sigma[3, 1] =
