@@ -153,3 +153,33 @@ def test_compare_table_fits_80_columns(tmp_path, capsys):
     assert max(len(line) for line in out.splitlines()) <= 80
     assert "…" not in out
     assert all(n in out for n in names) and "0.1235 ± 0.012 (median 0.1234)" in out
+
+
+def test_evaluate_table_of_eight_members_fits_80_columns(capsys):
+    """``pirl evaluate``'s table of a K = 8 checkpoint: at 80 columns the members' median, min
+    and max beside the ensemble (nothing cut to '…'); on a wide terminal a column per member."""
+    from pirl_cli.jobs.evaluation_report import print_evaluation
+
+    def est(k):
+        return {"member": k, "seed": 2000 + k, "critic_mean": 0.5 + 0.01 * k,
+                "policy_mc_mean": 0.7 - 0.01 * k, "mse_critic_vs_mc": 0.001 * (k + 1),
+                "mse_critic_vs_mc_all_states": 0.002, "policy_mc_mean_sample1000": 0.6,
+                "advantage_over_baseline_sample1000": -0.2 + 0.01 * k}
+    ens = {k: v for k, v in est(0).items() if k not in ("member", "seed")}
+    ens["critic_mean"] = 0.98765
+    result = {"members": [est(k) for k in range(8)], "ensemble": ens, "system": "cartpole",
+              "problem": "safety", "tau": 2.0, "integrator": "euler", "paths": 1000,
+              "paths_policy": 100, "critic_set": {"name": "slice_theta"},
+              "policy_set": {"name": "sample1000"}, "critic_set_scored_states": 441,
+              "critic_set_states": 441, "exact": "state dimension > 3",
+              "evaluation_file": "run/evaluation.h5"}
+    print_evaluation(result, width=80)
+    out = capsys.readouterr().out
+    assert max(len(line) for line in out.splitlines()) <= 80
+    assert "…" not in out and "member 7" not in out
+    # median, min, max of the members' critic means 0.50 .. 0.57, and the ensemble's own
+    assert "0.5350" in out and "0.5000" in out and "0.5700" in out and "0.9877" in out
+    assert "over the 8 members" in out
+    print_evaluation(result, width=200)
+    wide = capsys.readouterr().out
+    assert "member 7" in wide and "2007" in wide and "0.5700" in wide and "…" not in wide

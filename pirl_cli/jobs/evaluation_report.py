@@ -6,6 +6,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
+
 
 def plot_calibration(path: Path, cal: dict, K: int) -> Path:
     """Nominal against observed coverage of the ensemble's bands (the policy set)."""
@@ -28,9 +30,10 @@ def plot_calibration(path: Path, cal: dict, K: int) -> Path:
     return save_figure(fig, path)
 
 
-def print_evaluation(result: dict) -> None:
+def print_evaluation(result: dict, width: int | None = None) -> None:
     """A rich table: one column per member, then the ensemble (its critic the members' mean,
-    its policy greedy on their mean Q)."""
+    its policy greedy on their mean Q); where the terminal (``width``, None: the console's) is
+    too narrow for a column per member, the members' median, min and max instead."""
     from rich.console import Console
     from rich.table import Table
 
@@ -55,18 +58,35 @@ def print_evaluation(result: dict) -> None:
             (f"gap {ps}", f"optimality_gap_{ps}", "{:+.4f}"),
             ("over baseline", f"advantage_over_baseline_{ps}", "{:+.4f}"),
             ("gap by regret", "regret_sum", "{:+.4f}")]
-    # one row per metric, one column per member: fits a terminal for up to ~8 members
-    table.add_column("metric")
-    for m in members:
-        table.add_column(f"member {m['member']} (seed {m['seed']})", justify="right")
-    if ens is not None:
-        table.add_column("ensemble", justify="right", style="bold")
-    for head, key, fmt in cols:
-        cells = [fmt.format(m[key]) if key in m else "—" for m in members]
+    console = Console(width=width)
+    head_w = max(len(head) for head, _, _ in cols)
+    if head_w + 13 * (len(members) + (ens is not None)) + 4 <= console.width:
+        # one row per metric, one column per member
+        table.add_column("metric")
+        for m in members:
+            table.add_column(f"member {m['member']} (seed {m['seed']})", justify="right")
         if ens is not None:
-            cells.append(fmt.format(ens[key]) if key in ens else "—")
-        table.add_row(head, *cells)
-    console = Console()
+            table.add_column("ensemble", justify="right", style="bold")
+        for head, key, fmt in cols:
+            cells = [fmt.format(m[key]) if key in m else "—" for m in members]
+            if ens is not None:
+                cells.append(fmt.format(ens[key]) if key in ens else "—")
+            table.add_row(head, *cells)
+    else:  # too narrow for a column per member (K = 8 at 80 columns): their summary
+        table.caption = (f"median, min, max over the {len(members)} members (a column per "
+                         f"member: a wider terminal, --json, or the evaluation file)")
+        table.add_column("metric")
+        for name in ("median", "min", "max"):
+            table.add_column(name, justify="right")
+        if ens is not None:
+            table.add_column("ensemble", justify="right", style="bold")
+        for head, key, fmt in cols:
+            vals = np.array([m[key] for m in members if key in m], dtype=float)
+            cells = ([fmt.format(v) for v in (np.median(vals), vals.min(), vals.max())]
+                     if len(vals) else ["—"] * 3)
+            if ens is not None:
+                cells.append(fmt.format(ens[key]) if key in ens else "—")
+            table.add_row(head, *cells)
     console.print(table)
     m0 = members[0]
     if "mse_critic_vs_mc_se" in m0:
