@@ -6,8 +6,10 @@ checkpoint of every shipped system with its default settings and the DP cached.
 
 For every system (default: all of ``pirl_cli.reports.systems.EXPERIMENTS``) it trains, if
 ``DIR/<system>/checkpoint.h5`` is missing, ``pirl train +experiment=<system> episodes=E
-num_seeds=8 threads=1`` into ``DIR/<system>`` (a small budget: the evaluation's cost does not
-depend on how well the members learned, only on how long their paths survive), then evaluates
+num_seeds=8 threads=1`` into ``DIR/<system>`` (a small budget: the evaluation's cost depends on
+the members' weights only through how long their paths survive, so a ratio between two checkouts
+holds, but the absolute time of a trained checkpoint whose paths survive longer is higher:
+cart-pole 41-45 CPU s at 30 episodes, 126-153 at 5000; give ``--dir`` trained runs), then evaluates
 it once with one path per start (to put the exact DP into the cache, untimed), then once with
 the evaluation's defaults (or the given ``key=value`` settings), timed: wall seconds and the
 process's CPU seconds (user + system, all threads), so that a run on a loaded machine still
