@@ -261,14 +261,14 @@ def test_cached_inference_layers_follow_theta(activation):
     sub = torch.tensor([3, 1])
     with torch.no_grad():
         for _ in range(3):
-            assert torch.equal(net.forward_fast(s), net.forward_layers(
+            assert torch.equal(net.forward_members(s, None, True), net.forward_layers(
                 net.effective_layers(), s, True))
-            assert torch.equal(net.forward_fast(s[:2], sub),
+            assert torch.equal(net.forward_members(s[:2], sub, True),
                                net(s[:2], net.theta[sub].clone(), True))
             assert torch.equal(net.forward_fast_t(s[:2], sub),
                                net(s[:2], net.theta[sub].clone(), True).transpose(1, 2))
-            before = net.forward_fast(s).clone()
+            before = net.forward_members(s, None, True).clone()
             net.theta.add_(0.01 * torch.randn(net.theta.shape, generator=g))  # in place
-            after = net.forward_fast(s)
+            after = net.forward_members(s, None, True)
             assert not torch.equal(after, before)
             assert torch.equal(after, net.forward_layers(net.effective_layers(), s, True))

@@ -327,7 +327,7 @@ class DQNCritic(Critic):
             qt = self.model.forward_fast_t(s, members)
             idx = argmax_rows(qt.mean(0) if mean else qt)
         else:
-            q = self.model(s, None if members is None else self.model.theta[members])
+            q = self.model.forward_members(s, members)
             idx = q.mean(0).argmax(-1) if mean else q.argmax(-1)
         return self.system.actions.to(self.model.theta.dtype)[idx]
 
@@ -401,9 +401,7 @@ class TD3Critic(Critic):
         """Every member's first twin ``Q_1`` (the one its actor ascends) at one control per
         state, ``a [B, m]`` at ``s [B, 1 + n]``: ``[K, B]``."""
         inp = torch.cat((s, a), -1).unsqueeze(0).expand(self.K, -1, -1)
-        if fast:  # the first twins' cached inference layers
-            return self.critic.forward_fast(inp, self._first_twins)[..., 0]
-        return self.critic(inp, self.critic.theta[:self.K])[..., 0]
+        return self.critic.forward_members(inp, self._first_twins, fast)[..., 0]
 
     def _scores(self, s: torch.Tensor, pis: torch.Tensor, fast: bool = False) -> torch.Tensor:
         """The ensemble's score of each candidate control ``pis [K(candidate), B, m]`` at
@@ -442,22 +440,14 @@ class TD3Critic(Critic):
     def _s(self, h, x):
         return _inputs(h, x, self.actor.theta.dtype)
 
-    def _actor(self, s: torch.Tensor, members: torch.Tensor | None, fast: bool
-               ) -> torch.Tensor:
-        """The actors ``members`` (None: all) at ``s [J, B, 1 + n]``: ``[J, B, out]`` (fast:
-        through their cached inference layers)."""
-        if fast:
-            return self.actor.forward_fast(s, members)
-        return self.actor(s, None if members is None else self.actor.theta[members])
-
     def _actions_h(self, h, x, member, fast=False):
         s = self._s(h, x)
         one = torch.tensor([member], dtype=torch.long)
-        z = self._actor(s.unsqueeze(0), one, fast)[0][..., :self.m]
+        z = self.actor.forward_members(s.unsqueeze(0), one, fast)[0][..., :self.m]
         return self.centre + self.half * torch.tanh(z)
 
     def _members_actions_s(self, s, fast=False, streams=None):
-        z = self._actor(s, streams, fast)[..., :self.m]
+        z = self.actor.forward_members(s, streams, fast)[..., :self.m]
         return self.centre + self.half * torch.tanh(z)
 
     def _ensemble_actions_h(self, h, x, fast=False):

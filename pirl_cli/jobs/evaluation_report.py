@@ -62,31 +62,30 @@ def print_evaluation(result: dict, width: int | None = None) -> None:
     head_w = max(len(head) for head, _, _ in cols)
     if head_w + 13 * (len(members) + (ens is not None)) + 4 <= console.width:
         # one row per metric, one column per member
-        table.add_column("metric")
-        for m in members:
-            table.add_column(f"member {m['member']} (seed {m['seed']})", justify="right")
-        if ens is not None:
-            table.add_column("ensemble", justify="right", style="bold")
-        for head, key, fmt in cols:
-            cells = [fmt.format(m[key]) if key in m else "—" for m in members]
-            if ens is not None:
-                cells.append(fmt.format(ens[key]) if key in ens else "—")
-            table.add_row(head, *cells)
+        heads = [f"member {m['member']} (seed {m['seed']})" for m in members]
+
+        def cells(key: str, fmt: str) -> list[str]:
+            return [fmt.format(m[key]) if key in m else "—" for m in members]
     else:  # too narrow for a column per member (K = 8 at 80 columns): their summary
         table.caption = (f"median, min, max over the {len(members)} members (a column per "
                          f"member: a wider terminal, --json, or the evaluation file)")
-        table.add_column("metric")
-        for name in ("median", "min", "max"):
-            table.add_column(name, justify="right")
-        if ens is not None:
-            table.add_column("ensemble", justify="right", style="bold")
-        for head, key, fmt in cols:
+        heads = ["median", "min", "max"]
+
+        def cells(key: str, fmt: str) -> list[str]:
             vals = np.array([m[key] for m in members if key in m], dtype=float)
-            cells = ([fmt.format(v) for v in (np.median(vals), vals.min(), vals.max())]
-                     if len(vals) else ["—"] * 3)
-            if ens is not None:
-                cells.append(fmt.format(ens[key]) if key in ens else "—")
-            table.add_row(head, *cells)
+            if not len(vals):
+                return ["—"] * 3
+            return [fmt.format(v) for v in (np.median(vals), vals.min(), vals.max())]
+    table.add_column("metric")
+    for head in heads:
+        table.add_column(head, justify="right")
+    if ens is not None:
+        table.add_column("ensemble", justify="right", style="bold")
+    for head, key, fmt in cols:
+        row = cells(key, fmt)
+        if ens is not None:
+            row.append(fmt.format(ens[key]) if key in ens else "—")
+        table.add_row(head, *row)
     console.print(table)
     m0 = members[0]
     if "mse_critic_vs_mc_se" in m0:

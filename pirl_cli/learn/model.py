@@ -328,12 +328,15 @@ class EnsembleMLP(nn.Module):
                 a = phi(a)
         return a if a.shape[1] == B else a[:, :B]
 
-    def forward_fast(self, s: Tensor, members: Tensor | None = None) -> Tensor:
-        """The fast forward's ``Q(s, .) [J, B, out_dim]`` of the members ``members`` (a
-        ``LongTensor [J]``; None: all K) through their cached inference layers
-        (:meth:`fast_layers`): :meth:`forward` ``(s, theta[members], fast=True)``, the same
+    def forward_members(self, s: Tensor, members: Tensor | None = None,
+                        fast: bool = False) -> Tensor:
+        """:meth:`forward` ``(s, theta[members], fast)``: ``Q(s, .) [J, B, out_dim]`` of the
+        members ``members`` of this network's own ``theta`` (a ``LongTensor [J]``; None: all
+        K); ``fast`` through their cached inference layers (:meth:`fast_layers`), the same
         numbers without rebuilding the layers per call."""
-        return self._forward_fast(self.fast_layers(members), s)
+        if fast:
+            return self._forward_fast(self.fast_layers(members), s)
+        return self(s, None if members is None else self.theta[members])
 
     def forward_fast_t(self, s: Tensor, members: Tensor | None = None) -> Tensor:
         """The fast forward's ``Q(s, .)`` of the members ``members`` (a ``LongTensor [J]``;
