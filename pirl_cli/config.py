@@ -115,6 +115,9 @@ class AlgorithmConfig:
     pde_action: str = "actor"
     presquash_penalty: float = 0.0  # td3: beta of the actor's penalty beta relu(|z| - z_max)^2
     presquash_max: float = 3.0  # td3: z_max (the pre-squash output's free range)
+    # td3: kappa of the actor's greedy pull kappa 1[Q_1(s, a_g) > Q_1(s, pi(s))] |(pi(s) -
+    # a_g) / r|^2 toward the grid's best control a_g (target_max=grid's grid; 0: none)
+    actor_greedy: float = 0.0
 
 
 @dataclass
@@ -399,6 +402,11 @@ def validate_train(cfg: DictConfig, system=None) -> dict:
         _need(a.presquash_penalty >= 0, "algorithm.presquash_penalty", a.presquash_penalty,
               "need >= 0 (0 = no penalty)")
         _need(a.presquash_max > 0, "algorithm.presquash_max", a.presquash_max, "need > 0")
+        _need(a.actor_greedy >= 0, "algorithm.actor_greedy", a.actor_greedy,
+              "need >= 0 (0 = no pull toward the grid's best control)")
+        _need(a.actor_greedy == 0 or "grid" in (a.target_max, a.pde_action),
+              "algorithm.actor_greedy", a.actor_greedy,
+              "needs a grid of the box: set algorithm.target_max=grid (or pde_action=grid)")
     _need(a.learning_starts <= a.replay_capacity, "algorithm.learning_starts",
           a.learning_starts, f"must be <= algorithm.replay_capacity={a.replay_capacity}")
     _need(0 <= a.eps_min <= a.eps_start <= 1, "algorithm.eps_start", a.eps_start,
@@ -486,6 +494,7 @@ def train_settings(cfg: DictConfig, system=None
             pde_grid=a.pde_action == "grid",
             presquash_penalty=float(a.presquash_penalty),
             presquash_max=float(a.presquash_max),
+            actor_greedy=float(a.actor_greedy),
             physics=str(a.physics),
             bellman_weight=float(a.bellman_weight),
             batch_bellman=int(a.batch_bellman), bellman_rule=str(a.bellman_rule),

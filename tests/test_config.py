@@ -107,6 +107,16 @@ def test_every_experiment_config_composes_and_validates(name):
     assert str(full.hydra.launcher._target_).endswith("JoblibLauncher")
 
 
+def test_fine_grid_experiments_train_dqn_pirl_whatever_their_parent_chooses():
+    """A ``*_fine`` experiment refines DQN's action grid, so it trains DQN-PIRL even where the
+    experiment it extends chooses TD3-PIRL (planar, issue 20)."""
+    fine = [e for e in _experiments() if e.endswith("_fine")]
+    assert "planar_fine" in fine
+    for name in fine:
+        assert make_cfg(f"+experiment={name}").algorithm.name == "pirl", name
+    assert make_cfg("+experiment=planar").algorithm.name == "td3_pirl"
+
+
 def test_systems_report_experiments_are_the_documented_defaults():
     from pirl_cli.reports.systems import EXPERIMENTS
 

@@ -147,3 +147,31 @@ def test_row_names_carry_the_algorithm_whenever_algorithms_are_given(tmp_path):
     assert _name("beard", "pirl", Settings(out=tmp_path, algorithms=("pirl", "td3_pirl"))) == \
         "beard (pirl)"
     assert _name("beard", "pirl", Settings(out=tmp_path)) == "beard"
+
+
+def test_a_run_is_labelled_with_the_algorithm_it_trained(tmp_path):
+    """An experiment may choose its own algorithm (planar: td3_pirl): a run's label reads the
+    algorithm from its saved config where no ``algorithm=`` override names it, and the report
+    says which rows were not DQN-PIRL; an override still names it."""
+    import yaml
+
+    from pirl_cli.reports.systems import label, write_report
+
+    run_dir = tmp_path / "planar-td3_pirl"
+    (run_dir / ".hydra").mkdir(parents=True)
+    (run_dir / ".hydra" / "overrides.yaml").write_text(yaml.safe_dump(["+experiment=planar"]))
+    (run_dir / ".hydra" / "config.yaml").write_text(
+        yaml.safe_dump({"algorithm": {"name": "td3_pirl"}}))
+    run = {"run_dir": str(run_dir), "system": "planar"}
+    s = Settings(out=tmp_path, systems=("planar",))
+    assert label(run, s) == ("planar", "td3_pirl")
+    (run_dir / ".hydra" / "overrides.yaml").write_text(
+        yaml.safe_dump(["+experiment=planar", "algorithm=pirl"]))
+    assert label(run, s) == ("planar", "pirl")
+    rows = [dict(_fake_row("interval", 0.1), algorithm="pirl"),
+            dict(_fake_row("planar", 0.001), algorithm="td3_pirl")]
+    write_report(s, rows, [], 6.0, 3.0, 3.0)
+    text = (tmp_path / "REPORT.md").read_text()
+    assert "(DQN-PIRL, `algorithm=pirl`, except planar: `algorithm=td3_pirl`)" in text
+    write_report(s, rows[:1], [], 6.0, 3.0, 3.0)
+    assert "except" not in (tmp_path / "REPORT.md").read_text()

@@ -261,6 +261,47 @@ def test_presquash_penalty_is_zero_inside_z_max_and_pulls_saturated_actors_back(
     assert float(z_after.abs().mean()) < float(z.abs().mean())
 
 
+def test_actor_greedy_pulls_the_actor_toward_the_grids_best_control_for_q1():
+    """``algorithm.actor_greedy=kappa`` adds ``kappa mean_s 1[Q_1(s, a_g) > Q_1(s, pi(s))]
+    |(pi(s) - a_g) / r|^2`` to each member's actor loss, ``a_g`` the best grid control for
+    the member's own ``Q_1``: checked against a loop over the candidates with the training
+    forward; a small step down its gradient moves the actor toward ``a_g``; 0 adds nothing;
+    without a grid it is a one-line error."""
+    from pirl_cli.config import ConfigError
+
+    grid_on = ("num_seeds=2", "algorithm.target_max=grid", "algorithm.target_levels=5")
+    tr = _run(*grid_on, "algorithm.actor_greedy=0.5", episodes=30)  # trains with the pull
+    g = torch.Generator().manual_seed(1)
+    s = torch.cat((torch.rand(2, 400, 1, generator=g), torch.rand(2, 400, 2, generator=g) * 4 - 2),
+                  -1).to(tr.dtype)
+    theta = tr.theta.detach()[:2]
+    phi = tr.phi.detach().clone()
+    with torch.no_grad():
+        pi = tr.act(phi, s)  # [2, 40, 1]
+        cands = [pi] + [tr.target_grid[j].expand(2, 400, 1) for j in range(5)]
+        q = torch.stack([tr.critic(torch.cat((s, a), -1), theta)[..., 0] for a in cands])
+        best = q.argmax(0)  # [2, 40]
+        a_g = torch.stack(cands)[best, torch.arange(2)[:, None], torch.arange(400)]
+        want = ((best > 0).to(tr.dtype) * ((pi - a_g) / tr.half).square().sum(-1)).mean(-1)
+    assert bool((best > 0).any()) and bool((best == 0).any())  # both cases occur
+    with_pull = tr.actor_loss(phi, theta, s)
+    tr.greedy_pull = 0.0  # kappa = 0: the loss without the pull
+    got = with_pull - tr.actor_loss(phi, theta, s)
+    assert torch.allclose(got, 0.5 * want, rtol=1e-5, atol=1e-7)
+    # the pull's own gradient brings the pulled controls nearer their a_g
+    p = phi.clone().requires_grad_(True)
+    (gp,) = torch.autograd.grad(tr._greedy_pull(theta, s, tr.act(p, s)).sum(), p)
+    with torch.no_grad():
+        pulled = best > 0
+        before = (pi - a_g).abs()[..., 0][pulled].mean()
+        after = (tr.act(phi - 1e-2 * gp / gp.abs().max(), s) - a_g).abs()[..., 0][pulled].mean()
+    assert float(after) < float(before)
+    with pytest.raises(ConfigError, match="algorithm.actor_greedy"):
+        validate_train(make_cfg(*BASE, "algorithm.target_max=actor", "algorithm.actor_greedy=1"))
+    with pytest.raises(ConfigError, match="algorithm.actor_greedy"):
+        validate_train(make_cfg(*BASE, "algorithm.actor_greedy=-1"))
+
+
 def test_ensemble_ranks_members_controls_by_mean_q1_or_by_mean_value(tmp_path):
     """The TD3 ensemble's control is the member control with the best mean first twin
     ``Q_1`` over the members (``ensemble_rank=q1``), or the best mean value

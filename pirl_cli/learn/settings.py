@@ -108,6 +108,7 @@ class TD3Settings(RunSettings):
     pde_grid: bool  # algorithm.pde_action == "grid" (else the PDE at pi(s))
     presquash_penalty: float
     presquash_max: float
+    actor_greedy: float  # kappa of the actor's pull toward the grid's best control (0: none)
     # the physics term (as DQNSettings'): pde | bellman | both; the Bellman term at points
     # (n dt, x) with a control drawn uniformly from the box, V' the target value (target_max)
     physics: str

@@ -43,7 +43,9 @@ still training (finished members are frozen, :mod:`pirl_cli.learn.ensemble`):
    = 0.995``: the box's edge stays reachable, as a bang-bang optimum needs). Without it an actor
    that an early critic pushes into a corner of the box stays there: ``tanh'(z)`` vanishes, and
    so does the critic's gradient through it (measured on planar: |z| of 5 to 16 at 95-100% of
-   the states, every member's policy a constant corner).
+   the states, every member's policy a constant corner). ``algorithm.actor_greedy = kappa > 0``
+   adds ``kappa mean_s 1[Q_1(s, a_g) > Q_1(s, pi(s))] |(pi(s) - a_g) / r|^2``, a pull toward
+   the grid's best control ``a_g`` for ``Q_1`` (:meth:`TD3Trainer._greedy_pull`).
 
 The shipped defaults (``conf/algorithm/td3_pirl.yaml``, issue 23) take the second branch of
 each choice: the Bellman term instead of ``L_P`` and no ``L_B`` (``mu = 0``), the grid's max of
@@ -118,6 +120,7 @@ class TD3Trainer(EnsembleRun):
         self.target_min = settings.target_min
         self.z_penalty = settings.presquash_penalty
         self.z_max = settings.presquash_max
+        self.greedy_pull = settings.actor_greedy  # kappa of _greedy_pull (0: none)
         box = system.control_box.to(dtype)
         self.lo, self.hi = box[:, 0], box[:, 1]
         self.centre, self.half = (self.hi + self.lo) / 2, (self.hi - self.lo) / 2
@@ -238,7 +241,34 @@ class TD3Trainer(EnsembleRun):
         if self.z_penalty > 0:  # keep the actor out of tanh's flat tails
             excess = torch.relu(z.abs() - self.z_max)
             loss = loss + self.z_penalty * excess.square().mean((-2, -1))
+        if self.greedy_pull > 0:
+            loss = loss + self.greedy_pull * self._greedy_pull(theta_q1, s, pi)
         return loss
+
+    def _greedy_pull(self, theta_q1: torch.Tensor, s: torch.Tensor, pi: torch.Tensor
+                     ) -> torch.Tensor:
+        """The actor's greedy pull ``[K]`` (``algorithm.actor_greedy``): ``mean_s 1[Q_1(s,
+        a_g) > Q_1(s, pi(s))] |(pi(s) - a_g) / r|^2`` with ``a_g`` the grid's best control for
+        the member's online ``Q_1`` (no gradient through ``a_g`` or the indicator).
+
+        Why: with ``target_max = grid`` the critics' targets are the value of the best of the
+        actor's control and the grid's, so the critic estimates that greedy policy, while the
+        actor ascends ``Q_1`` only locally and can sit on a lower local maximum of ``Q_1(s,
+        .)`` for good (measured on cart-pole, tuning seeds 0-3: each member's greedy policy
+        over the actor and the 11-level grid 0.66-0.75 on sample1000 against its actor's
+        0.39-0.66). The pull moves the actor to the grid's best where that is better, and the
+        ascent refines it between grid points; a member's actor then is the policy its critic
+        values (the conditional cross-entropy idea of Neumann et al. 2023, "Greedy
+        actor-critic", with the grid as the proposal)."""
+        with torch.no_grad():
+            q = self._on_grid(s, pi, lambda x, a: self.critic(
+                torch.cat((x, a), -1), theta_q1.detach(), True)[..., 0])  # [K, B, G + 1]
+            best = q.argmax(-1)  # index 0: the actor's own control
+            a_g = self._candidates(pi).gather(
+                2, best[:, :, None, None].expand(-1, -1, 1, self.control_dim))[:, :, 0]
+            better = (best > 0).to(pi.dtype)  # [K, B]: the grid beats the actor
+        gap = ((pi - a_g) / self.half).square().sum(-1)  # [K, B]
+        return (better * gap).mean(-1)
 
     # --- the action choice and the update (the step loop: EnsembleRun.step) ---------------
     def _make_step_inputs(self) -> TD3StepInputs:

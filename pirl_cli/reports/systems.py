@@ -99,9 +99,13 @@ def label(run: dict, s: Settings) -> tuple[str, str]:
     """``(experiment, algorithm)`` of a run of the sweep, from its saved Hydra overrides."""
     import yaml
 
-    ov = yaml.safe_load((Path(run["run_dir"]) / ".hydra" / "overrides.yaml").read_text()) or []
+    hydra_dir = Path(run["run_dir"]) / ".hydra"
+    ov = yaml.safe_load((hydra_dir / "overrides.yaml").read_text()) or []
     kv = dict(o.lstrip("+").split("=", 1) for o in ov if "=" in o)
-    return kv.get("experiment", run["system"]), kv.get("algorithm", "pirl")
+    # the algorithm the run trained: an experiment may choose its own (planar: td3_pirl)
+    cfg = yaml.safe_load((hydra_dir / "config.yaml").read_text()) or {}
+    alg = kv.get("algorithm") or (cfg.get("algorithm") or {}).get("name", "pirl")
+    return kv.get("experiment", run["system"]), alg
 
 
 def _name(exp: str, alg: str, s: Settings) -> str:
@@ -151,8 +155,11 @@ def run(s: Settings) -> dict:
         raise RuntimeError(f"{len(bad)} runs failed, first: {bad[0]['error']}")
     t_train = time.perf_counter() - t0
     keyed = {label(r, s): r for r in runs}
-    order = [(e, a) for e in s.systems for a in (s.algorithms or ("pirl",))]
-    keys = [k for k in order if k in keyed] + sorted(set(keyed) - set(order))
+    # by experiment as listed, then by algorithm as listed (an experiment may choose its own)
+    exp_at = {e: i for i, e in enumerate(s.systems)}
+    alg_at = {a: i for i, a in enumerate(s.algorithms)}
+    keys = sorted(keyed, key=lambda k: (exp_at.get(k[0], len(exp_at)),
+                                        alg_at.get(k[1], len(alg_at)), k))
     by_name = {_name(*k, s): keyed[k] for k in keys}
     names = list(by_name)
     _log(f"trained {len(runs)} runs in {t_train:.0f} s; exact solutions and evaluations")
@@ -322,6 +329,14 @@ def evaluation_cost(ckpt: str, s: Settings) -> float:
     return float(cs.size * s.paths + ps.size * paths_policy) * n_steps * per_step * macs
 
 
+def _own_algorithms(rows: list[dict], s: Settings) -> str:
+    """The report's note on experiments whose documented default is not DQN-PIRL (planar:
+    TD3-PIRL), where no ``algorithms=`` names the algorithm in each row."""
+    own = [f"{r['system']}: `algorithm={r['algorithm']}`" for r in rows
+           if not s.algorithms and r.get("algorithm", "pirl") != "pirl"]
+    return f" (DQN-PIRL, `algorithm=pirl`, except {', '.join(own)})" if own else ""
+
+
 def write_report(s: Settings, rows: list[dict], figs: list[str], wall, t_train, t_eval,
                  t_exact: float = 0.0) -> Path:
     lines = ["# pirl: the systems library against its ground truth", "",
@@ -333,6 +348,7 @@ def write_report(s: Settings, rows: list[dict], figs: list[str], wall, t_train, 
              f"documented default) with {s.seeds} seeds from {s.seed}"
              + (" (held out: whatever tuning the defaults had used seeds 0-15)"
                 if s.seed >= 16 else "")
+             + _own_algorithms(rows, s)
              + f", `pirl evaluate` with {s.paths} Monte Carlo paths per state of the critic set "
              f"and, on the policy set, "
              + (f"{s.paths_policy}" if s.paths_policy else "enough for a standard error of "
