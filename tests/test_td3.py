@@ -264,8 +264,7 @@ def test_presquash_penalty_is_zero_inside_z_max_and_pulls_saturated_actors_back(
 def test_actor_greedy_pulls_the_actor_toward_the_grids_best_control_for_q1():
     """``algorithm.actor_greedy=kappa`` adds ``kappa mean_s 1[Q_1(s, a_g) > Q_1(s, pi(s))]
     |(pi(s) - a_g) / r|^2`` to each member's actor loss, ``a_g`` the best grid control for
-    the member's own ``Q_1``: checked against a loop over the candidates with the training
-    forward; a small step down its gradient moves the actor toward ``a_g``; 0 adds nothing;
+    the member's own ``Q_1``: checked against a loop over the candidates; a small step down its gradient moves the actor toward ``a_g``; 0 adds nothing;
     without a grid it is a one-line error."""
     from pirl_cli.config import ConfigError
 
@@ -279,7 +278,9 @@ def test_actor_greedy_pulls_the_actor_toward_the_grids_best_control_for_q1():
     with torch.no_grad():
         pi = tr.act(phi, s)  # [2, 40, 1]
         cands = [pi] + [tr.target_grid[j].expand(2, 400, 1) for j in range(5)]
-        q = torch.stack([tr.critic(torch.cat((s, a), -1), theta)[..., 0] for a in cands])
+        # the inference forward, as the pull's own (within ~5e-7 of the training forward:
+        # a near-tie could then pick another candidate on another CPU)
+        q = torch.stack([tr.critic(torch.cat((s, a), -1), theta, True)[..., 0] for a in cands])
         best = q.argmax(0)  # [2, 40]
         a_g = torch.stack(cands)[best, torch.arange(2)[:, None], torch.arange(400)]
         want = ((best > 0).to(tr.dtype) * ((pi - a_g) / tr.half).square().sum(-1)).mean(-1)
