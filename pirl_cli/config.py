@@ -118,6 +118,9 @@ class AlgorithmConfig:
     # td3: kappa of the actor's greedy pull kappa 1[Q_1(s, a_g) > Q_1(s, pi(s))] |(pi(s) -
     # a_g) / r|^2 toward the grid's best control a_g (target_max=grid's grid; 0: none)
     actor_greedy: float = 0.0
+    # td3: the states of the actor's loss: the replay sample S_D (data; its h <= tau_D) or S_D
+    # and this step's Bellman points (n dt, x) in C with n >= 1 (data_bellman: h up to tau)
+    actor_states: str = "data"
 
 
 @dataclass
@@ -402,6 +405,12 @@ def validate_train(cfg: DictConfig, system=None) -> dict:
         _need(a.presquash_penalty >= 0, "algorithm.presquash_penalty", a.presquash_penalty,
               "need >= 0 (0 = no penalty)")
         _need(a.presquash_max > 0, "algorithm.presquash_max", a.presquash_max, "need > 0")
+        _need(a.actor_states in ("data", "data_bellman"), "algorithm.actor_states",
+              a.actor_states, "use data (the replay sample) or data_bellman (and the Bellman "
+              "term's points, h up to tau)")
+        _need(a.actor_states == "data" or a.physics in ("bellman", "both"),
+              "algorithm.actor_states", a.actor_states,
+              "data_bellman needs the Bellman term: set algorithm.physics=bellman (or both)")
         _need(a.actor_greedy >= 0, "algorithm.actor_greedy", a.actor_greedy,
               "need >= 0 (0 = no pull toward the grid's best control)")
         _need(a.actor_greedy == 0 or "grid" in (a.target_max, a.pde_action),
@@ -495,6 +504,7 @@ def train_settings(cfg: DictConfig, system=None
             presquash_penalty=float(a.presquash_penalty),
             presquash_max=float(a.presquash_max),
             actor_greedy=float(a.actor_greedy),
+            actor_bellman_states=a.actor_states == "data_bellman",
             physics=str(a.physics),
             bellman_weight=float(a.bellman_weight),
             batch_bellman=int(a.batch_bellman), bellman_rule=str(a.bellman_rule),

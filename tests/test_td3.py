@@ -303,6 +303,39 @@ def test_actor_greedy_pulls_the_actor_toward_the_grids_best_control_for_q1():
         validate_train(make_cfg(*BASE, "algorithm.actor_greedy=-1"))
 
 
+def test_actor_states_add_the_bellman_points_in_c_so_the_actor_learns_beyond_tau_d():
+    """``algorithm.actor_states=data_bellman``: the actor's loss runs over ``S_D`` and the
+    step's Bellman points ``(n dt, x)``, the latter weighted ``1[x in C, n >= 1]``; the loss is
+    the weighted mean (checked against the masked states' plain mean); ``data`` keeps
+    ``S_D`` alone; without the Bellman term it is a one-line error."""
+    from pirl_cli.config import ConfigError
+
+    tr = _run("num_seeds=2", "tau=2.0", "algorithm.actor_states=data_bellman", episodes=3)
+    inputs = tr._inputs  # the step loop's tables, at the members' current rows
+    row = inputs.row(tr.streams.pos)
+    s_D = torch.rand(2, 5, 3, dtype=tr.dtype)
+    s_A, w = tr.actor_states(inputs, row, s_D)
+    steps, x = inputs.at(inputs.bel_steps, row), inputs.at(inputs.bel_x, row)
+    assert s_A.shape == (2, 5 + steps.shape[1], 3) and torch.equal(s_A[:, :5], s_D)
+    assert torch.allclose(s_A[:, 5:, 0], steps.to(tr.dtype) * tr.system.dt)
+    assert torch.equal(s_A[:, 5:, 1:], x)
+    want_w = (tr.system.is_safe(x) & (steps >= 1)).to(tr.dtype)
+    assert torch.equal(w[:, 5:], want_w) and bool((w[:, :5] == 1).all())
+    assert 0 < float(want_w.mean()) < 1  # both kinds of points occur
+    theta, phi = tr.theta.detach()[:2], tr.phi.detach()
+    got = tr.actor_loss(phi, theta, s_A, w)
+    for k in range(2):  # the weighted mean is the plain mean over the marked states
+        keep = w[k] > 0
+        one = tr.actor_loss(phi, theta, s_A[:, keep[None].expand(2, -1)[k]].reshape(2, -1, 3))
+        assert torch.allclose(got[k], one[k], rtol=1e-6, atol=1e-7)
+    tr_data = _run("num_seeds=2", "tau=2.0", episodes=1)
+    assert tr_data.actor_states(inputs, row, s_D) == (s_D, None)
+    with pytest.raises(ConfigError, match="algorithm.actor_states"):
+        validate_train(make_cfg(*BASE, *PDE_TD3, "algorithm.actor_states=data_bellman"))
+    with pytest.raises(ConfigError, match="algorithm.actor_states"):
+        validate_train(make_cfg(*BASE, "algorithm.actor_states=bellman"))
+
+
 def test_ensemble_ranks_members_controls_by_mean_q1_or_by_mean_value(tmp_path):
     """The TD3 ensemble's control is the member control with the best mean first twin
     ``Q_1`` over the members (``ensemble_rank=q1``), or the best mean value

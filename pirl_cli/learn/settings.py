@@ -109,6 +109,7 @@ class TD3Settings(RunSettings):
     presquash_penalty: float
     presquash_max: float
     actor_greedy: float  # kappa of the actor's pull toward the grid's best control (0: none)
+    actor_bellman_states: bool  # the actor's loss also at the Bellman points (h up to tau)
     # the physics term (as DQNSettings'): pde | bellman | both; the Bellman term at points
     # (n dt, x) with a control drawn uniformly from the box, V' the target value (target_max)
     physics: str

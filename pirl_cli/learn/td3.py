@@ -87,6 +87,14 @@ def control_grid(lo: torch.Tensor, hi: torch.Tensor, levels: int) -> torch.Tenso
     return torch.cartesian_prod(*axes).reshape(-1, len(axes))
 
 
+def _mean(v: torch.Tensor, weight: torch.Tensor | None) -> torch.Tensor:
+    """``v [K, B]``'s mean over ``B`` per member, or its ``weight``-weighted mean (a member
+    whose weights are all zero gets 0)."""
+    if weight is None:
+        return v.mean(-1)
+    return (v * weight).sum(-1) / weight.sum(-1).clamp(min=1.0)
+
+
 def squash(z: torch.Tensor, centre: torch.Tensor, half: torch.Tensor) -> torch.Tensor:
     """The actor's output into the control box: ``u = c + r tanh(z)``."""
     return centre + half * torch.tanh(z)
@@ -121,6 +129,7 @@ class TD3Trainer(EnsembleRun):
         self.z_penalty = settings.presquash_penalty
         self.z_max = settings.presquash_max
         self.greedy_pull = settings.actor_greedy  # kappa of _greedy_pull (0: none)
+        self.actor_bellman_states = settings.actor_bellman_states  # see actor_states
         box = system.control_box.to(dtype)
         self.lo, self.hi = box[:, 0], box[:, 1]
         self.centre, self.half = (self.hi + self.lo) / 2, (self.hi - self.lo) / 2
@@ -231,22 +240,40 @@ class TD3Trainer(EnsembleRun):
         return self._candidates(pi_P).gather(
             2, best[:, :, None, None].expand(-1, -1, 1, m))[:, :, 0]
 
-    def actor_loss(self, phi: torch.Tensor, theta_q1: torch.Tensor, s: torch.Tensor
-                   ) -> torch.Tensor:
+    def actor_loss(self, phi: torch.Tensor, theta_q1: torch.Tensor, s: torch.Tensor,
+                   weight: torch.Tensor | None = None) -> torch.Tensor:
         """Each member's actor loss ``[K]``: ``-mean_s Q_1(s, pi(s)) + beta mean relu(|z| -
-        z_max)^2`` (``z`` the pre-squash output; step 8 of the module docstring)."""
+        z_max)^2`` (``z`` the pre-squash output; step 8 of the module docstring), plus the
+        greedy pull (``actor_greedy``). ``weight [K, B]`` (optional, 0 or 1): the means over
+        the states it marks (the penalty's over all of them)."""
         z = self.actor(s, phi)[..., :self.control_dim]
         pi = squash(z, self.centre, self.half)
-        loss = -self.critic(torch.cat((s, pi), -1), theta_q1)[..., 0].mean(-1)
+        loss = -_mean(self.critic(torch.cat((s, pi), -1), theta_q1)[..., 0], weight)
         if self.z_penalty > 0:  # keep the actor out of tanh's flat tails
             excess = torch.relu(z.abs() - self.z_max)
             loss = loss + self.z_penalty * excess.square().mean((-2, -1))
         if self.greedy_pull > 0:
-            loss = loss + self.greedy_pull * self._greedy_pull(theta_q1, s, pi)
+            loss = loss + self.greedy_pull * self._greedy_pull(theta_q1, s, pi, weight)
         return loss
 
-    def _greedy_pull(self, theta_q1: torch.Tensor, s: torch.Tensor, pi: torch.Tensor
-                     ) -> torch.Tensor:
+    def actor_states(self, inputs: TD3StepInputs, row, s_D: torch.Tensor
+                     ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """The states of the actor's loss and their weights: ``S_D`` (``actor_states =
+        data``), or ``S_D`` and this step's Bellman points ``(n dt, x)``, weighted ``1[x in C,
+        n >= 1]`` (``data_bellman``). Why: ``S_D``'s remaining horizon is at most ``tau_D``
+        (the episodes' length), so with ``tau_D < tau`` (cart-pole: 1 against 2) the actor at
+        ``h > tau_D`` is never trained and extrapolates, while the critic is trained there by
+        the Bellman term."""
+        if not self.actor_bellman_states:
+            return s_D, None
+        steps, x = inputs.at(inputs.bel_steps, row), inputs.at(inputs.bel_x, row)
+        s_bel = problem.to_input(steps, x, self.system.dt)
+        w_bel = (self.system.is_safe(x) & (steps >= 1)).to(s_D.dtype)
+        return (torch.cat((s_D, s_bel), 1),
+                torch.cat((torch.ones(s_D.shape[:2], dtype=s_D.dtype), w_bel), 1))
+
+    def _greedy_pull(self, theta_q1: torch.Tensor, s: torch.Tensor, pi: torch.Tensor,
+                     weight: torch.Tensor | None = None) -> torch.Tensor:
         """The actor's greedy pull ``[K]`` (``algorithm.actor_greedy``): ``mean_s 1[Q_1(s,
         a_g) > Q_1(s, pi(s))] |(pi(s) - a_g) / r|^2`` with ``a_g`` the grid's best control for
         the member's online ``Q_1`` (no gradient through ``a_g`` or the indicator).
@@ -268,7 +295,7 @@ class TD3Trainer(EnsembleRun):
                 2, best[:, :, None, None].expand(-1, -1, 1, self.control_dim))[:, :, 0]
             better = (best > 0).to(pi.dtype)  # [K, B]: the grid beats the actor
         gap = ((pi - a_g) / self.half).square().sum(-1)  # [K, B]
-        return (better * gap).mean(-1)
+        return _mean(better * gap, weight)
 
     # --- the action choice and the update (the step loop: EnsembleRun.step) ---------------
     def _make_step_inputs(self) -> TD3StepInputs:
@@ -337,8 +364,9 @@ class TD3Trainer(EnsembleRun):
         due = upd & (self.updates % self.policy_delay == 0)
         if bool(due.any()):
             phi = self.phi
-            (g_phi,) = torch.autograd.grad(self.actor_loss(phi, inputs.theta[:K], s_D).sum(),
-                                           phi)
+            s_A, w_A = self.actor_states(inputs, row, s_D)
+            (g_phi,) = torch.autograd.grad(
+                self.actor_loss(phi, inputs.theta[:K], s_A, w_A).sum(), phi)
             self.opt_actor.step(g_phi, due)
             w = (self.eta * due.to(self.dtype)).unsqueeze(-1)
             self.theta_hat.lerp_(inputs.theta, two(w))
