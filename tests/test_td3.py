@@ -264,7 +264,8 @@ def test_presquash_penalty_is_zero_inside_z_max_and_pulls_saturated_actors_back(
 def test_actor_greedy_pulls_the_actor_toward_the_grids_best_control_for_q1():
     """``algorithm.actor_greedy=kappa`` adds ``kappa mean_s 1[Q_1(s, a_g) > Q_1(s, pi(s))]
     |(pi(s) - a_g) / r|^2`` to each member's actor loss, ``a_g`` the best grid control for
-    the member's own ``Q_1``: checked against a loop over the candidates; a small step down its gradient moves the actor toward ``a_g``; 0 adds nothing;
+    the member's own ``Q_1``: checked against a loop over the candidates; a small step down
+    its gradient moves the actor toward ``a_g``; 0 adds nothing;
     without a grid it is a one-line error."""
     from pirl_cli.config import ConfigError
 

@@ -8,7 +8,8 @@
 # 0.2 (Gaussian exploration std, a fraction of the box's half-width), target_noise 0.2 and
 # target_noise_clip 0.5 (target-policy smoothing), target_levels null (about 11 grid actions:
 # 11 on one input, 3 x 3 on two), pde_action actor, presquash_max 3.0, actor_greedy 0 (kappa of
-# the actor's pull toward the grid's best control for Q_1; learn/td3.py, docs/systems/ABLATION.md).
+# the actor's pull toward the grid's best control for Q_1; learn/td3.py, docs/systems/ABLATION.md),
+# actor_states data (the actor's loss on the replay sample; data_bellman: and on the Bellman points).
 #
 # Issue 23's defaults (docs/systems/controls/ABLATION.md; tuning seeds 0-15 on interval with
 # control noise c = 2, seeds 0-3 on beard and planar): the shipped TD3 (the PDE at a* = pi(s),
