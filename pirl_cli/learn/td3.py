@@ -45,7 +45,9 @@ still training (finished members are frozen, :mod:`pirl_cli.learn.ensemble`):
    so does the critic's gradient through it (measured on planar: |z| of 5 to 16 at 95-100% of
    the states, every member's policy a constant corner). ``algorithm.actor_greedy = kappa > 0``
    adds ``kappa mean_s 1[Q_1(s, a_g) > Q_1(s, pi(s))] |(pi(s) - a_g) / r|^2``, a pull toward
-   the grid's best control ``a_g`` for ``Q_1`` (:meth:`TD3Trainer._greedy_pull`).
+   the grid's best control ``a_g`` for ``Q_1`` (:meth:`TD3Trainer._greedy_pull`);
+   ``algorithm.actor_states = data_bellman`` takes the actor's loss over ``S_D`` and the step's
+   Bellman points in C (:meth:`TD3Trainer.actor_states`: ``S_D``'s ``h`` is at most ``tau_D``).
 
 The shipped defaults (``conf/algorithm/td3_pirl.yaml``, issue 23) take the second branch of
 each choice: the Bellman term instead of ``L_P`` and no ``L_B`` (``mu = 0``), the grid's max of

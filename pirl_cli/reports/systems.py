@@ -96,7 +96,8 @@ def train_overrides(s: Settings) -> list[str]:
 
 
 def label(run: dict, s: Settings) -> tuple[str, str]:
-    """``(experiment, algorithm)`` of a run of the sweep, from its saved Hydra overrides."""
+    """``(experiment, algorithm)`` of a run of the sweep, from its saved Hydra overrides (the
+    algorithm from its saved config where no override names it)."""
     import yaml
 
     hydra_dir = Path(run["run_dir"]) / ".hydra"
