@@ -1,6 +1,7 @@
 """How far a TD3-PIRL member's actor lags its own critic (docs/systems/ABLATION.md): the Monte
 Carlo safety of each member's actor against that of the greedy policy of its critic over the
-actor's control and the grid of the box (``target_max = grid``'s 11 levels on one input), on
+actor's control and the grid of the box (``target_max = grid``'s default: 11 levels on one
+input, 3 x 3 on two), on
 the system's policy set, on the same noise streams.
 
     .venv/bin/python docs/systems/actor_lag.py RUN/checkpoint.h5 [PATHS] [--ensemble]
@@ -19,18 +20,17 @@ import time
 
 import torch
 
+from pirl_cli.config import grid_levels
 from pirl_cli.jobs.critic import Critic, _inputs
 from pirl_cli.learn.td3 import control_grid
 from pirl_cli.truth import montecarlo
-
-LEVELS = 11  # the default target grid of a one-input box (learn/td3.py, grid_levels)
 
 
 def _greedy(critic, rows: torch.Tensor, candidates):
     """The policy ``(n_remaining, x) -> u``: the best of ``candidates(s) [B, J, m]`` for the
     mean over ``rows`` (critic rows: twins of members) of their Q."""
-    grid = control_grid(critic.system.control_box[:, 0].to(critic.dtype),
-                        critic.system.control_box[:, 1].to(critic.dtype), LEVELS)
+    box = critic.system.control_box.to(critic.dtype)  # the targets' default grid (about 11)
+    grid = control_grid(box[:, 0], box[:, 1], grid_levels(critic.system.control_dim, None))
 
     def pol(n_rem: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
         h = n_rem.to(critic.dtype) * critic.system.dt

@@ -235,12 +235,19 @@ class TD3Trainer(EnsembleRun):
         sup over the box, not the value of an actor that lags the critic."""
         if not self.pde_grid:
             return pi_P
-        K, m = self.K, self.control_dim
-        q1 = self._on_grid(s_P, pi_P, lambda s, a: self.critic(
-            torch.cat((s, a), -1), self.theta[:K].detach(), True)[..., 0])  # [K, nP, G + 1]
-        best = q1.argmax(-1)  # ties: the actor's (index 0), then the lowest grid index
-        return self._candidates(pi_P).gather(
-            2, best[:, :, None, None].expand(-1, -1, 1, m))[:, :, 0]
+        return self._best_for_q1(s_P, pi_P, self.theta[:self.K].detach())[0]
+
+    def _best_for_q1(self, s: torch.Tensor, a: torch.Tensor, theta_q1: torch.Tensor
+                     ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The best of the controls ``a [K, B, m]`` and the grid for each member's ``Q_1``
+        (parameters ``theta_q1 [K, P]``, the inference forward) at ``s [K, B, 1 + n]``: the
+        controls ``[K, B, m]`` and their candidate index ``[K, B]`` (0: ``a`` itself; ties:
+        ``a``, then the lowest grid index)."""
+        q1 = self._on_grid(s, a, lambda x, c: self.critic(
+            torch.cat((x, c), -1), theta_q1, True)[..., 0])  # [K, B, G + 1]
+        best = q1.argmax(-1)
+        return self._candidates(a).gather(
+            2, best[:, :, None, None].expand(-1, -1, 1, self.control_dim))[:, :, 0], best
 
     def actor_loss(self, phi: torch.Tensor, theta_q1: torch.Tensor, s: torch.Tensor,
                    weight: torch.Tensor | None = None) -> torch.Tensor:
@@ -290,11 +297,7 @@ class TD3Trainer(EnsembleRun):
         values (the conditional cross-entropy idea of Neumann et al. 2023, "Greedy
         actor-critic", with the grid as the proposal)."""
         with torch.no_grad():
-            q = self._on_grid(s, pi, lambda x, a: self.critic(
-                torch.cat((x, a), -1), theta_q1.detach(), True)[..., 0])  # [K, B, G + 1]
-            best = q.argmax(-1)  # index 0: the actor's own control
-            a_g = self._candidates(pi).gather(
-                2, best[:, :, None, None].expand(-1, -1, 1, self.control_dim))[:, :, 0]
+            a_g, best = self._best_for_q1(s, pi, theta_q1.detach())
             better = (best > 0).to(pi.dtype)  # [K, B]: the grid beats the actor
         gap = ((pi - a_g) / self.half).square().sum(-1)  # [K, B]
         return _mean(better * gap, weight)
