@@ -15,6 +15,9 @@ mc_noise: float32   # the dtype the noise is drawn in: float32 (5.7x cheaper dra
 ensemble_rank: q1   # policy=checkpoint member=ensemble of a TD3 checkpoint: its control is the
                     # member control with the best mean Q_1 (q1) | mean value (value: the rule
                     # before it, twice the critic forwards); DQN ensembles are greedy on mean Q
+td3_policy: null    # policy=checkpoint of a TD3 checkpoint: each member's control, actor | greedy
+                    # (the best of it and the grid for the member's critic); null: the
+                    # checkpoint's algorithm.policy
 u: 0.0              # policy=constant: the control value
 control_levels: null  # policy=optimal: the DP over a grid of this many values per control input
                     # over system.control_box (as pirl solve control_levels=L); null: the

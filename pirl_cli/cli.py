@@ -155,6 +155,7 @@ def evaluate(
       policy_forward=fast  fast | exact: the simulated policies' network forward
       mc_noise=float32     float32 | float64: the dtype the noise is drawn in
       ensemble_rank=median median | q1 | value | medoid: a TD3 ensemble's pick
+      td3_policy=null      actor | greedy: each TD3 member's control
       progress=null        null: a bar on a terminal; true: always; false: never
     """
     from pirl_cli.jobs.evaluate import evaluate_checkpoint, parse_settings, print_evaluation
@@ -190,6 +191,7 @@ def montecarlo(
       policy_forward=fast  policy=checkpoint: fast | exact network forward
       mc_noise=float32     float32 | float64: the dtype the noise is drawn in
       ensemble_rank=median TD3 member=ensemble: median|q1|value|medoid (evaluate)
+      td3_policy=null      TD3: actor | greedy (evaluate)
       u=0.0                policy=constant: the control
       control_levels=null  policy=optimal: the DP over a control grid
       grid=null            an evaluation set (null: the policy set), or custom
@@ -316,6 +318,7 @@ def export(
       out=PATH             default: policy.pt beside the checkpoint
       format=torchscript   the one format (TorchScript, torch.jit.load)
       ensemble_rank=median TD3: median | q1 | value | medoid (see evaluate)
+      td3_policy=null      TD3: actor | greedy (see evaluate)
     """
     from pirl_cli.jobs.export import export as run_export
     from pirl_cli.jobs.export import parse_settings, print_export

@@ -121,6 +121,10 @@ class AlgorithmConfig:
     # td3: the states of the actor's loss: the replay sample S_D (data; its h <= tau_D) or S_D
     # and this step's Bellman points (n dt, x) in C with n >= 1 (data_bellman: h up to tau)
     actor_states: str = "data"
+    # td3: each member's control at evaluation: its actor's pi(s) (actor) or the best of pi(s)
+    # and the grid of target_levels for its value (greedy: the policy that target_max=grid's
+    # targets value; jobs/ensemble_rules.py). Evaluation only; evaluate's td3_policy overrides
+    policy: str = "actor"
 
 
 @dataclass
@@ -411,6 +415,9 @@ def validate_train(cfg: DictConfig, system=None) -> dict:
         _need(a.actor_states == "data" or a.physics in ("bellman", "both"),
               "algorithm.actor_states", a.actor_states,
               "data_bellman needs the Bellman term: set algorithm.physics=bellman (or both)")
+        _need(a.policy in ("actor", "greedy"), "algorithm.policy", a.policy,
+              "use actor (each member's actor) or greedy (the best of the actor's control and "
+              "the grid of the box for the member's critic)")
         _need(a.actor_greedy >= 0, "algorithm.actor_greedy", a.actor_greedy,
               "need >= 0 (0 = no pull toward the grid's best control)")
         _need(a.actor_greedy == 0 or "grid" in (a.target_max, a.pde_action),

@@ -620,7 +620,7 @@ def test_vote_rules_pick_the_medoid_or_the_median_of_the_members_controls():
     controls, the least summed distance in box units, its 1-D even-K tie going to the one
     nearer the mean; the median is per input (the middle two's mean for even K); neither
     depends on the members' order except through exact ties."""
-    from pirl_cli.jobs.critic import vote
+    from pirl_cli.jobs.ensemble_rules import vote
 
     half = torch.tensor([1.0])
     pis = torch.tensor([[0.0], [1.0], [0.1]])[:, None, :]  # K = 3, one state
@@ -659,7 +659,7 @@ def test_vote_rules_in_the_ensemble_policy_read_no_critic(tmp_path, monkeypatch)
     controls), and evaluate records the rule."""
     import h5py
 
-    from pirl_cli.jobs.critic import vote
+    from pirl_cli.jobs.ensemble_rules import vote
     from pirl_cli.jobs.evaluate import evaluate_checkpoint
 
     train(make_cfg(*BASE, "num_seeds=4", "episodes=12"), tmp_path / "r")

@@ -11,7 +11,9 @@ and the ensemble of the K members, for either algorithm family.
   over the members (the twin each actor ascends; K^2 critic forwards, the default of issue 22
   until the median matched it, README "Evaluation speed"), ``"value"`` the highest mean value
   (the rule before issue 22: twice those forwards), ``"medoid"`` the most central member
-  control.
+  control (the rules: :mod:`pirl_cli.jobs.ensemble_rules`). With ``td3_policy = "greedy"``
+  (``algorithm.policy``) a member's control is not its actor's but the best of it and the
+  target grid for the member's value, and the value is the critic's at that control.
 
 The common interface: ``value(h, x) [K, B]``, ``actions(h, x) [K, B, m]``, the ensemble's
 ``ensemble_actions(h, x) [B, m]`` and ``ensemble_q_value(h, x) [B]`` (the members' mean Q at
@@ -29,10 +31,18 @@ import numpy as np
 import torch
 from omegaconf import DictConfig
 
-from pirl_cli.config import ConfigError, build_system, with_defaults
+from pirl_cli.config import ConfigError, build_system, grid_levels, with_defaults
 from pirl_cli.errors import one_line
+from pirl_cli.jobs.ensemble_rules import (
+    ENSEMBLE_RANK,
+    VOTES,
+    greedy_controls,
+    td3_policy_setting,
+    vote,
+)
 from pirl_cli.learn.inputs import run_input_map
 from pirl_cli.learn.model import EnsembleMLP, padded_outputs, theta_from_weights
+from pirl_cli.learn.td3 import control_grid
 from pirl_cli.storage import (
     CHECKPOINT_FORMAT,
     READABLE_VERSIONS,
@@ -182,66 +192,6 @@ class Critic:
 FORWARDS = ("fast", "exact")
 
 
-# how a TD3 ensemble ranks its members' controls (evaluate's ``ensemble_rank``): ``q1``, the
-# members' mean first twin Q_1 (what each actor maximises; K^2 critic forwards per state), or
-# ``value``, the members' mean value as ``TD3Critic.value`` reports it (the twins' mean or min,
-# ``algorithm.value``: 2 K^2 forwards, 95% of a K = 8 evaluation: README "Evaluation speed");
-# or a vote of the actors, no critic forward: ``medoid``, the member control with the least
-# summed distance to the others (box-normalised; ties, which a 1-D even K makes between its
-# two middle controls, go to the one nearer the members' mean), or ``median``, the
-# coordinate-wise median of the members' controls (the mean of the middle two for even K)
-ENSEMBLE_RANKS = ("q1", "value", "medoid", "median")
-VOTES = ("medoid", "median")  # the rules that read no critic
-# the default: the median, measured against q1 paired on tuning checkpoints (beard and planar
-# K = 4, seeds 0-3; interval c = 2 K = 8, seeds 8-15): -0.0003 +- 0.0002, +0.0001 +- 0.0003,
-# -0.0006 +- 0.0006 in the ensemble policy's mean on the policy set, at a fourth to a tenth of
-# the Monte Carlo's time (README "Evaluation speed"; the medoid lost more: up to -0.0010)
-ENSEMBLE_RANK = "median"
-
-
-def rank_setting(value) -> str:
-    """The ``ensemble_rank`` setting of evaluate and montecarlo (None: :data:`ENSEMBLE_RANK`),
-    or a one-line ConfigError naming the choices."""
-    rank = ENSEMBLE_RANK if value is None else str(value)
-    if rank not in ENSEMBLE_RANKS:
-        raise ConfigError(f"ensemble_rank={rank!r} is invalid: use {', '.join(ENSEMBLE_RANKS)} "
-                          f"(how a TD3 ensemble picks among its members' controls: their mean "
-                          f"Q_1, their mean value, the medoid or the median of the controls)")
-    return rank
-
-
-def vote(pis: torch.Tensor, half: torch.Tensor, rule: str) -> torch.Tensor:
-    """The actors' vote among the members' controls ``pis [K, B, m]`` (``half [m]``: the
-    box's half-widths, so every input counts in units of its range): ``[B, m]``.
-
-    ``medoid``: the control ``pi_j`` with the least ``sum_k |v_j - v_k|`` (``v = pi / half``,
-    Euclidean), one of the members' own; its ties (a 1-D ensemble of even K has one between
-    its two middle controls, up to rounding) go to the least ``sum_k |v_j - v_k|^2`` (nearer
-    the mean), then the lowest member; sums within a relative 1e-9 of the least count as tied
-    (their float64 rounding is ~1e-15).
-    ``median``: per input, the median over members (the mean of the middle two for even K).
-    Every sum runs over members in a fixed order in float64, so the choice is the same on
-    every CPU."""
-    if rule == "median":
-        srt = pis.sort(0).values
-        K = pis.shape[0]
-        return (srt[(K - 1) // 2] + srt[K // 2]) / 2 if K % 2 == 0 else srt[K // 2]
-    v = (pis.to(torch.float64) / half.to(torch.float64))  # [K, B, m]
-    K = v.shape[0]
-    d1 = torch.zeros(v.shape[:2], dtype=torch.float64)
-    d2 = torch.zeros(v.shape[:2], dtype=torch.float64)
-    for k in range(K):
-        sq = torch.zeros_like(d1)  # [K, B]: summed input by input, not by a reduction kernel
-        for i in range(v.shape[-1]):
-            sq += (v[..., i] - v[k, :, i]) ** 2
-        d1 += sq.sqrt()
-        d2 += sq
-    best = d1.min(0).values
-    tied = d1 <= best * (1.0 + 1e-9) + 1e-300
-    j = torch.where(tied, d2, torch.full_like(d2, float("inf"))).argmin(0)  # lowest index
-    return pis.gather(0, j[None, :, None].expand(1, -1, pis.shape[-1]))[0]
-
-
 def argmax_rows(qt: torch.Tensor) -> torch.Tensor:
     """``qt.argmax(-2)`` for ``qt [..., A, L]`` (ties: the lowest index, as argmax) by ``A - 1``
     elementwise comparisons of rows of length ``L``: torch's argmax over a non-innermost axis
@@ -377,12 +327,36 @@ class TD3Critic(Critic):
         self.centre, self.half = (box[:, 1] + box[:, 0]) / 2, (box[:, 1] - box[:, 0]) / 2
         self.value_of = str(cfg.algorithm.value)
         self.ensemble_rank = ENSEMBLE_RANK
+        # each member's control: its actor, or the greedy rule over it and the grid of the
+        # box that its targets maximised over (jobs/ensemble_rules.py, algorithm.policy)
+        self.td3_policy = td3_policy_setting(None, str(cfg.algorithm.policy))
+        self.grid = control_grid(box[:, 0], box[:, 1],
+                                 grid_levels(m, cfg.algorithm.target_levels))
         self._first_twins = torch.arange(K)  # the critic's rows 0..K-1: each member's Q_1
 
+    def _controls(self, s: torch.Tensor, members: torch.Tensor | None,
+                  fast: bool = False) -> torch.Tensor:
+        """The controls of the members ``members`` (``LongTensor [J]``; None: all K) at their
+        rows ``s [J, L, 1 + n]``: ``[J, L, m]``, the actor's ``pi(s)`` or, with
+        ``td3_policy = greedy``, the best of it and the grid for the member's value."""
+        z = self.actor.forward_members(s, members, fast)[..., :self.m]
+        a = self.centre + self.half * torch.tanh(z)
+        if self.td3_policy == "actor":
+            return a
+        rows = torch.arange(self.K) if members is None else members
+        rows = torch.cat((rows, rows + self.K))  # the critic's rows: each member's twins
+
+        def score(sc: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+            inp = torch.cat((sc, u), -1)
+            q = self.critic.forward_members(torch.cat((inp, inp)), rows, fast)[..., 0]
+            q = q.view(2, inp.shape[0], -1)
+            return q.min(0).values if self.value_of == "min" else q.mean(0)
+
+        return greedy_controls(score, s, a, self.grid)
+
     def _pi(self, s: torch.Tensor, fast: bool = False) -> torch.Tensor:
-        """``[K, B, m]`` for ``s [B, 1 + n]``."""
-        z = self.actor(s.unsqueeze(0).expand(self.K, -1, -1), None, fast)[..., :self.m]
-        return self.centre + self.half * torch.tanh(z)
+        """Every member's control at ``s [B, 1 + n]``: ``[K, B, m]``."""
+        return self._controls(s.unsqueeze(0).expand(self.K, -1, -1), None, fast)
 
     def _q(self, s: torch.Tensor, a: torch.Tensor, fast: bool = False) -> torch.Tensor:
         """Every member's value of controls ``a [K, B, m]`` at ``s [B, 1 + n]``: ``[K, B]``."""
@@ -443,12 +417,10 @@ class TD3Critic(Critic):
     def _actions_h(self, h, x, member, fast=False):
         s = self._s(h, x)
         one = torch.tensor([member], dtype=torch.long)
-        z = self.actor.forward_members(s.unsqueeze(0), one, fast)[0][..., :self.m]
-        return self.centre + self.half * torch.tanh(z)
+        return self._controls(s.unsqueeze(0), one, fast)[0]
 
     def _members_actions_s(self, s, fast=False, streams=None):
-        z = self.actor.forward_members(s, streams, fast)[..., :self.m]
-        return self.centre + self.half * torch.tanh(z)
+        return self._controls(s, streams, fast)
 
     def _ensemble_actions_h(self, h, x, fast=False):
         return self._choose(self._s(h, x), fast)[0]

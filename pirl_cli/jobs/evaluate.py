@@ -42,7 +42,8 @@ import yaml
 from omegaconf import OmegaConf
 
 from pirl_cli.config import ConfigError, whole_steps
-from pirl_cli.jobs.critic import ENSEMBLE_RANK, FORWARDS, Critic, rank_setting
+from pirl_cli.jobs.critic import FORWARDS, Critic
+from pirl_cli.jobs.ensemble_rules import ENSEMBLE_RANK, rank_setting, td3_policy_setting
 
 # the printed table and the calibration figure live beside (re-exported: cli imports them here)
 from pirl_cli.jobs.evaluation_report import plot_calibration, print_evaluation  # noqa: F401
@@ -59,6 +60,7 @@ SETTINGS = {"tau": None, "paths": 1000, "paths_policy": 100, "seed": 0,
             "integrator": "euler", "mc": True, "exact": True, "cache_dir": None,
             "regret_paths": 0, "critic_set": None, "policy_set": None, "control_levels": None,
             "policy_forward": "fast", "mc_noise": NOISE, "ensemble_rank": ENSEMBLE_RANK,
+            "td3_policy": None,
             "progress": None}
 # the exact reference of a TD3 checkpoint (control_levels=null): the DP over this many values per
 # control input over the control box, its continuous-control optimum up to that grid
@@ -108,7 +110,8 @@ def parse_settings(args: list[str]) -> dict:
     casts = {"tau": float, "paths": int, "paths_policy": int, "seed": int,
              "integrator": str, "mc": bool, "exact": bool, "cache_dir": str,
              "regret_paths": int, "critic_set": str, "policy_set": str, "control_levels": int,
-             "policy_forward": str, "mc_noise": str, "ensemble_rank": str, "progress": str}
+             "policy_forward": str, "mc_noise": str, "ensemble_rank": str, "progress": str,
+             "td3_policy": str}
     for key, cast in casts.items():
         if out[key] is None:
             continue
@@ -135,6 +138,8 @@ def parse_settings(args: list[str]) -> dict:
                           f"policies)")
     out["mc_noise"] = noise_setting(out["mc_noise"])
     out["ensemble_rank"] = rank_setting(out["ensemble_rank"])
+    if out["td3_policy"] is not None:
+        out["td3_policy"] = td3_policy_setting(out["td3_policy"])
     if out["regret_paths"] < 0:
         raise ConfigError(f"regret_paths={out['regret_paths']} is invalid: need 0 (off) or "
                           f"the number of paths per start of the regret decomposition")
@@ -298,7 +303,7 @@ def evaluate_checkpoint(checkpoint: str | Path, tau: float | None = None, paths:
                         policy_set: str | None = None, paths_paper100: int | None = None,
                         control_levels: int | None = None, policy_forward: str = "fast",
                         mc_noise: str = NOISE, ensemble_rank: str = ENSEMBLE_RANK,
-                        progress=None) -> dict:
+                        progress=None, td3_policy: str | None = None) -> dict:
     """Evaluate every member of ``checkpoint`` and, for ``K > 1``, the ensemble; write
     ``evaluation.h5`` (and ``calibration.png``) beside it; return the results.
 
@@ -326,7 +331,11 @@ def evaluate_checkpoint(checkpoint: str | Path, tau: float | None = None, paths:
     ensemble's control is per input the median of its members' controls (``median``, the
     default: no critic forward), the member control with the best mean ``Q_1`` (``q1``, K^2
     critic forwards per state and step), the best mean value (``value``, twice those) or the
-    most central member control (``medoid``).
+    most central member control (``medoid``). ``td3_policy`` (TD3 only; None: the checkpoint's
+    ``algorithm.policy``): each member's control, its actor's (``actor``) or the best of it and
+    the grid of the box for its critic (``greedy``, :mod:`pirl_cli.jobs.ensemble_rules`); the
+    ensemble's rule then picks among those controls, and every member's value estimate is its
+    critic's at them.
 
     The members' Monte Carlo runs as one lockstep simulation of the K members per set (one
     batched network forward per block of a step, issue 22 item 3), each member on its own
@@ -340,6 +349,7 @@ def evaluate_checkpoint(checkpoint: str | Path, tau: float | None = None, paths:
     system = critic.system
     if critic.family == "td3":
         critic.ensemble_rank = rank_setting(ensemble_rank)
+        critic.td3_policy = td3_policy_setting(td3_policy, critic.td3_policy)
     tau = float(critic.cfg.tau) if tau is None else float(tau)
     if not tau > 0:
         raise ConfigError(f"tau={tau!r} is invalid: the outlook horizon must be > 0")
@@ -410,6 +420,7 @@ def evaluate_checkpoint(checkpoint: str | Path, tau: float | None = None, paths:
         "policy_forward": policy_forward,
         "mc_noise": mc_noise,
         "ensemble_rank": critic.ensemble_rank if critic.family == "td3" else "",
+        "td3_policy": critic.td3_policy if critic.family == "td3" else "",
         "checkpoint_sha256": file_sha256(checkpoint),
         "critic_mse_states": SCORED_STATES,
         "critic_set_states": int(cs.starts.shape[0]),
@@ -499,7 +510,7 @@ def _write_evaluation(out: Path, critic, result: dict, members: list[dict],
     with atomic_h5(out) as f:
         stamp(f, EVAL_FORMAT, OmegaConf.to_yaml(critic.cfg))
         for key in ("checkpoint", "tau", "integrator", "paths", "paths_policy", "exact",
-                    "seed", "policy_forward", "mc_noise", "ensemble_rank", "problem",
+                    "seed", "policy_forward", "mc_noise", "ensemble_rank", "td3_policy", "problem",
                     "checkpoint_sha256",
                     "critic_mse_states", "critic_set_states", "critic_set_scored_states"):
             f.attrs[key] = result[key]

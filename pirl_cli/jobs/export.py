@@ -41,7 +41,8 @@ from pathlib import Path
 import torch
 
 from pirl_cli.errors import ConfigError
-from pirl_cli.jobs.critic import VOTES, Critic, DQNCritic, rank_setting, vote
+from pirl_cli.jobs.critic import Critic, DQNCritic
+from pirl_cli.jobs.ensemble_rules import VOTES, rank_setting, td3_policy_setting, vote
 from pirl_cli.learn.model import ALIGN
 
 TRACE_ROWS = 4 * ALIGN  # a multiple of ALIGN: the forward's padding branch is not taken
@@ -121,18 +122,21 @@ def example_inputs(critic: Critic, rows: int, seed: int = 0) -> torch.Tensor:
 
 
 def export(checkpoint: str | Path, out: str | Path | None = None,
-           format: str = "torchscript", ensemble_rank: str | None = None) -> dict:
+           format: str = "torchscript", ensemble_rank: str | None = None,
+           td3_policy: str | None = None) -> dict:
     """Write the ensemble of ``checkpoint`` as a TorchScript module at ``out`` (default
     ``policy.pt`` beside the checkpoint), atomically; return what was written. A traced
     module that disagrees with the critic at any checked batch size is not written
     (RuntimeError). ``ensemble_rank`` (TD3; None: ``pirl evaluate``'s default): how the
-    ensemble picks its control, as for ``pirl evaluate``."""
+    ensemble picks its control, as for ``pirl evaluate``; ``td3_policy`` (TD3; None: the run's
+    ``algorithm.policy``): each member's control, its actor's or the greedy rule's."""
     if format not in FORMATS:
         raise ConfigError(f"format={format!r} is invalid: use one of {', '.join(FORMATS)}")
     rank = rank_setting(ensemble_rank)
     critic = Critic.load(checkpoint)
     if critic.family == "td3":
         critic.ensemble_rank = rank
+        critic.td3_policy = td3_policy_setting(td3_policy, critic.td3_policy)
     out = Path(out) if out is not None else Path(checkpoint).with_name("policy.pt")
     if out.is_dir():
         raise ConfigError(f"out={str(out)!r} is a directory: give a file path")
@@ -164,7 +168,8 @@ def export(checkpoint: str | Path, out: str | Path | None = None,
     n, m = critic.system.state_dim, critic.system.control_dim
     return {"checkpoint": str(checkpoint), "file": str(out), "format": format,
             "family": critic.family, "members": critic.K,
-            **({"ensemble_rank": critic.ensemble_rank} if critic.family == "td3" else {}),
+            **({"ensemble_rank": critic.ensemble_rank, "td3_policy": critic.td3_policy}
+               if critic.family == "td3" else {}),
             "system": critic.system.name,
             "input": f"[B, {1 + n}] float64: h, then {', '.join(critic.system.state_names)}",
             "output": f"(safety [B], control [B, {m}]) float64",
@@ -179,15 +184,16 @@ def print_export(result: dict) -> None:
 
 
 def parse_settings(args: list[str]) -> dict:
-    """``out=PATH format=torchscript ensemble_rank=...`` -> keyword arguments of
+    """``out=PATH format=torchscript ensemble_rank=... td3_policy=...`` -> keyword arguments of
     :func:`export`; anything else is a ConfigError naming it."""
     out: dict = {}
     for a in args:
         if "=" not in a:
             raise ConfigError(f"unexpected argument {a!r}; settings are key=value (keys: out, "
-                              f"format, ensemble_rank)")
+                              f"format, ensemble_rank, td3_policy)")
         key, val = a.split("=", 1)
-        if key not in ("out", "format", "ensemble_rank"):
-            raise ConfigError(f"unknown setting {key!r}; allowed: out, format, ensemble_rank")
+        if key not in ("out", "format", "ensemble_rank", "td3_policy"):
+            raise ConfigError(f"unknown setting {key!r}; allowed: out, format, ensemble_rank, "
+                              f"td3_policy")
         out[key] = val
     return out

@@ -131,13 +131,15 @@ def policies_from_cfg(cfg: DictConfig, overrides: list[str], generator: torch.Ge
         raise ConfigError(f"control_levels={levels!r} applies to policy=optimal only (the DP "
                           f"over a control grid); drop it for policy={cfg.policy}")
     if cfg.policy == "checkpoint":
-        from pirl_cli.jobs.critic import FORWARDS, Critic, rank_setting
+        from pirl_cli.jobs.critic import FORWARDS, Critic
+        from pirl_cli.jobs.ensemble_rules import rank_setting, td3_policy_setting
 
         if not cfg.checkpoint:
             raise ConfigError("policy=checkpoint needs checkpoint=PATH (a checkpoint.h5)")
         critic = Critic.load(cfg.checkpoint)
         if critic.family == "td3":
             critic.ensemble_rank = rank_setting(cfg.get("ensemble_rank"))
+            critic.td3_policy = td3_policy_setting(cfg.get("td3_policy"), critic.td3_policy)
         requested = build_system(cfg.system)
         if _explicit_system(overrides) and requested.describe() != critic.system.describe():
             raise ConfigError(
@@ -281,9 +283,11 @@ def run_montecarlo(cfg: DictConfig, run_dir: str | Path, overrides: list[str]) -
     if int(cfg.paths) < 1:
         raise ConfigError(f"paths={cfg.paths!r} is invalid: need at least 1 path per start")
     noise = noise_setting(cfg.get("mc_noise"))
-    from pirl_cli.jobs.critic import rank_setting
+    from pirl_cli.jobs.ensemble_rules import rank_setting, td3_policy_setting
 
     rank = rank_setting(cfg.get("ensemble_rank"))
+    if cfg.get("td3_policy") is not None:
+        td3_policy_setting(cfg.get("td3_policy"))
     if cfg.integrator not in montecarlo.INTEGRATORS:
         raise ConfigError(f"integrator={cfg.integrator!r} is invalid: use one of "
                           f"{', '.join(montecarlo.INTEGRATORS)}")
@@ -310,7 +314,7 @@ def run_montecarlo(cfg: DictConfig, run_dir: str | Path, overrides: list[str]) -
                 "member": cfg.get("member"), "tau": float(cfg.tau),
                 "n_steps": n_steps, "paths": int(cfg.paths), "seed": int(cfg.seed),
                 "integrator": str(cfg.integrator), "substeps": int(cfg.substeps),
-                "mc_noise": noise, "ensemble_rank": rank,
+                "mc_noise": noise, "ensemble_rank": rank, "td3_policy": cfg.get("td3_policy"),
                 "system": system.describe(), "problem": system.problem,
                 "set": es.describe()}
     with atomic_h5(run_dir / "montecarlo.h5") as f:

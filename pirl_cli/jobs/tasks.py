@@ -454,9 +454,11 @@ def _validate_montecarlo(cfg: DictConfig, overrides: list[str]) -> None:
         raise ConfigError(f"integrator={cfg.integrator!r} is invalid: use one of "
                           f"{', '.join(INTEGRATORS)}")
     noise_setting(cfg.get("mc_noise"))
-    from pirl_cli.jobs.critic import rank_setting
+    from pirl_cli.jobs.ensemble_rules import rank_setting, td3_policy_setting
 
     rank_setting(cfg.get("ensemble_rank"))
+    if cfg.get("td3_policy") is not None:
+        td3_policy_setting(cfg.get("td3_policy"))
     system = build_system(cfg.system)
     if cfg.policy == "checkpoint":
         from pirl_cli.jobs.critic import Critic
