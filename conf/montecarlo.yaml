@@ -12,9 +12,10 @@ policy_forward: fast  # policy=checkpoint: the network's inference forward (tanh
                     # 2 sigmoid(2z) - 1, 5-10x faster) | exact (the training forward bit for bit)
 mc_noise: float32   # the dtype the noise is drawn in: float32 (5.7x cheaper draws; the rounding
                     # is far below any standard error) | float64 (the streams before it)
-ensemble_rank: q1   # policy=checkpoint member=ensemble of a TD3 checkpoint: its control is the
-                    # member control with the best mean Q_1 (q1) | mean value (value: the rule
-                    # before it, twice the critic forwards); DQN ensembles are greedy on mean Q
+ensemble_rank: median  # policy=checkpoint member=ensemble of a TD3 checkpoint, as evaluate's
+                    # default: per input the median of the members' controls (median) | the
+                    # member control with the best mean Q_1 (q1) | mean value (value) | the most
+                    # central member control (medoid); DQN ensembles are greedy on mean Q
 td3_policy: null    # policy=checkpoint of a TD3 checkpoint: each member's control, actor | greedy
                     # (the best of it and the grid for the member's critic); null: the
                     # checkpoint's algorithm.policy

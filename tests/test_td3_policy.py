@@ -105,3 +105,16 @@ def test_td3_policy_is_validated_and_recorded(tmp_path):
     res = invoke_cli("evaluate", str(ckpt), "td3_policy=best")
     out = res.stderr + res.stdout
     assert res.returncode != 0 and "td3_policy='best' is invalid" in out and "Traceback" not in out
+
+
+def test_montecarlo_defaults_to_evaluates_ensemble_rule():
+    """``pirl montecarlo policy=checkpoint member=ensemble`` simulates the ensemble policy that
+    ``pirl evaluate`` reports, unless told otherwise (its config once said q1 while evaluate's
+    default was the median)."""
+    from hydra import compose, initialize_config_module
+
+    from pirl_cli.jobs.ensemble_rules import ENSEMBLE_RANK
+
+    with initialize_config_module("pirl_cli.conf", version_base="1.3"):
+        cfg = compose("montecarlo")
+    assert cfg.ensemble_rank == ENSEMBLE_RANK and cfg.td3_policy is None
