@@ -27,8 +27,10 @@ from pirl_cli.truth import montecarlo
 
 
 def _greedy(critic, rows: torch.Tensor, candidates):
-    """The policy ``(n_remaining, x) -> u``: the best of ``candidates(s) [B, J, m]`` for the
-    mean over ``rows`` (critic rows: twins of members) of their Q."""
+    """The policy ``(n_remaining, x) -> u``: the best of ``candidates(s) [B, J, m]`` and the
+    grid for the mean over ``rows`` (critic rows: twins of members) of their Q (``--ensemble``:
+    every member's control and the grid for all members' twins; a member's own greedy policy
+    is pirl's ``td3_policy=greedy``)."""
     box = critic.system.control_box.to(critic.dtype)  # the targets' default grid (about 11)
     grid = control_grid(box[:, 0], box[:, 1], grid_levels(critic.system.control_dim, None))
 
@@ -66,10 +68,11 @@ def main(path: str, paths: int, ensemble: bool) -> None:
 
     print(f"{path}: {starts.shape[0]} states x {paths} paths x {n_steps} steps")
     for k in range(K):
+        c.td3_policy = "actor"
         run(f"member {k} actor", c.policy(k))
-        run(f"member {k} greedy (actor+grid)",
-            _greedy(c, torch.tensor([k, K + k]),
-                    lambda h, x, s, k=k: c._actions_h(h, x, k, True)[:, None]))
+        c.td3_policy = "greedy"  # pirl's own greedy rule (jobs/ensemble_rules.py)
+        run(f"member {k} greedy (actor+grid)", c.policy(k))
+    c.td3_policy = "actor"
     if ensemble:
         run("ensemble median rule", c.policy("ensemble"))
         run("ensemble greedy (all+grid)", _greedy(c, torch.arange(2 * K),

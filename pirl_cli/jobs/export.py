@@ -11,7 +11,8 @@ the state ``x`` (the network's own input ``[h, x]``, docs/design.md §3), and re
 - ``control``: the ensemble's policy -- DQN: the action greedy on the members' mean ``Q``; TD3:
   per input the median of the members' actor controls (:mod:`pirl_cli.jobs.critic`, the
   default ``ensemble_rank`` of ``pirl evaluate``; ``ensemble_rank=q1``: among them the one
-  with the highest mean ``Q_1`` over the members), through
+  with the highest mean ``Q_1`` over the members; ``td3_policy=greedy``: among the members'
+  greedy controls, :mod:`pirl_cli.jobs.ensemble_rules`), through
   the training forward (``torch.tanh``): the policy that ``pirl evaluate policy_forward=exact``
   simulates (its default ``fast`` forward rounds tanh differently, within 1.8e-7, README
   "Evaluation speed").
