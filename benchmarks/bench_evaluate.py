@@ -49,7 +49,8 @@ def ensure_checkpoint(system: str, run: Path, episodes: int) -> Path:
 
 def main() -> int:
     import pirl_cli
-    from pirl_cli.jobs.evaluate import evaluate_checkpoint, parse_settings
+    from pirl_cli.jobs.evaluate import evaluate_checkpoint
+    from pirl_cli.jobs.evaluation_settings import parse_settings
     from pirl_cli.reports.systems import EXPERIMENTS
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])

@@ -158,7 +158,8 @@ def evaluate(
       td3_policy=null      actor | greedy: each TD3 member's control
       progress=null        null: a bar on a terminal; true: always; false: never
     """
-    from pirl_cli.jobs.evaluate import evaluate_checkpoint, parse_settings, print_evaluation
+    from pirl_cli.jobs.evaluate import evaluate_checkpoint, print_evaluation
+    from pirl_cli.jobs.evaluation_settings import parse_settings
 
     try:
         settings = parse_settings(list(ctx.args))

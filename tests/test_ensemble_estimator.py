@@ -13,7 +13,8 @@ import torch
 from conftest import make_cfg, run_cli
 
 from pirl_cli.jobs.critic import Critic
-from pirl_cli.jobs.evaluate import calibration, evaluate_checkpoint
+from pirl_cli.jobs.evaluate import evaluate_checkpoint
+from pirl_cli.jobs.evaluation_scores import calibration
 from pirl_cli.jobs.train import train
 from pirl_cli.learn.rng import derived_generator
 from pirl_cli.truth import dp

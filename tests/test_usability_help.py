@@ -47,7 +47,7 @@ def test_ground_truth_help_lists_every_setting(cmd, config):
 
 
 def test_evaluate_help_lists_every_setting():
-    from pirl_cli.jobs.evaluate import ALIASES, SETTINGS
+    from pirl_cli.jobs.evaluation_settings import ALIASES, SETTINGS
 
     text = _help("evaluate")
     for key in [*SETTINGS, *ALIASES]:

@@ -24,7 +24,7 @@ standalone run. For ``K > 1`` the *ensemble* is assessed the same way: its criti
 over members of their estimates ``max_a Q_k``, with the spread (standard deviation, ddof = 1,
 and min/max per state) as an uncertainty band; its policy is greedy with respect to the
 members' mean ``Q``; with the exact solution, a calibration of the bands on the policy set
-(:func:`calibration`, ``calibration.png``).
+(:func:`pirl_cli.jobs.evaluation_scores.calibration`, ``calibration.png``).
 
 ``--json`` writes every grid as ``{"axes": [[...], ...], "values": nested}`` (axis order,
 :meth:`EvalSet.to_json`), a sample set as ``{"points": [...], "values": [...]}``. Results go to
@@ -38,16 +38,16 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import yaml
 from omegaconf import OmegaConf
 
 from pirl_cli.config import ConfigError, whole_steps
-from pirl_cli.jobs.critic import FORWARDS, Critic
+from pirl_cli.jobs.critic import Critic
 from pirl_cli.jobs.ensemble_rules import ENSEMBLE_RANK, rank_setting, td3_policy_setting
 
 # the printed table and the calibration figure live beside (re-exported: cli imports them here)
 from pirl_cli.jobs.evaluation_report import plot_calibration, print_evaluation  # noqa: F401
-from pirl_cli.jobs.montecarlo import exact_solution, exact_values, noise_setting
+from pirl_cli.jobs.evaluation_scores import calibration, mse_with_se
+from pirl_cli.jobs.montecarlo import exact_solution, exact_values
 from pirl_cli.jobs.rundir import file_sha256
 from pirl_cli.learn.rng import derived_generator
 from pirl_cli.storage import atomic_h5, stamp
@@ -56,21 +56,13 @@ from pirl_cli.truth.montecarlo import NOISE, safety_probabilities, safety_probab
 from pirl_cli.truth.regret import regret_decomposition
 
 EVAL_FORMAT = "pirl-evaluation"
-SETTINGS = {"tau": None, "paths": 1000, "paths_policy": 100, "seed": 0,
-            "integrator": "euler", "mc": True, "exact": True, "cache_dir": None,
-            "regret_paths": 0, "critic_set": None, "policy_set": None, "control_levels": None,
-            "policy_forward": "fast", "mc_noise": NOISE, "ensemble_rank": ENSEMBLE_RANK,
-            "td3_policy": None,
-            "progress": None}
 # the exact reference of a TD3 checkpoint (control_levels=null): the DP over this many values per
 # control input over the control box, its continuous-control optimum up to that grid
 TD3_CONTROL_LEVELS = 11
-ALIASES = {"paths_paper100": "paths_policy"}  # the paper's name on beard
 GRID_KEYS = ("critic_grid", "greedy_action_grid", "policy_mc_grid", "policy_mc_se_grid",
              "exact_grid")
 ENSEMBLE_GRID_KEYS = ("critic_std_grid", "critic_min_grid", "critic_max_grid",
                       "critic_max_mean_q_grid")
-CALIBRATION_LEVELS = (0.5, 0.68, 0.8, 0.9, 0.95)
 CRITIC_KEYS = ("critic_mean", "policy_mc_mean", "exact_mean", "mse_critic_vs_mc",
                "mse_critic_vs_mc_se", "mse_critic_vs_exact", "mse_policy_mc_vs_exact",
                "mse_policy_mc_vs_exact_se", "mse_critic_vs_mc_all_states",
@@ -90,74 +82,6 @@ def summary_keys(policy_set: str) -> tuple[str, ...]:
             f"policy_mc_mean_{policy_set}_se", f"exact_mean_{policy_set}",
             f"optimality_gap_{policy_set}", f"advantage_over_baseline_{policy_set}",
             *CRITIC_KEYS[N_CRITIC_KEYS:])
-
-
-def parse_settings(args: list[str]) -> dict:
-    """``key=value`` strings -> settings dict; unknown keys and bad values are ConfigErrors."""
-    out = dict(SETTINGS)
-    for a in args:
-        if "=" not in a:
-            raise ConfigError(f"unexpected argument {a!r}; settings are key=value "
-                              f"(keys: {', '.join(SETTINGS)})")
-        key, val = a.split("=", 1)
-        key = ALIASES.get(key, key)
-        if key not in SETTINGS:
-            raise ConfigError(f"unknown setting {key!r}; allowed: {', '.join(SETTINGS)}")
-        try:  # YAML, as on Hydra's command line: true/false, numbers, null
-            out[key] = yaml.safe_load(val) if val else None
-        except yaml.YAMLError:
-            raise ConfigError(f"{key}={val!r} cannot be parsed") from None
-    casts = {"tau": float, "paths": int, "paths_policy": int, "seed": int,
-             "integrator": str, "mc": bool, "exact": bool, "cache_dir": str,
-             "regret_paths": int, "critic_set": str, "policy_set": str, "control_levels": int,
-             "policy_forward": str, "mc_noise": str, "ensemble_rank": str, "progress": str,
-             "td3_policy": str}
-    for key, cast in casts.items():
-        if out[key] is None:
-            continue
-        if key == "progress":  # true | false | null (auto: on a terminal), pirl_cli.progress
-            from pirl_cli.progress import wanted
-
-            wanted(out[key])
-            continue
-        if cast is bool and not isinstance(out[key], bool):
-            raise ConfigError(f"{key}={out[key]!r} is invalid: use true or false")
-        try:
-            out[key] = cast(out[key])
-        except (TypeError, ValueError):
-            raise ConfigError(f"{key}={out[key]!r} is invalid: need a {cast.__name__}") from None
-    for key in ("paths", "paths_policy"):
-        if out[key] < 1:
-            raise ConfigError(f"{key}={out[key]} is invalid: need at least 1 path per start")
-    if out["control_levels"] is not None and out["control_levels"] < 2:
-        raise ConfigError(f"control_levels={out['control_levels']} is invalid: need an integer "
-                          f">= 2 (values per control input over the control box), or null")
-    if out["policy_forward"] not in FORWARDS:
-        raise ConfigError(f"policy_forward={out['policy_forward']!r} is invalid: use "
-                          f"{' or '.join(FORWARDS)} (the network forward of the simulated "
-                          f"policies)")
-    out["mc_noise"] = noise_setting(out["mc_noise"])
-    out["ensemble_rank"] = rank_setting(out["ensemble_rank"])
-    if out["td3_policy"] is not None:
-        out["td3_policy"] = td3_policy_setting(out["td3_policy"])
-    if out["regret_paths"] < 0:
-        raise ConfigError(f"regret_paths={out['regret_paths']} is invalid: need 0 (off) or "
-                          f"the number of paths per start of the regret decomposition")
-    return out
-
-
-def mse_with_se(est: np.ndarray, mc: np.ndarray, se: np.ndarray,
-                mask: np.ndarray | None = None) -> tuple[float, float, float]:
-    """``(mean (est - mc)^2, its MC standard error, noise floor mean(se^2))``, over the states
-    where ``mask`` holds (all by default); NaNs for an empty mask."""
-    d = (np.asarray(est) - np.asarray(mc)).ravel()
-    se = np.asarray(se).ravel()
-    if mask is not None:
-        d, se = d[np.asarray(mask).ravel()], se[np.asarray(mask).ravel()]
-    if d.size == 0:
-        return float("nan"), float("nan"), float("nan")
-    return (float(np.mean(d**2)), float(np.sqrt(np.sum((2 * d * se) ** 2)) / d.size),
-            float(np.mean(se**2)))
 
 
 class _Context:
@@ -268,34 +192,6 @@ def _assess(ctx: _Context, policy, critic: np.ndarray, actions: np.ndarray, key:
     return m
 
 
-def calibration(values: np.ndarray, exact: np.ndarray, levels=CALIBRATION_LEVELS) -> dict:
-    """How often the exact value lies inside the members' uncertainty bands.
-
-    ``values [K, S]`` (members' estimates at S states), ``exact [S]``. Two bands per state:
-
-    - ``[min_k, max_k]``: if the exact value is the median of the members' error distribution
-      (unbiased members with symmetric errors), all K estimates fall on one side of it with
-      probability ``2 * 2^-K``, so it lies inside with probability ``1 - 2^(1 - K)``
-      (``band_nominal``);
-    - the Student-t interval of the ensemble mean, ``mean +- t_{K-1, (1 + p) / 2} s / sqrt(K)``
-      (``s`` the standard deviation over members, ddof = 1) for each nominal level ``p``: its
-      coverage is ``p`` if the members are unbiased, independent, normal estimates; below ``p``
-      where they share a bias.
-    """
-    from scipy.stats import t as student_t
-
-    K = values.shape[0]
-    lo, hi = values.min(0), values.max(0)
-    mean, sd = values.mean(0), values.std(0, ddof=1)
-    cover = []
-    for p in levels:
-        half = float(student_t.ppf(0.5 * (1.0 + p), K - 1)) * sd / np.sqrt(K)
-        cover.append(float(np.mean(np.abs(exact - mean) <= half)))
-    return {"levels": list(levels), "coverage": cover,
-            "band_coverage": float(np.mean((exact >= lo) & (exact <= hi))),
-            "band_nominal": 1.0 - 2.0 ** (1 - K), "points": int(exact.size)}
-
-
 def evaluate_checkpoint(checkpoint: str | Path, tau: float | None = None, paths: int = 1000,
                         paths_policy: int = 100, seed: int = 0, integrator: str = "euler",
                         mc: bool = True, exact: bool = True, cache_dir: str | None = None,
@@ -327,7 +223,7 @@ def evaluate_checkpoint(checkpoint: str | Path, tau: float | None = None, paths:
     ``mc_noise`` (:data:`pirl_cli.truth.montecarlo.NOISE_DTYPES`): the dtype the Monte Carlo
     draws its noise in, float32 (the default: 5.7x cheaper draws, far below any standard error,
     :data:`pirl_cli.truth.montecarlo.NOISE`) or float64 (the streams of pirl before it).
-    ``ensemble_rank`` (:data:`pirl_cli.jobs.critic.ENSEMBLE_RANKS`, TD3 ensembles only): the
+    ``ensemble_rank`` (:data:`pirl_cli.jobs.ensemble_rules.ENSEMBLE_RANKS`, TD3 ensembles only): the
     ensemble's control is per input the median of its members' controls (``median``, the
     default: no critic forward), the member control with the best mean ``Q_1`` (``q1``, K^2
     critic forwards per state and step), the best mean value (``value``, twice those) or the
