@@ -70,16 +70,16 @@ def main() -> None:
                     help="ALIGN = 1: the back-to-back layout from before the padding (its cost)")
     args = ap.parse_args()
     if args.unaligned:
-        from pirl_cli.learn import model
+        from pirl_cli.learn import layout
 
-        model.ALIGN = 1
+        layout.ALIGN = 1
     steps, blocks = (50, 7) if args.quick else (args.steps, args.blocks)
     torch.set_num_threads(1)
     from pirl_cli import blas
-    from pirl_cli.learn import model
+    from pirl_cli.learn import layout
 
     out("blas_mode", blas.mode())
-    out("align", model.ALIGN)
+    out("align", layout.ALIGN)
     trainers = {K: _trainer(K) for K in (1, 8)}
     crit = trainers[8].model
     s_eval = torch.rand(8, 10001, 3, generator=torch.Generator().manual_seed(0))

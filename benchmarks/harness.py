@@ -32,7 +32,8 @@ from torch import nn
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import pirl_cli.learn.losses as losses_mod  # noqa: E402
-from pirl_cli.learn.model import ACTIVATIONS, EnsembleMLP  # noqa: E402
+from pirl_cli.learn.activations import ACTIVATIONS  # noqa: E402
+from pirl_cli.learn.model import EnsembleMLP  # noqa: E402
 
 PROBLEMS: list[str] = []  # every loud message, for the summary and the exit status
 

@@ -432,7 +432,7 @@ def validate_train(cfg: DictConfig, system=None) -> dict:
     net = cfg.network
     _need(len(net.hidden) >= 1 and all(h >= 1 for h in net.hidden), "network.hidden",
           list(net.hidden), "need a non-empty list of positive widths")
-    from pirl_cli.learn.model import ACTIVATIONS
+    from pirl_cli.learn.activations import ACTIVATIONS
 
     _need(net.activation in ACTIVATIONS, "network.activation", net.activation,
           f"choose from {sorted(ACTIVATIONS)}")

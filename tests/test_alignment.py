@@ -4,7 +4,7 @@ Two halves, each tested on its own:
 
 - MKL's strict CNR mode (pirl_cli/blas.py): the project's batched products give the same bits
   wherever their output starts (each of 16 float offsets of a buffer);
-- the aligned layout (pirl_cli/learn/model.py, ``ALIGN``): every member's block of every batched
+- the aligned layout (pirl_cli/learn/layout.py, ``ALIGN``): every member's block of every batched
 buffer
   starts on a multiple of 16 elements, so even without strict mode (``MKL_CBWR=AUTO``, in a
   subprocess that leaves MKL in its default mode) member k's products see what a standalone
@@ -26,7 +26,8 @@ import pytest
 import torch
 
 from pirl_cli import blas
-from pirl_cli.learn.model import ALIGN, EnsembleMLP, aligned
+from pirl_cli.learn.layout import ALIGN, aligned
+from pirl_cli.learn.model import EnsembleMLP
 from pirl_cli.learn.workspace import JetWorkspace
 
 sys.path.insert(0, os.path.dirname(__file__))

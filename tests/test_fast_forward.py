@@ -1,5 +1,5 @@
 """The Monte Carlo's fast policy forward (issue 22 item 3): ``tanh`` as ``2 sigmoid(2 z) - 1``
-(:func:`pirl_cli.learn.model.tanh_inplace`) for the simulated policies only, and the lockstep
+(:func:`pirl_cli.learn.activations.tanh_inplace`) for the simulated policies only, and the lockstep
 simulation that skips members whose paths have all ended.
 
 - the fast tanh is within 1.8e-7 of ``torch.tanh`` (float32) and the training forward is
@@ -20,8 +20,9 @@ from conftest import invoke_cli, make_cfg
 
 from pirl_cli.jobs.critic import Critic
 from pirl_cli.jobs.train import train
+from pirl_cli.learn.activations import ACTIVATIONS, tanh_inplace
 from pirl_cli.learn.inputs import InputMap
-from pirl_cli.learn.model import ACTIVATIONS, EnsembleMLP, tanh_inplace
+from pirl_cli.learn.model import EnsembleMLP
 from pirl_cli.learn.rng import derived_generator
 from pirl_cli.truth import montecarlo as mc
 
@@ -210,12 +211,12 @@ def test_threads_change_nothing_on_reach_avoid():
 @pytest.mark.parametrize("activation", ["tanh", "softplus"])
 def test_fast_forward_scratch_buffers_change_no_number(activation):
     """The fast forward's hidden layers write into per-thread scratch buffers that grow and are
-    reused (:class:`pirl_cli.learn.model.Scratch`): its outputs equal those of a forward with a
+    reused (:class:`pirl_cli.learn.layout.Scratch`): its outputs equal those of a forward with a
     fresh scratch, bit for bit, whatever the calls before (smaller, larger, other widths), an
     output handed out is never overwritten by a later call, and worker threads get their own."""
     from concurrent.futures import ThreadPoolExecutor
 
-    from pirl_cli.learn import model as model_mod
+    from pirl_cli.learn import layout as layout_mod
 
     gens = [torch.Generator().manual_seed(k) for k in range(3)]
     nets = [EnsembleMLP(4, [24, 40], 5, activation, gens),
@@ -224,12 +225,12 @@ def test_fast_forward_scratch_buffers_change_no_number(activation):
     batches = [torch.randn(3, b, 4, generator=g) for b in (64, 700, 17, 700, 64)]
 
     def fresh(net, s):
-        saved = model_mod.SCRATCH
-        model_mod.SCRATCH = model_mod.Scratch()
+        saved = layout_mod.SCRATCH
+        layout_mod.SCRATCH = layout_mod.Scratch()
         try:
             return net(s, None, True).clone()
         finally:
-            model_mod.SCRATCH = saved
+            layout_mod.SCRATCH = saved
 
     with torch.no_grad():
         want = [[fresh(net, s) for s in batches] for net in nets]

@@ -38,8 +38,9 @@ from pirl_cli.config import with_defaults
 from pirl_cli.jobs.critic import Critic
 from pirl_cli.jobs.train import build_trainer, train
 from pirl_cli.learn.inputs import InputMap, input_map_for
+from pirl_cli.learn.layout import ALIGN
 from pirl_cli.learn.losses import augmented_directions
-from pirl_cli.learn.model import ALIGN, EnsembleMLP
+from pirl_cli.learn.model import EnsembleMLP
 from pirl_cli.learn.workspace import JetWorkspace
 
 pytestmark = pytest.mark.filterwarnings("ignore:.*torch.jit.script.*:DeprecationWarning")

@@ -41,7 +41,8 @@ from pirl_cli.jobs.ensemble_rules import (
     vote,
 )
 from pirl_cli.learn.inputs import run_input_map
-from pirl_cli.learn.model import EnsembleMLP, padded_outputs, theta_from_weights
+from pirl_cli.learn.layout import padded_outputs
+from pirl_cli.learn.model import EnsembleMLP, theta_from_weights
 from pirl_cli.learn.td3 import control_grid
 from pirl_cli.storage import (
     CHECKPOINT_FORMAT,
@@ -136,7 +137,7 @@ class Critic:
     def policy(self, member: int | str, forward: str = "fast") -> Policy:
         """Member ``k``'s policy, or the ensemble's (``"ensemble"``), as
         ``(n_remaining [B], x [B, n]) -> u [B, m]``; ``forward`` (:data:`FORWARDS`): the
-        network's inference form (``fast``, :func:`pirl_cli.learn.model.tanh_inplace`) or the
+        network's inference form (``fast``, :func:`pirl_cli.learn.activations.tanh_inplace`) or the
         training forward (``exact``)."""
         dt, dtype, fast = self.system.dt, self.dtype, _fast(forward)
 

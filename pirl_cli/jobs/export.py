@@ -44,7 +44,7 @@ import torch
 from pirl_cli.errors import ConfigError
 from pirl_cli.jobs.critic import Critic, DQNCritic
 from pirl_cli.jobs.ensemble_rules import VOTES, rank_setting, td3_policy_setting, vote
-from pirl_cli.learn.model import ALIGN
+from pirl_cli.learn.layout import ALIGN
 
 TRACE_ROWS = 4 * ALIGN  # a multiple of ALIGN: the forward's padding branch is not taken
 CHECK_ROWS = (1, 7, 33, 1000)  # batch sizes the exported module is checked at

@@ -37,134 +37,17 @@ layer folds in; every path below applies it).
 from __future__ import annotations
 
 import math
-import threading
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from collections.abc import Sequence
 
 import torch
 from torch import nn
 
+from pirl_cli.learn import layout
+from pirl_cli.learn.activations import ACTIVATIONS, tanh_inplace
 from pirl_cli.learn.inputs import InputMap
+from pirl_cli.learn.layout import aligned, pad_rows
 
 Tensor = torch.Tensor
-
-
-@dataclass(frozen=True)
-class Activation:
-    """``phi`` and its first three derivatives, written in terms of ``z`` and ``y = phi(z)``."""
-
-    phi: Callable[[Tensor], Tensor]
-    d1: Callable[[Tensor, Tensor], Tensor]  # (z, y) -> phi'(z)
-    d2: Callable[[Tensor, Tensor, Tensor], Tensor]  # (z, y, phi') -> phi''(z)
-    d3: Callable[[Tensor, Tensor, Tensor, Tensor], Tensor]  # (z, y, phi', phi'') -> phi'''
-
-    # the same function for inference only, faster, overwriting its argument (None: ``phi``);
-    # see :func:`tanh_inplace`
-    fast: Callable[[Tensor], Tensor] | None = None
-
-    def derivs(self, z: Tensor, y: Tensor) -> tuple[Tensor, Tensor]:
-        d1 = self.d1(z, y)
-        return d1, self.d2(z, y, d1)
-
-
-# A network with one output (an actor-critic's Q([h, x, a]), an actor of one control input) gets
-# a spare output that no loss reads (so its weights never move). It was added when a member of a
-# TD3 ensemble differed from its standalone run with one output column; the cause was MKL's
-# alignment-dependent rounding (pirl_cli/blas.py), which strict mode and the aligned buffers
-# below now remove. It is kept so that runs and checkpoints keep their layout.
-MIN_OUTPUTS = 2
-
-
-def padded_outputs(n: int) -> int:
-    """The output width of a network with ``n`` outputs that are read (see MIN_OUTPUTS)."""
-    return max(int(n), MIN_OUTPUTS)
-
-
-# Every member's block of a batched buffer starts on a multiple of ALIGN elements (64 bytes in
-# float32), as a standalone run's block (offset 0) does: the row counts of the workspace's buffers,
-# of the batches through :meth:`EnsembleMLP.forward`, and the flat parameter layout are padded to
-# it (the padding is zeros, never read; outputs are trimmed). Why: MKL without its strict mode
-# rounds by the output pointer's alignment (pirl_cli/blas.py), and an elementwise op takes its
-# vector body or its scalar tail by an element's position (torch's sigmoid and softplus differ
-# between the two in the last bit); so member k's bits must not depend on where its block starts.
-ALIGN = 16
-
-
-def aligned(n: int) -> int:
-    """``n`` rounded up to a multiple of :data:`ALIGN`."""
-    return -(-int(n) // ALIGN) * ALIGN
-
-
-def pad_rows(s: Tensor) -> Tensor:
-    """``s [K, B, d]`` with zero rows appended up to ``aligned(B)`` rows (``s`` itself when
-    ``B`` is aligned)."""
-    K, B, d = s.shape
-    if B % ALIGN == 0:
-        return s
-    return torch.cat((s, s.new_zeros(K, aligned(B) - B, d)), dim=1)
-
-
-def tanh_inplace(z: Tensor) -> Tensor:
-    """``tanh(z) = 2 sigmoid(2 z) - 1``, computed in place in ``z`` (which it returns).
-
-    Why: on the CPU measured (AMD EPYC Zen1, torch 2.13) ``torch.tanh`` takes 3-4.5 ns per
-    float32 element and ``torch.sigmoid`` 0.2-0.7 ns, so this form is 5-10x faster, and tanh
-    was half the time of a Monte Carlo of a network policy (README "Evaluation speed"). It
-    differs from ``torch.tanh`` by at most 1.8e-7 in float32 (absolute, 3 ulp of 1; relative
-    accuracy is lost only where ``|tanh z|`` is itself below ~1e-7, where no later layer can see
-    it). For inference only (the policies that Monte Carlo simulates): training's forward, jet
-    and reverse pass keep ``torch.tanh`` (``tests/test_fast_forward.py``). A whole tanh network
-    goes further in :meth:`EnsembleMLP._forward_fast`, which folds the ``2 z`` and the ``2 u -
-    1`` into the weights and leaves one sigmoid per hidden layer.
-    """
-    z.mul_(2.0)
-    torch.sigmoid(z, out=z)
-    return z.mul_(2.0).sub_(1.0)
-
-
-ACTIVATIONS: dict[str, Activation] = {
-    # tanh' = 1 - y^2, tanh'' = -2 y tanh', tanh''' = tanh' (4 - 6 tanh')
-    "tanh": Activation(torch.tanh, lambda z, y: 1.0 - y * y, lambda z, y, d1: -2.0 * y * d1,
-                       lambda z, y, d1, d2: d1 * (4.0 - 6.0 * d1), fast=tanh_inplace),
-    "sin": Activation(torch.sin, lambda z, y: torch.cos(z), lambda z, y, d1: -y,
-                      lambda z, y, d1, d2: -d1),
-    # softplus' = sigmoid, softplus'' = s (1 - s), softplus''' = s (1 - s) (1 - 2 s)
-    "softplus": Activation(nn.functional.softplus, lambda z, y: torch.sigmoid(z),
-                           lambda z, y, d1: d1 * (1.0 - d1),
-                           lambda z, y, d1, d2: d2 * (1.0 - 2.0 * d1)),
-}
-
-
-class Scratch(threading.local):
-    """Per-thread flat buffers that the fast forward's hidden layers write into
-    (:meth:`EnsembleMLP._forward_fast`), reused from call to call.
-
-    Why: a Monte Carlo of an ensemble policy runs the fast forward on blocks of ~2048 rows
-    tens of thousands of times; a fresh ``[K, rows, width]`` output per layer is a fresh
-    allocation of a few MiB, and glibc returns such blocks to the kernel and maps them again, so
-    every layer paid its page faults on first touch (profiled: ``aten::copy_``, the bias
-    broadcast into the fresh output, 25% of a TD3 ensemble's Monte Carlo). A buffer here grows to
-    the largest size asked for and is viewed at the size needed (a contiguous prefix, so a view
-    starts where the buffer does: 64-byte aligned). The values computed are the same kernels'
-    on the same inputs (MKL's strict mode makes them independent of the output's address,
-    pirl_cli/blas.py): nothing changes but the time. Thread-local, so the Monte Carlo's worker
-    threads never share one; the forward returns a fresh tensor, never a view of these.
-    """
-
-    def __init__(self) -> None:
-        self.buffers: dict[tuple[int, torch.dtype], Tensor] = {}
-
-    def take(self, slot: int, shape: Sequence[int], dtype: torch.dtype) -> Tensor:
-        """A contiguous ``shape`` view of buffer ``slot`` (contents undefined)."""
-        n = math.prod(int(d) for d in shape)
-        buf = self.buffers.get((slot, dtype))
-        if buf is None or buf.numel() < n:
-            buf = torch.empty(n, dtype=dtype)
-            self.buffers[(slot, dtype)] = buf
-        return buf[:n].view(*shape)
-
-
-SCRATCH = Scratch()
 
 
 class EnsembleMLP(nn.Module):
@@ -292,7 +175,8 @@ class EnsembleMLP(nn.Module):
         """``Q(s, .)`` for ``s [K, B, in_dim]`` -> ``[K, B, out_dim]`` (``theta`` default: own;
         ``fast``: see :meth:`forward_layers`).
 
-        The batch is padded to ``aligned(B)`` rows and trimmed (see :data:`ALIGN`)."""
+        The batch is padded to ``aligned(B)`` rows and trimmed (see
+        :data:`pirl_cli.learn.layout.ALIGN`)."""
         if fast and theta is None:  # own weights: the cached inference layers
             return self._forward_fast(self.fast_layers(), s)
         return self.forward_layers(self.effective_layers(theta), s, fast)
@@ -315,7 +199,8 @@ class EnsembleMLP(nn.Module):
         ``s`` is the raw input (the periodic encoding is applied here).
 
         ``fast``: the activation's inference form (:attr:`Activation.fast`, e.g.
-        :func:`tanh_inplace`; not differentiable), for the policies a Monte Carlo simulates."""
+        :func:`pirl_cli.learn.activations.tanh_inplace`; not differentiable), for the policies
+        a Monte Carlo simulates."""
         if fast:
             return self._forward_fast(self._fast_params(layers), s)
         B = s.shape[1]
@@ -418,8 +303,9 @@ class EnsembleMLP(nn.Module):
                     return qt if qt.shape[2] == B else qt[:, :, :B]
                 a = qt.transpose(1, 2).contiguous()
                 break
-            # hidden layers alternate between two scratch buffers (:class:`Scratch`)
-            z = SCRATCH.take(i % 2, (a.shape[0], a.shape[1], w.shape[2]), a.dtype)
+            # hidden layers alternate between two scratch buffers
+            # (:class:`pirl_cli.learn.layout.Scratch`)
+            z = layout.SCRATCH.take(i % 2, (a.shape[0], a.shape[1], w.shape[2]), a.dtype)
             a = torch.baddbmm(b, a, w, out=z)
             a = torch.sigmoid(a, out=a) if sig else phi(a)
         return a if a.shape[1] == B else a[:, :B]

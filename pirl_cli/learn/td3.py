@@ -70,8 +70,9 @@ import torch
 from pirl_cli.learn import problem
 from pirl_cli.learn.bellman import bellman_points, bellman_targets, make_rule
 from pirl_cli.learn.ensemble import EnsembleRun, StepInputs, common_chunk_inputs
+from pirl_cli.learn.layout import padded_outputs
 from pirl_cli.learn.losses import BellmanBlock, fused_terms_and_grad
-from pirl_cli.learn.model import EnsembleMLP, padded_outputs, theta_from_weights
+from pirl_cli.learn.model import EnsembleMLP, theta_from_weights
 from pirl_cli.learn.optim import MaskedAdam
 from pirl_cli.learn.replay import EnsembleReplay
 from pirl_cli.learn.rng import normals

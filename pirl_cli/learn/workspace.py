@@ -13,7 +13,8 @@ from types import SimpleNamespace
 
 import torch
 
-from pirl_cli.learn.model import EnsembleMLP, Tensor, aligned
+from pirl_cli.learn.layout import aligned
+from pirl_cli.learn.model import EnsembleMLP, Tensor
 
 
 class JetWorkspace:
