@@ -103,7 +103,9 @@ class AlgorithmConfig:
     target_noise: float = 0.2  # td3: target-policy smoothing std (fraction of half-width)
     target_noise_clip: float = 0.5  # td3: its clip (fraction of half-width)
     value: str = "min"  # td3: the value Q(s, pi(s)) of the twins' min or mean (evaluation)
-    target_q: str = "min"  # td3: the TD target's Qhat(s', a') of the twins: min (TD3) or mean
+    target_q: str = "min"  # td3: the TD target's Qhat(s', a') of the twins: min (TD3), mean or
+    # blend: target_q_blend min + (1 - target_q_blend) mean (WD3's weighted target, He & Hou 2020)
+    target_q_blend: float = 0.5  # td3, target_q=blend: the min's weight beta in [0, 1]
     # td3: the TD target's a': the smoothed target actor's (actor, TD3) or the best of it and a
     # grid of target_levels per control input (grid: max over the box, QT-Opt-style, issue 23)
     target_max: str = "actor"
@@ -395,8 +397,10 @@ def validate_train(cfg: DictConfig, system=None) -> dict:
             _need(a[key] >= 0, f"algorithm.{key}", a[key],
                   "need >= 0 (a fraction of the box's half-width)")
         _need(a.value in ("min", "mean"), "algorithm.value", a.value, "use min or mean")
-        _need(a.target_q in ("min", "mean"), "algorithm.target_q", a.target_q,
-              "use min (clipped double Q) or mean")
+        _need(a.target_q in ("min", "mean", "blend"), "algorithm.target_q", a.target_q,
+              "use min (clipped double Q), mean or blend (target_q_blend min + the rest mean)")
+        _need(0.0 <= a.target_q_blend <= 1.0, "algorithm.target_q_blend", a.target_q_blend,
+              "need a weight in [0, 1] (the twins' min's; 1 = min, 0 = mean)")
         _need(a.target_max in ("actor", "grid"), "algorithm.target_max", a.target_max,
               "use actor (the target actor's a') or grid (its best with a grid of the box)")
         _need(a.pde_action in ("actor", "grid"), "algorithm.pde_action", a.pde_action,
@@ -502,7 +506,8 @@ def train_settings(cfg: DictConfig, system=None
             explore_noise=float(a.explore_noise),
             target_noise=float(a.target_noise),
             target_noise_clip=float(a.target_noise_clip),
-            target_min=a.target_q == "min",
+            target_min_weight={"min": 1.0, "mean": 0.0}.get(a.target_q,
+                                                             float(a.target_q_blend)),
             target_levels=grid_levels(derived["system"].control_dim, a.target_levels)
             if "grid" in (a.target_max, a.pde_action)
             else 0,

@@ -141,8 +141,8 @@ def test_train_settings_are_the_typed_reading_of_the_config():
     assert isinstance(t, TD3Settings) and t.presquash_penalty == 1.0
     # issue 23's defaults (conf/algorithm/td3_pirl.yaml): the Bellman term, no boundary term,
     # the grid's max of the twins' mean, clipped, eta 5e-3
-    assert (t.physics, t.mu, t.target_max_grid, t.target_min, t.clip_targets, t.eta) == \
-        ("bellman", 0.0, True, False, True, 5e-3)
+    assert (t.physics, t.mu, t.target_max_grid, t.target_min_weight, t.clip_targets, t.eta) == \
+        ("bellman", 0.0, True, 0.0, True, 5e-3)
     assert t.target_levels == 11 and t.bellman_rule == "cubature3"
     plain = train_settings(make_cfg("algorithm=td3"))  # TD3 without any physics term
     assert (plain.physics, plain.lam, plain.mu) == ("pde", 0.0, 0.0)

@@ -226,10 +226,44 @@ def test_target_q_mean_changes_the_td_target_and_is_validated():
 
     a = _run("num_seeds=1", "seed=3", *PDE_TD3, episodes=12)
     b = _run("num_seeds=1", "seed=3", *PDE_TD3, "algorithm.target_q=mean", episodes=12)
-    assert a.target_min and not b.target_min
+    assert a.target_min_weight == 1.0 and b.target_min_weight == 0.0
     assert not torch.equal(a.theta, b.theta)
     with pytest.raises(ConfigError, match="algorithm.target_q"):
         validate_train(make_cfg(*BASE, "algorithm.target_q=max"))
+
+
+@pytest.mark.parametrize("target_max", ["actor", "grid"])
+def test_target_q_blend_is_the_weighted_twins_and_its_ends_are_min_and_mean(target_max):
+    """``algorithm.target_q=blend``: the target twins' ``beta min + (1 - beta) mean`` (WD3) at
+    every candidate, then the max over the grid's: against the two twins' values computed here
+    at the same target actions. ``beta = 1`` and ``0`` give min's and mean's targets bit for bit;
+    a weight outside [0, 1] is a one-line config error."""
+    from pirl_cli.config import ConfigError
+
+    extra = ("algorithm.target_max=grid",) if target_max == "grid" else ()
+    tr = _run("num_seeds=2", "seed=3", *PDE_TD3, *extra, "algorithm.target_q=blend",
+              "algorithm.target_q_blend=0.3", episodes=4)
+    assert tr.target_min_weight == 0.3
+    g = torch.Generator().manual_seed(0)
+    s2 = torch.rand(tr.K, 40, 1 + tr.state_dim, generator=g, dtype=tr.theta.dtype)
+    a2 = torch.rand(tr.K, 40, tr.control_dim, generator=g, dtype=tr.theta.dtype)
+    with torch.no_grad():
+        if target_max == "grid":
+            q = tr._on_grid(s2, a2, lambda s, a: tr.q_pair(tr.theta_hat, s, a, fast=True))
+        else:
+            q = tr.q_pair(tr.theta_hat, s2, a2, fast=True)
+        lo, mid = q.min(0).values, q.mean(0)
+        want = 0.3 * lo + 0.7 * mid
+        if target_max == "grid":
+            want, lo, mid = want.max(-1).values, lo.max(-1).values, mid.max(-1).values
+        clip = (lambda v: v.clamp(0.0, 1.0)) if tr.settings.clip_targets else (lambda v: v)
+        assert torch.allclose(tr.target_value(s2, a2), clip(want), atol=1e-12)
+        tr.target_min_weight = 1.0
+        assert torch.equal(tr.target_value(s2, a2), clip(lo))
+        tr.target_min_weight = 0.0
+        assert torch.equal(tr.target_value(s2, a2), clip(mid))
+    with pytest.raises(ConfigError, match="algorithm.target_q_blend"):
+        validate_train(make_cfg(*BASE, "algorithm.target_q=blend", "algorithm.target_q_blend=1.5"))
 
 
 def test_presquash_penalty_is_zero_inside_z_max_and_pulls_saturated_actors_back():

@@ -37,7 +37,8 @@ mu: 0.0                 # no boundary term beside the Bellman term: the chain ne
                         # with it the critic stayed biased (-0.05 to -0.07 on interval c = 2)
 target_max: grid        # the TD and Bellman targets' a': the best of the smoothed target action
                         # and the grid (max over the box, QT-Opt-style), not the lagging actor's
-target_q: mean          # the target twins' mean, not their min: the clipped double Q's underestimate
+target_q: mean          # the target twins' mean, not their min (or blend: target_q_blend min +
+                        # the rest mean, docs/systems/ABLATION.md): the clipped double Q's underestimate
                         # compounds over 20 undiscounted steps (bias -0.15 -> -0.10 on its own)
 clip_targets: true      # the target value clipped to [0, 1]: with the grid's max and the mean the
                         # critics read 1.05-1.1 where the probability is 1 (beard, planar)

@@ -102,7 +102,9 @@ class TD3Settings(RunSettings):
     explore_noise: float  # fractions of the box's half-width
     target_noise: float
     target_noise_clip: float
-    target_min: bool  # algorithm.target_q == "min" (else the twins' mean)
+    # the TD and Bellman targets' twins: beta min + (1 - beta) mean (algorithm.target_q: min is
+    # beta = 1, mean beta = 0, blend beta = target_q_blend)
+    target_min_weight: float
     target_levels: int  # levels per input of the grid of target_max / pde_action (0: none)
     target_max_grid: bool  # algorithm.target_max == "grid" (else the target actor's a')
     pde_grid: bool  # algorithm.pde_action == "grid" (else the PDE at pi(s))

@@ -128,7 +128,7 @@ class TD3Trainer(EnsembleRun):
         self.actor_lr = settings.actor_lr
         self.opt_actor = MaskedAdam(self.phi, lr=self.actor_lr)
         self.policy_delay = settings.policy_delay
-        self.target_min = settings.target_min
+        self.target_min_weight = settings.target_min_weight  # beta of _twins
         self.z_penalty = settings.presquash_penalty
         self.z_max = settings.presquash_max
         self.greedy_pull = settings.actor_greedy  # kappa of _greedy_pull (0: none)
@@ -205,12 +205,25 @@ class TD3Trainer(EnsembleRun):
         theta = self.theta_hat if theta is None else theta  # the target twins by default
         if not self.target_max_grid:
             q = self.q_pair(theta, s2, a2, fast=True)
-            v = q.min(0).values if self.target_min else q.mean(0)
+            v = self._twins(q)
         else:
             q = self._on_grid(s2, a2, lambda s, a: self.q_pair(theta, s, a, fast=True))
-            v = (q.min(0).values if self.target_min else q.mean(0)).max(-1).values
+            v = self._twins(q).max(-1).values
         # algorithm.clip_targets: [0, 1], the range of the probability (learn/losses.td_target)
         return v.clamp_(0.0, 1.0) if self.settings.clip_targets else v
+
+    def _twins(self, q: torch.Tensor) -> torch.Tensor:
+        """The target twins' value from ``q [2, ...]``: ``beta min_i q_i + (1 - beta) mean_i q_i``
+        (``algorithm.target_q``; WD3's weighted target, He & Hou 2020). ``beta = 1`` is TD3's
+        clipped double Q (an underestimate that compounds over the undiscounted steps), ``beta
+        = 0`` the mean (with the grid's max over a noisy critic, an overestimate); the two ends
+        keep their own exact operations, so their runs are bit for bit those before the blend."""
+        beta = self.target_min_weight
+        if beta == 1.0:
+            return q.min(0).values
+        if beta == 0.0:
+            return q.mean(0)
+        return beta * q.min(0).values + (1.0 - beta) * q.mean(0)
 
     def _candidates(self, a: torch.Tensor) -> torch.Tensor:
         """The candidate actions per state: ``a [K, B, m]`` first, then the grid's ``G``:
