@@ -16,9 +16,9 @@ from torch.func import hessian, jacfwd
 from pirl_cli.config import validate_train
 from pirl_cli.jobs.critic import Critic, TD3Critic
 from pirl_cli.jobs.train import build_trainer, train
+from pirl_cli.learn.controls import squash
 from pirl_cli.learn.losses import fused_terms_and_grad
 from pirl_cli.learn.model import EnsembleMLP
-from pirl_cli.learn.td3 import squash
 from pirl_cli.learn.workspace import JetWorkspace
 from pirl_cli.storage import METRIC_COLUMNS
 
@@ -435,7 +435,7 @@ def test_target_max_grid_takes_the_best_of_the_actor_and_a_grid_of_the_box():
     is at least the actor-only target; the grid holds the box's corners; bad settings are one
     line."""
     from pirl_cli.config import ConfigError
-    from pirl_cli.learn.td3 import control_grid
+    from pirl_cli.learn.controls import control_grid
 
     grid = control_grid(torch.tensor([-1.0, 0.0]), torch.tensor([1.0, 2.0]), 3)
     assert grid.shape == (9, 2)

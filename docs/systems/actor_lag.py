@@ -22,7 +22,7 @@ import torch
 
 from pirl_cli.config import grid_levels
 from pirl_cli.jobs.critic import Critic, _inputs
-from pirl_cli.learn.td3 import control_grid
+from pirl_cli.learn.controls import control_grid
 from pirl_cli.truth import montecarlo
 
 

@@ -40,10 +40,10 @@ from pirl_cli.jobs.ensemble_rules import (
     td3_policy_setting,
     vote,
 )
+from pirl_cli.learn.controls import control_grid
 from pirl_cli.learn.inputs import run_input_map
 from pirl_cli.learn.layout import padded_outputs
 from pirl_cli.learn.model import EnsembleMLP, theta_from_weights
-from pirl_cli.learn.td3 import control_grid
 from pirl_cli.storage import (
     CHECKPOINT_FORMAT,
     READABLE_VERSIONS,

@@ -16,7 +16,8 @@ still training (finished members are frozen, :mod:`pirl_cli.learn.ensemble`):
    ``a' = clip(pi_hat(s') + clip(eps, -c r, c r), box)``, ``eps ~ N(0, (target_noise r)^2)``,
    ``y = r + (1 - done) min_i Qhat_i(s', a')`` (undiscounted; ``algorithm.target_q=mean``
    takes the twins' mean instead: undiscounted, the min's downward bias adds up over the
-   ``N`` steps of an episode instead of fading with a discount); ``algorithm.target_max=grid``
+   ``N`` steps of an episode instead of fading with a discount; ``blend`` a weighted sum of
+   the two, :meth:`TD3Trainer._twins`); ``algorithm.target_max=grid``
    (issue 23) takes ``max_{a'} min_i Qhat_i(s', a')`` over ``a'`` and a product grid of
    ``target_levels`` values per control input (QT-Opt-style: the target follows the box's
    best action, not the lagging actor's); ``algorithm.clip_targets`` clips the bootstrapped
@@ -69,6 +70,7 @@ import torch
 
 from pirl_cli.learn import problem
 from pirl_cli.learn.bellman import bellman_points, bellman_targets, make_rule
+from pirl_cli.learn.controls import control_grid, squash
 from pirl_cli.learn.ensemble import EnsembleRun, StepInputs, common_chunk_inputs
 from pirl_cli.learn.layout import padded_outputs
 from pirl_cli.learn.losses import BellmanBlock, fused_terms_and_grad
@@ -82,25 +84,12 @@ from pirl_cli.learn.workspace import JetWorkspace
 VALUES = ("min", "mean")
 
 
-def control_grid(lo: torch.Tensor, hi: torch.Tensor, levels: int) -> torch.Tensor:
-    """The product grid of ``levels`` evenly spaced values per input of the box ``[lo, hi]``
-    (ends included): ``[levels^m, m]``, the first input varying slowest."""
-    axes = [torch.linspace(float(a), float(b), int(levels), dtype=lo.dtype)
-            for a, b in zip(lo.tolist(), hi.tolist(), strict=True)]
-    return torch.cartesian_prod(*axes).reshape(-1, len(axes))
-
-
 def _mean(v: torch.Tensor, weight: torch.Tensor | None) -> torch.Tensor:
     """``v [K, B]``'s mean over ``B`` per member, or its ``weight``-weighted mean (a member
     whose weights are all zero gets 0)."""
     if weight is None:
         return v.mean(-1)
     return (v * weight).sum(-1) / weight.sum(-1).clamp(min=1.0)
-
-
-def squash(z: torch.Tensor, centre: torch.Tensor, half: torch.Tensor) -> torch.Tensor:
-    """The actor's output into the control box: ``u = c + r tanh(z)``."""
-    return centre + half * torch.tanh(z)
 
 
 class TD3Trainer(EnsembleRun):
