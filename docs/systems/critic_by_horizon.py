@@ -20,6 +20,7 @@ import sys
 import numpy as np
 import torch
 
+from pirl_cli.config import whole_steps
 from pirl_cli.jobs.critic import Critic
 from pirl_cli.jobs.evaluate import TD3_CONTROL_LEVELS
 from pirl_cli.jobs.montecarlo import exact_solution
@@ -33,7 +34,7 @@ def main(argv: list[str]) -> int:
     if critic.family == "td3":
         critic.td3_policy = argv[1] if len(argv) > 1 else "greedy"
     system = critic.system
-    n_tau = int(round(float(critic.cfg.tau) / system.dt))
+    n_tau = whole_steps(float(critic.cfg.tau), system.dt, "tau")  # as pirl evaluate's
     sol = exact_solution(system, n_tau,
                          control_levels=TD3_CONTROL_LEVELS if critic.family == "td3" else None)
     cs = system.eval_set()
