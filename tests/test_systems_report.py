@@ -175,3 +175,26 @@ def test_a_run_is_labelled_with_the_algorithm_it_trained(tmp_path):
     assert "(DQN-PIRL, `algorithm=pirl`, except planar: `algorithm=td3_pirl`)" in text
     write_report(s, rows[:1], [], 6.0, 3.0, 3.0)
     assert "except" not in (tmp_path / "REPORT.md").read_text()
+
+
+def test_target_verdict_needs_every_target_of_issue_20():
+    """A row meets its targets only if each holds: with a DP the ensemble critic, the ensemble
+    gap and the median member's gap; without one the advantage over the baseline and the critic
+    against its own policy's Monte Carlo. Each failing alone turns the verdict."""
+    from pirl_cli.reports.systems import TARGETS, met
+
+    dp = {"exact": True, "mse_critic_vs_exact": [0.003] * 3, "ensemble_mse_critic_vs_exact": 0.002,
+          "gap": [0.004, 0.008, 0.02], "ensemble_gap": 0.003}
+    assert met(dp) is True
+    assert met({**dp, "gap": [0.004, 0.0105, 0.02]}) is False  # the median member's 0.0105
+    assert met({**dp, "ensemble_gap": -0.006}) is False
+    worse = TARGETS["mse_critic_vs_exact"] * 1.01
+    assert met({**dp, "ensemble_mse_critic_vs_exact": worse}) is False
+    one = {"exact": True, "mse_critic_vs_exact": [0.002], "gap": [0.003]}  # K = 1: its own ensemble
+    assert met(one) is True and met({**one, "gap": [0.006]}) is False
+    mc = {"exact": False, "advantage": [0.0, 0.01], "ensemble_advantage": 0.006,
+          "mse_critic_vs_mc": [0.003, 0.004], "ensemble_mse_critic_vs_mc": 0.0048}
+    assert met(mc) is True
+    assert met({**mc, "ensemble_mse_critic_vs_mc": 0.0052}) is False
+    assert met({**mc, "ensemble_advantage": -0.001}) is False
+    assert met({"exact": False, "advantage": [0.1, 0.2]}) is None  # no critic figure: no verdict

@@ -43,7 +43,11 @@ CONTROLS_FINE = ("interval_noisy_fine", "interval_noisy_c1_fine", "interval_nois
 EXPERIMENTS = (*SYSTEMS, *(c for c in CONTROLS if c not in SYSTEMS), *CONTROLS_FINE)
 _ORDER = {e: i for i, e in enumerate(EXPERIMENTS)}  # a merged report's row order
 HELDOUT_SEED = 2000
-TARGETS = {"mse_critic_vs_exact": 0.005, "gap": 0.005}
+# issue 20's targets: with a DP, the ensemble critic's MSE vs the exact solution, the ensemble
+# policy's gap and the median member's gap; without one (cart-pole), the ensemble policy at least
+# the baseline's and the ensemble critic's MSE against its own policy's Monte Carlo.
+TARGETS = {"mse_critic_vs_exact": 0.005, "gap": 0.005, "median_member_gap": 0.01,
+           "mse_critic_vs_mc": 0.005}
 
 
 @dataclass
@@ -215,12 +219,30 @@ def row(name: str, run: dict, ev: dict) -> dict:
                 r[f"ensemble_{key}"] = ens[src]
     if "baseline" in ev:
         r["baseline"] = ev["baseline"][f"policy_mc_mean_{ps}"]
-    if r["exact"]:
-        r["met"] = (r.get("ensemble_mse_critic_vs_exact", np.inf) <= TARGETS["mse_critic_vs_exact"]
-                    and abs(r.get("ensemble_gap", np.inf)) <= TARGETS["gap"])
-    elif "ensemble_advantage" in r:
-        r["met"] = r["ensemble_advantage"] >= 0
+    r["met"] = met(r)
     return r
+
+
+def met(r: dict) -> bool | None:
+    """Whether a row meets every target of :data:`TARGETS` that applies to it; the median
+    member's gap is over the members' gaps, and a run of one member is its own ensemble. None
+    where a figure a target needs is missing."""
+    def ens(key: str) -> float | None:
+        if f"ensemble_{key}" in r:
+            return r[f"ensemble_{key}"]
+        vals = r.get(key, [])
+        return vals[0] if len(vals) == 1 else None
+
+    if r["exact"]:
+        mse, gap = ens("mse_critic_vs_exact"), ens("gap")
+        if mse is None or gap is None:
+            return None
+        return bool(mse <= TARGETS["mse_critic_vs_exact"] and abs(gap) <= TARGETS["gap"]
+                    and abs(float(np.median(r["gap"]))) <= TARGETS["median_member_gap"])
+    adv, mse = ens("advantage"), ens("mse_critic_vs_mc")
+    if adv is None or mse is None:
+        return None
+    return bool(adv >= 0 and mse <= TARGETS["mse_critic_vs_mc"])
 
 
 def picture_stem(name: str) -> str:
@@ -357,10 +379,13 @@ def write_report(s: Settings, rows: list[dict], figs: list[str], wall, t_train, 
              + ". Over seeds: mean "
              "± std (ddof = 1), the median, and the ensemble (the members' mean critic; the "
              "greedy policy of their mean Q).", "",
-             "Targets: with DP ground truth, the ensemble critic's MSE vs the exact solution <= "
-             f"{TARGETS['mse_critic_vs_exact']} and the ensemble policy within {TARGETS['gap']} "
-             "of Psi*'s mean on the policy set; on cart-pole (no DP) the learned policy's Monte "
-             "Carlo safety at least the baseline controller's.", "",
+             "Targets (issue 20): with DP ground truth, the ensemble critic's MSE vs the exact "
+             f"solution <= {TARGETS['mse_critic_vs_exact']}, the ensemble policy within "
+             f"{TARGETS['gap']} of Psi*'s mean on the policy set and the median member's within "
+             f"{TARGETS['median_member_gap']}; on cart-pole (no DP) the learned ensemble policy's "
+             "Monte Carlo safety at least the baseline controller's and the ensemble critic's MSE "
+             f"against its own policy's Monte Carlo <= {TARGETS['mse_critic_vs_mc']} (critic "
+             "set, C minus T).", "",
              *(["Algorithms: " + ", ".join(f"`algorithm={a}`" for a in s.algorithms)
                 + " on each experiment, the same budget (episodes, seeds). Exact reference: "
                 + (f"the DP over {s.control_levels} control levels per input over the control "
