@@ -2,7 +2,8 @@
 # item 1, docs/design.md §9.4, pirl_cli/learn/bellman.py): the tuned default `pirl` otherwise.
 #   pirl train +experiment=planar algorithm=pirl_bellman
 #   pirl train algorithm=pirl_bellman algorithm.physics=both   (the PDE term too, weight lam)
-# Not a default anywhere: the paper's experiments keep physics=pde. The rule and batch are the
+# The interval experiment's default (conf/experiment/interval.yaml); the paper's experiments keep
+# physics=pde. The rule and batch are the
 # ones measured on planar (tuning seeds 0-3, 1500 episodes; issue 20's report): 16 points per
 # step, each on every action, 5 truncated-normal nodes across dC's nearest face x 2 cubature
 # nodes along it (10 network rows per point and action).
