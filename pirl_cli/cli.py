@@ -328,6 +328,31 @@ def export(
             print_export)
 
 
+@app.command(context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
+def merge(
+    ctx: typer.Context,
+    as_json: bool = typer.Option(False, "--json", help="print one JSON document on stdout"),
+) -> None:
+    """Join runs into one ensemble: `pirl merge CKPT CKPT ... out=DIR [--json]`.
+
+    Runs of one config with consecutive seeds (say seed=0 num_seeds=4 and seed=4
+    num_seeds=4, trained side by side) become the checkpoint of seed=0 num_seeds=8,
+    the same arrays and records: it evaluates and resumes as that run.
+
+    \b
+    Settings (key=value):
+      out=DIR              the merged run's directory (checkpoint.h5, metrics.h5)
+      overwrite=false      true: replace the results already in DIR
+    """
+    from pirl_cli.jobs.merge import merge_checkpoints, parse_settings, print_merge
+
+    def run() -> dict:
+        paths, kw = parse_settings(list(ctx.args))
+        return merge_checkpoints(paths, **kw)
+
+    _report("merge", as_json, run, print_merge)
+
+
 def _campaign_settings(args: list[str]) -> tuple[dict[str, str], bool]:
     """A campaign's ``key=value`` settings and its ``quick`` flag (a stray word: one line)."""
     stray = [a for a in args if "=" not in a]

@@ -24,7 +24,8 @@ def test_brackets_survive_and_lines_fit_80_columns():
     assert "max_a Q([tau, x], a)" in text and "CHECKPOINT [key=value ...] [--json]" in text
     assert "[out=DIR] [window=500]" in _help("compare")
     assert "[quick=true]" in _help("reproduce") and "[quick=true]" in _help("systems")
-    for cmd in ("train", "evaluate", "montecarlo", "solve", "compare", "reproduce", "systems"):
+    for cmd in ("train", "evaluate", "montecarlo", "solve", "compare", "reproduce", "systems",
+                "merge", "export", "plot"):
         assert max(len(line) for line in _help(cmd).splitlines()) <= 80, cmd
 
 
