@@ -163,6 +163,32 @@ def test_snapshots_hold_every_member_at_exactly_E_episodes(tmp_path):
                                        tmp_path / f"solo{k}" / f"checkpoint_ep{E}.h5", 0)
 
 
+def test_an_interrupted_snapshot_completes_on_resume(tmp_path):
+    """A run stopped while some members have passed a snapshot's E and others have not saves
+    the members cut out so far (``.checkpoint_epE.partial.h5``, a subset of the seeds); its
+    resume takes them and completes ``checkpoint_epE.h5`` equal to a straight run's."""
+    import os
+    import signal
+
+    E, run = 8, tmp_path / "stopped"
+
+    def stop_midway(trainer):
+        done = trainer.episodes_done
+        if int(done.min()) < E <= int(done.max()):
+            os.kill(os.getpid(), signal.SIGINT)  # the run's handler: finish the step, save
+
+    _train(tmp_path / "straight", "num_seeds=3", "seed=4", "episodes=12", f"snapshots=[{E}]")
+    _train(run, "num_seeds=3", "seed=4", "episodes=12", f"snapshots=[{E}]",
+           on_progress=stop_midway)
+    partial = run / f".checkpoint_ep{E}.partial.h5"
+    assert partial.exists() and not (run / f"checkpoint_ep{E}.h5").exists()
+    _resume(run, run / "checkpoint.h5", "episodes=12")
+    assert not partial.exists()
+    for k in range(3):
+        _assert_member_state_equal(run / f"checkpoint_ep{E}.h5", k,
+                                   tmp_path / "straight" / f"checkpoint_ep{E}.h5", k)
+
+
 def test_resume_from_an_ensemble_snapshot(tmp_path):
     _train(tmp_path / "straight", "num_seeds=3", "seed=4", "episodes=20", "snapshots=[8]")
     _resume(tmp_path / "resumed", tmp_path / "straight" / "checkpoint_ep8.h5", "episodes=20")

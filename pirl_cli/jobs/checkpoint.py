@@ -60,11 +60,15 @@ def save_metrics(path: Path, records: list[list[tuple]], *, seeds: list[int],
         write_metrics(f, records)
 
 
-def load_checkpoint(path: str | Path) -> tuple[DictConfig, dict]:
+def load_checkpoint(path: str | Path, members_of_run: bool = False) -> tuple[DictConfig, dict]:
     """``(config, state tree)`` of a checkpoint that can be resumed, its config merged onto the
     schema's defaults (:func:`pirl_cli.config.with_defaults`: keys added since it was saved
     take their defaults); StorageError on a bad file (a version-1 checkpoint is read for
-    evaluation only, see :mod:`pirl_cli.jobs.critic`)."""
+    evaluation only, see :mod:`pirl_cli.jobs.critic`).
+
+    Its seeds must be those of its config (``seed + k``, ``k < num_seeds``); with
+    ``members_of_run`` any of them, in order (a partial snapshot: the members of a run cut out
+    so far, saved under the run's config)."""
     with open_pirl_file(path, CHECKPOINT_FORMAT, (FORMAT_VERSION,)) as f:
         cfg = read_config(f)
         try:
@@ -78,6 +82,9 @@ def load_checkpoint(path: str | Path) -> tuple[DictConfig, dict]:
             expect = [int(cfg.seed) + k for k in range(int(cfg.num_seeds))]
         except Exception:  # a missing attribute or a config without seed / num_seeds
             seeds, expect = None, []
+    if members_of_run and seeds is not None and seeds == sorted(set(seeds)) \
+            and set(seeds) <= set(expect) and seeds:
+        expect = seeds
     if seeds != expect:
         raise StorageError(f"{path}: its seeds {seeds} do not match its config's seed and "
                            f"num_seeds {expect} (a damaged checkpoint)")

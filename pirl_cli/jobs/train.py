@@ -140,7 +140,7 @@ class _Snapshots:
     def _load_partial(self, path: Path, e: int) -> None:
         if not path.exists():
             return
-        cfg, tree = load_checkpoint(path)
+        cfg, tree = load_checkpoint(path, members_of_run=True)
         with h5py.File(path, "r") as f:
             seeds = [int(s) for s in np.asarray(f.attrs["seeds"]).ravel()]
         if _run_keys(cfg) != _run_keys(OmegaConf.create(self.config_yaml)):
