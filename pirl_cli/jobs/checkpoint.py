@@ -82,9 +82,8 @@ def load_checkpoint(path: str | Path, members_of_run: bool = False) -> tuple[Dic
             expect = [int(cfg.seed) + k for k in range(int(cfg.num_seeds))]
         except Exception:  # a missing attribute or a config without seed / num_seeds
             seeds, expect = None, []
-    if members_of_run and seeds is not None and seeds == sorted(set(seeds)) \
-            and set(seeds) <= set(expect) and seeds:
-        expect = seeds
+    if members_of_run and seeds and seeds == sorted(set(seeds)) and set(seeds) <= set(expect):
+        expect = seeds  # some of the run's members, in seed order
     if seeds != expect:
         raise StorageError(f"{path}: its seeds {seeds} do not match its config's seed and "
                            f"num_seeds {expect} (a damaged checkpoint)")

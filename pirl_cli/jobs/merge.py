@@ -185,4 +185,3 @@ def print_merge(result: dict) -> None:
           f"{result['seeds'][0]}-{result['seeds'][-1]}, {span} episodes each) -> "
           f"{result['checkpoint']}")
     print(f"  from {ins}")
-
