@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 from omegaconf import OmegaConf
 
-from pirl_cli.errors import ConfigError
+from pirl_cli.errors import ConfigError, one_line
 from pirl_cli.jobs.checkpoint import (
     RESUMABLE_KEYS,
     differences,
@@ -34,7 +34,8 @@ from pirl_cli.jobs.checkpoint import (
     save_metrics,
 )
 from pirl_cli.jobs.rundir import result_files
-from pirl_cli.storage import CHECKPOINT_FORMAT, arrays_to_records, open_pirl_file, read_config
+from pirl_cli.learn.ensemble import stack_members
+from pirl_cli.storage import arrays_to_records
 
 SEED_KEYS = {"seed", "num_seeds"}
 SETTINGS = ("out", "overwrite")
@@ -47,13 +48,12 @@ class _Run:
     def __init__(self, path: str | Path):
         self.path = Path(path)
         self.cfg, tree = load_checkpoint(self.path)  # StorageError (one line) on a bad file
-        with open_pirl_file(self.path, CHECKPOINT_FORMAT) as f:
-            self.saved_cfg = read_config(f)
-            self.system = str(f.attrs["system"])
+        # the root's attributes are in the tree as strings: the config as saved, the system
+        self.saved_cfg = OmegaConf.create(tree["config"])
+        self.system = tree["system"]
         self.seed, self.num_seeds = int(self.cfg.seed), int(self.cfg.num_seeds)
         metrics = tree.pop("metrics")
         tree.pop("episodes")
-        # the root's attributes (format, config, seeds, ...) are read into the tree as strings
         self.state = {k: v for k, v in tree.items() if not isinstance(v, str)}
         self.records = arrays_to_records({**metrics["episodes"], "counts": metrics["counts"]})
         self.episodes = [int(e) for e in np.asarray(self.state["counters"]["episodes_done"])]
@@ -92,25 +92,14 @@ def _check_compatible(runs: list[_Run]) -> None:
                               f"seeds (train them, or merge the runs on either side apart)")
 
 
-def _join(trees: list[dict], where: str = "") -> dict:
-    """The state trees joined on the member axis (the same keys and trailing shapes in all)."""
-    out = {}
-    keys = list(trees[0])
-    for t in trees[1:]:
-        if list(t) != keys:
-            raise ConfigError(f"the checkpoints' states differ in {where or '/'} ({sorted(keys)} "
-                              f"against {sorted(t)}): not runs of one pirl version")
-    for key in keys:
-        vals = [t[key] for t in trees]
-        if isinstance(vals[0], dict):
-            out[key] = _join(vals, f"{where}/{key}")
-            continue
-        arrs = [np.asarray(v) for v in vals]
-        if any(a.shape[1:] != arrs[0].shape[1:] or a.dtype != arrs[0].dtype for a in arrs):
-            raise ConfigError(f"the checkpoints' {where}/{key} arrays differ in shape or dtype "
-                              f"({', '.join(f'{a.shape} {a.dtype}' for a in arrs)})")
-        out[key] = np.concatenate(arrs, axis=0)
-    return out
+def _join(trees: list[dict]) -> dict:
+    """The state trees joined on the member axis (:func:`pirl_cli.learn.ensemble.
+    stack_members`); trees that do not fit together are a one-line ConfigError."""
+    try:
+        return stack_members(trees)
+    except (KeyError, RuntimeError, TypeError) as exc:  # a missing array, another shape
+        raise ConfigError(f"the checkpoints' states do not fit together ({one_line(exc)}): "
+                          f"not runs of one config and pirl version") from None
 
 
 def merge_checkpoints(checkpoints: list[str], out: str | None = None,
