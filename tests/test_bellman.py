@@ -18,13 +18,14 @@ from test_ensemble import SCHEDULES as ENSEMBLE_SCHEDULES
 from test_ensemble import _run as _ensemble_run
 from test_ensemble import _same_records
 
-from pirl_cli.config import build_system, train_settings
+from pirl_cli.config import train_settings
 from pirl_cli.errors import ConfigError
 from pirl_cli.learn import bellman as bl
 from pirl_cli.learn.losses import BellmanBlock, fused_terms_and_grad, reference_loss_terms
 from pirl_cli.learn.model import EnsembleMLP
 from pirl_cli.learn.workspace import JetWorkspace
 from pirl_cli.storage import METRIC_COLUMNS
+from pirl_cli.systems.build import build_system
 from pirl_cli.truth import dp
 
 CONF = Path(__file__).resolve().parent.parent / "conf" / "system"

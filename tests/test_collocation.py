@@ -13,11 +13,12 @@ import torch
 from conftest import make_cfg
 from test_ensemble import _run, _same_records
 
-from pirl_cli.config import build_system, train_settings
+from pirl_cli.config import train_settings
 from pirl_cli.errors import ConfigError
 from pirl_cli.learn import collocation as co
 from pirl_cli.learn import problem
 from pirl_cli.storage import METRIC_COLUMNS, arrays_to_records, read_metrics
+from pirl_cli.systems.build import build_system
 
 torch.set_num_threads(1)
 

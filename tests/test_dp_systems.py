@@ -15,9 +15,10 @@ import pytest
 import torch
 from omegaconf import OmegaConf
 
-from pirl_cli.config import ConfigError, build_system
+from pirl_cli.config import ConfigError
 from pirl_cli.systems import analytic as an
 from pirl_cli.systems.base import System
+from pirl_cli.systems.build import build_system
 from pirl_cli.truth import dp
 from pirl_cli.truth import montecarlo as mc
 

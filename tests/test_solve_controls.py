@@ -21,9 +21,10 @@ from omegaconf import OmegaConf
 from typer.testing import CliRunner
 
 from pirl_cli.cli import app
-from pirl_cli.config import ConfigError, build_system
+from pirl_cli.config import ConfigError
 from pirl_cli.jobs.solve import cross_check, validate_solve
 from pirl_cli.systems.base import System
+from pirl_cli.systems.build import build_system
 from pirl_cli.truth import dp
 
 CONF = Path(__file__).resolve().parent.parent / "conf" / "system"

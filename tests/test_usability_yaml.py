@@ -11,9 +11,9 @@ import torch
 from conftest import REPO, make_cfg
 from omegaconf import OmegaConf
 
-from pirl_cli.config import build_system
 from pirl_cli.errors import ConfigError
 from pirl_cli.systems import build as build_mod
+from pirl_cli.systems.build import build_system
 
 BEARD = OmegaConf.to_container(OmegaConf.load(REPO / "conf" / "system" / "beard.yaml"))
 

@@ -17,8 +17,8 @@ from pathlib import Path
 import torch
 from omegaconf import OmegaConf
 
-from pirl_cli.config import build_system
 from pirl_cli.jobs.montecarlo import exact_solution
+from pirl_cli.systems.build import build_system
 
 CONF = Path(__file__).resolve().parents[2] / "conf" / "system"
 STATES_PER_STEP = 20000

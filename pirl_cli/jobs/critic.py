@@ -31,7 +31,7 @@ import numpy as np
 import torch
 from omegaconf import DictConfig
 
-from pirl_cli.config import ConfigError, build_system, grid_levels, with_defaults
+from pirl_cli.config import ConfigError, grid_levels, with_defaults
 from pirl_cli.errors import one_line
 from pirl_cli.jobs.ensemble_rules import (
     ENSEMBLE_RANK,
@@ -53,6 +53,7 @@ from pirl_cli.storage import (
     read_tree,
 )
 from pirl_cli.systems.base import System
+from pirl_cli.systems.build import build_system
 from pirl_cli.truth.montecarlo import CHUNK, MIN_CHUNK, Policy
 
 

@@ -16,10 +16,11 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from pirl_cli.config import ConfigError, build_system, whole_steps
+from pirl_cli.config import ConfigError, whole_steps
 from pirl_cli.learn.rng import derived_generator
 from pirl_cli.progress import Progress
 from pirl_cli.storage import atomic_h5, stamp
+from pirl_cli.systems.build import build_system
 from pirl_cli.systems.evalsets import mean_se
 from pirl_cli.truth import dp, montecarlo
 

@@ -29,9 +29,10 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from pirl_cli.config import ConfigError, build_system, whole_steps
+from pirl_cli.config import ConfigError, whole_steps
 from pirl_cli.jobs.montecarlo import cache_dir, set_threads
 from pirl_cli.progress import Progress, callback
+from pirl_cli.systems.build import build_system
 from pirl_cli.truth import dp, montecarlo
 from pirl_cli.truth.dp import storage as dp_storage
 from pirl_cli.truth.dp.confirm import confirm_boundary_check

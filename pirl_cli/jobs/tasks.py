@@ -442,8 +442,9 @@ def _validate_horizon(cfg: DictConfig, system) -> None:
 
 
 def _validate_montecarlo(cfg: DictConfig, overrides: list[str]) -> None:
-    from pirl_cli.config import ConfigError, build_system
+    from pirl_cli.config import ConfigError
     from pirl_cli.jobs.montecarlo import POLICIES, noise_setting, set_from_cfg
+    from pirl_cli.systems.build import build_system
     from pirl_cli.truth.montecarlo import INTEGRATORS
 
     if cfg.policy not in POLICIES:

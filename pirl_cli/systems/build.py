@@ -23,6 +23,7 @@ from typing import Any
 
 from pirl_cli.errors import ConfigError
 from pirl_cli.systems.base import System
+from pirl_cli.systems.check import validate_system
 from pirl_cli.systems.noise import noise_matrix_shape, with_noise_matrix
 
 log = logging.getLogger("pirl")
@@ -59,7 +60,7 @@ def system_class(target: str) -> type:
 def build(cfg_system: Any) -> System:
     """Instantiate ``cfg_system`` (a DictConfig or dict with ``_target_``), checking its keys
     first (see the module docstring). The caller validates shapes on sampled states
-    (:func:`pirl_cli.config.validate_system`)."""
+    (:func:`pirl_cli.systems.check.validate_system`)."""
     from omegaconf import DictConfig, OmegaConf
 
     if cfg_system is None:
@@ -109,6 +110,14 @@ def build(cfg_system: Any) -> System:
             system = with_noise_matrix(system, matrix)
         except ValueError as exc:
             raise ConfigError(str(exc)) from None
+    return system
+
+
+def build_system(cfg_system: Any) -> System:
+    """:func:`build` the system, then check its shapes and sets on sampled states
+    (:func:`~pirl_cli.systems.check.validate_system`): what every job calls on ``cfg.system``."""
+    system = build(cfg_system)
+    validate_system(system)
     return system
 
 
