@@ -59,8 +59,8 @@ def system_class(target: str) -> type:
 
 def build(cfg_system: Any) -> System:
     """Instantiate ``cfg_system`` (a DictConfig or dict with ``_target_``), checking its keys
-    first (see the module docstring). The caller validates shapes on sampled states
-    (:func:`pirl_cli.systems.check.validate_system`)."""
+    first (see the module docstring); :func:`build_system` then checks its shapes and sets on
+    sampled states (:func:`pirl_cli.systems.check.validate_system`)."""
     from omegaconf import DictConfig, OmegaConf
 
     if cfg_system is None:
